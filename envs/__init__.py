@@ -1,0 +1,1 @@
+"""Tasks, headless simulators, scripted experts and demo generation (no torch needed)."""

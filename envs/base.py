@@ -1,0 +1,76 @@
+"""The contract every task, environment and scripted expert in `envs/` follows.
+
+A task is a frozen `TaskSpec` (what the policy sees and does) plus a factory for a `TaskEnv`
+(a headless simulator behind one small interface). Scripted experts read privileged simulator
+state through the env and return one action per control step.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+EVAL_SEED_START = 100_000
+"""Evaluation seeds start here; training/demo seeds must stay below it."""
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    name: str                              # "square_ph", "square_mh", "toolhang_ph", "pusht"
+    env_name: str                          # simulator's own name (robosuite env or gym id)
+    env_type: int                          # robomimic EnvType: 1 robosuite, 2 gym, 3 ...
+    obs_keys: tuple[str, ...]              # fixed order of the flat observation vector
+    obs_dims: dict[str, int]               # per key
+    action_dim: int
+    horizon: int                           # max control steps per episode
+    control_freq: int                      # Hz
+    action_normalization: str = "identity"  # "identity" (delta actions in [-1,1]) or "minmax"
+    env_kwargs: dict[str, Any] = field(default_factory=dict, hash=False, compare=False)
+
+    @property
+    def obs_dim(self) -> int:
+        return sum(self.obs_dims[k] for k in self.obs_keys)
+
+    def flatten_obs(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        """Concatenate an observation dict into the flat vector in `obs_keys` order."""
+        return np.concatenate([np.asarray(obs[k], dtype=np.float32).reshape(-1)
+                               for k in self.obs_keys])
+
+
+@dataclass
+class StepResult:
+    obs: dict[str, np.ndarray]
+    reward: float
+    done: bool
+    success: bool
+    info: dict[str, Any]
+
+
+@runtime_checkable
+class TaskEnv(Protocol):
+    spec: TaskSpec
+
+    def reset(self, seed: int) -> dict[str, np.ndarray]:
+        """Reset reproducibly from an integer seed; returns the observation dict."""
+
+    def step(self, action: np.ndarray) -> StepResult: ...
+
+    def score(self) -> dict[str, float]:
+        """Episode score so far: {'success': 0/1, ...} (Push-T adds 'coverage')."""
+
+    def get_state(self) -> np.ndarray:
+        """Flattened simulator state, enough to replay a demo from."""
+
+    def reset_to_state(self, state: np.ndarray) -> dict[str, np.ndarray]: ...
+
+    def close(self) -> None: ...
+
+
+class Expert(Protocol):
+    """A scripted expert using privileged state of `env` (the TaskEnv it was built for)."""
+
+    def reset(self, seed: int) -> None: ...
+
+    def act(self, obs: dict[str, np.ndarray]) -> np.ndarray: ...

@@ -1,0 +1,1 @@
+"""RAGDP: retrieval-accelerated Diffusion Policy serving."""

@@ -1,0 +1,236 @@
+"""Noise models: VP (DDPM, epsilon prediction) and VE (EDM, preconditioned sample prediction).
+
+Both expose the same surface, so samplers, RAGDP and training never branch on the model kind:
+
+- `schedule(n)`: the decreasing sigmas of an n-step sampling run, ending in 0;
+- `denoiser(net, cond)`: the network wrapped into D(x, sigma) -> x0 in VE coordinates
+  (x = x0 + sigma * eps);
+- `prior(noise, sigma)`: the start sample of a plain run from standard-normal `noise`;
+- `loss(net, x0, cond, generator)`: the training objective.
+
+For a VP model sigma = sqrt((1 - abar) / abar) and the VP sample is x / sqrt(1 + sigma^2).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from typing import Callable, Literal
+
+import torch
+
+from .solvers import Denoiser
+
+Net = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
+"""(sample (B,T,A), step (B,), cond (B,C)) -> (B,T,A)."""
+
+
+def squaredcos_cap_v2_betas(num_steps: int, max_beta: float = 0.999) -> torch.Tensor:
+    """The cosine schedule of Nichol & Dhariwal (diffusers' squaredcos_cap_v2), in float64."""
+    def abar(t: float) -> float:
+        return math.cos((t + 0.008) / 1.008 * math.pi / 2) ** 2
+    betas = [min(1 - abar((i + 1) / num_steps) / abar(i / num_steps), max_beta)
+             for i in range(num_steps)]
+    return torch.tensor(betas, dtype=torch.float64)
+
+
+@dataclass(frozen=True)
+class VPConfig:
+    num_train_steps: int = 100
+    beta_schedule: Literal["squaredcos_cap_v2", "linear"] = "squaredcos_cap_v2"
+    beta_start: float = 1e-4           # linear schedule only
+    beta_end: float = 0.02             # linear schedule only
+    clip_sample: bool = True           # clip the x0 estimate to [-1, 1]
+    timestep_spacing: Literal["trailing", "leading", "linspace"] = "trailing"
+    default_sampler: str = "ddpm"
+    default_steps: int = 100
+
+
+@dataclass(frozen=True)
+class VEConfig:
+    sigma_min: float = 0.002
+    sigma_max: float = 80.0
+    rho: float = 7.0
+    sigma_data: float = 0.5
+    p_mean: float = -1.2               # training sigma ~ lognormal(p_mean, p_std)
+    p_std: float = 1.2
+    clip_sample: bool = False
+    default_sampler: str = "dpmpp"
+    default_steps: int = 40
+    max_steps: int = 1000
+
+
+def _clip(x0: torch.Tensor, enabled: bool) -> torch.Tensor:
+    return x0.clamp(-1.0, 1.0) if enabled else x0
+
+
+class VPNoiseModel:
+    """DDPM: discrete timesteps t = 0..T-1, the network predicts the added noise."""
+
+    kind = "vp"
+
+    def __init__(self, cfg: VPConfig = VPConfig()):
+        self.cfg = cfg
+        T = cfg.num_train_steps
+        if cfg.beta_schedule == "squaredcos_cap_v2":
+            betas = squaredcos_cap_v2_betas(T)
+        elif cfg.beta_schedule == "linear":
+            betas = torch.linspace(cfg.beta_start, cfg.beta_end, T, dtype=torch.float64)
+        else:
+            raise ValueError(f"unknown beta schedule {cfg.beta_schedule!r}")
+        self.betas = betas
+        self.alphas_cumprod = torch.cumprod(1 - betas, dim=0)
+        # sigma of every training timestep, increasing with t
+        self.train_sigmas = ((1 - self.alphas_cumprod) / self.alphas_cumprod).sqrt()
+        self._log_sigmas = self.train_sigmas.log()
+
+    # -- schedule ---------------------------------------------------------------------------
+    @property
+    def max_steps(self) -> int:
+        return self.cfg.num_train_steps
+
+    @property
+    def sigma_max(self) -> float:
+        return float(self.train_sigmas[-1])
+
+    def timesteps(self, n: int) -> torch.Tensor:
+        """The n decreasing timesteps of an n-step run (diffusers' spacing conventions)."""
+        T = self.cfg.num_train_steps
+        if not 1 <= n <= T:
+            raise ValueError(f"num_steps must be in [1, {T}] for this DDPM model, got {n}")
+        spacing = self.cfg.timestep_spacing
+        if spacing == "trailing":
+            ts = torch.round(torch.arange(T, 0, -T / n, dtype=torch.float64)) - 1
+        elif spacing == "leading":
+            ts = (torch.arange(n, dtype=torch.float64) * (T // n)).round().flip(0)
+        elif spacing == "linspace":
+            ts = torch.linspace(0, T - 1, n, dtype=torch.float64).round().flip(0)
+        else:
+            raise ValueError(f"unknown timestep spacing {spacing!r}")
+        return ts.long()
+
+    def schedule(self, n: int) -> torch.Tensor:
+        sig = self.train_sigmas[self.timesteps(n)]
+        return torch.cat([sig, sig.new_zeros(1)])
+
+    def sigma_to_t(self, sigma: torch.Tensor) -> torch.Tensor:
+        """Fractional timestep for sigma by interpolation in log sigma (exact on the grid)."""
+        log_sigma = sigma.double().log().reshape(-1)
+        idx = torch.searchsorted(self._log_sigmas, log_sigma).clamp(1, len(self._log_sigmas) - 1)
+        lo, hi = self._log_sigmas[idx - 1], self._log_sigmas[idx]
+        w = ((log_sigma - lo) / (hi - lo)).clamp(0, 1)
+        return (idx - 1 + w).reshape(sigma.shape)
+
+    # -- sampling ---------------------------------------------------------------------------
+    def prior(self, noise: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:
+        """DDPM starts from N(0, I) in VP coordinates: x = noise * sqrt(1 + sigma^2)."""
+        return noise * torch.sqrt(1 + sigma**2).to(noise.dtype)
+
+    def denoiser(self, net: Net, cond: torch.Tensor) -> Denoiser:
+        clip = self.cfg.clip_sample
+
+        def denoise(x: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:
+            t = self.sigma_to_t(sigma).to(x.dtype).expand(x.shape[0])
+            sigma = sigma.to(x.dtype)
+            eps = net(x / torch.sqrt(1 + sigma**2), t, cond)
+            return _clip(x - sigma * eps, clip)
+
+        return denoise
+
+    # -- training ---------------------------------------------------------------------------
+    def loss(self, net: Net, x0: torch.Tensor, cond: torch.Tensor,
+             generator: torch.Generator | None = None) -> torch.Tensor:
+        B = x0.shape[0]
+        t = torch.randint(0, self.cfg.num_train_steps, (B,), generator=generator,
+                          device=generator.device if generator is not None else "cpu")
+        t = t.to(x0.device)
+        eps = torch.randn(x0.shape, generator=generator, device=t.device,
+                          dtype=x0.dtype).to(x0.device)
+        abar = self.alphas_cumprod.to(x0.device)[t].to(x0.dtype).view(B, *([1] * (x0.ndim - 1)))
+        xt = abar.sqrt() * x0 + (1 - abar).sqrt() * eps
+        return torch.mean((net(xt, t.to(x0.dtype), cond) - eps) ** 2)
+
+    def to_dict(self) -> dict:
+        return {"kind": self.kind, **asdict(self.cfg)}
+
+
+class VENoiseModel:
+    """EDM (Karras et al. 2022): continuous sigma, preconditioned sample prediction."""
+
+    kind = "ve"
+
+    def __init__(self, cfg: VEConfig = VEConfig()):
+        self.cfg = cfg
+
+    @property
+    def max_steps(self) -> int:
+        return self.cfg.max_steps
+
+    @property
+    def sigma_max(self) -> float:
+        return self.cfg.sigma_max
+
+    def schedule(self, n: int) -> torch.Tensor:
+        """Karras sigmas: n values from sigma_max to sigma_min (rho spacing), then 0."""
+        if not 1 <= n <= self.cfg.max_steps:
+            raise ValueError(f"num_steps must be in [1, {self.cfg.max_steps}] for this EDM "
+                             f"model, got {n}")
+        c = self.cfg
+        ramp = torch.linspace(0, 1, n, dtype=torch.float64) if n > 1 else torch.zeros(1, dtype=torch.float64)
+        inv_rho = 1.0 / c.rho
+        sig = (c.sigma_max**inv_rho + ramp * (c.sigma_min**inv_rho - c.sigma_max**inv_rho)) ** c.rho
+        return torch.cat([sig, sig.new_zeros(1)])
+
+    def preconditioning(self, sigma: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        sd = self.cfg.sigma_data
+        c_skip = sd**2 / (sigma**2 + sd**2)
+        c_out = sigma * sd / torch.sqrt(sigma**2 + sd**2)
+        c_in = 1 / torch.sqrt(sigma**2 + sd**2)
+        c_noise = torch.log(sigma) / 4
+        return c_skip, c_out, c_in, c_noise
+
+    def prior(self, noise: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:
+        return noise * sigma.to(noise.dtype)
+
+    def _denoise(self, net: Net, x: torch.Tensor, sigma: torch.Tensor,
+                 cond: torch.Tensor) -> torch.Tensor:
+        """sigma broadcastable to x (per-row sigmas in training, a scalar when sampling)."""
+        c_skip, c_out, c_in, c_noise = self.preconditioning(sigma)
+        step = c_noise.reshape(-1).expand(x.shape[0]) if c_noise.numel() == 1 else c_noise.reshape(-1)
+        return c_skip * x + c_out * net(c_in * x, step, cond)
+
+    def denoiser(self, net: Net, cond: torch.Tensor) -> Denoiser:
+        clip = self.cfg.clip_sample
+
+        def denoise(x: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:
+            return _clip(self._denoise(net, x, sigma.to(x.dtype), cond), clip)
+
+        return denoise
+
+    def loss(self, net: Net, x0: torch.Tensor, cond: torch.Tensor,
+             generator: torch.Generator | None = None) -> torch.Tensor:
+        B = x0.shape[0]
+        gdev = generator.device if generator is not None else "cpu"
+        n = torch.randn((B,), generator=generator, device=gdev, dtype=x0.dtype).to(x0.device)
+        sigma = torch.exp(self.cfg.p_mean + self.cfg.p_std * n).view(B, *([1] * (x0.ndim - 1)))
+        eps = torch.randn(x0.shape, generator=generator, device=gdev, dtype=x0.dtype).to(x0.device)
+        denoised = self._denoise(net, x0 + sigma * eps, sigma, cond)
+        sd = self.cfg.sigma_data
+        weight = (sigma**2 + sd**2) / (sigma * sd) ** 2
+        return torch.mean(weight * (denoised - x0) ** 2)
+
+    def to_dict(self) -> dict:
+        return {"kind": self.kind, **asdict(self.cfg)}
+
+
+NoiseModel = VPNoiseModel | VENoiseModel
+
+
+def noise_model_from_dict(d: dict) -> NoiseModel:
+    d = dict(d)
+    kind = d.pop("kind", None)
+    if kind == "vp":
+        return VPNoiseModel(VPConfig(**d))
+    if kind == "ve":
+        return VENoiseModel(VEConfig(**d))
+    raise ValueError(f"unknown noise model kind {kind!r} (expected 'vp' or 've')")

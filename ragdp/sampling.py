@@ -1,0 +1,175 @@
+"""Named samplers and RAGDP's retrieval-augmented start points, over any noise model.
+
+A request (sampler name, num_steps, leap_ratio, base solver) is validated once into a
+`SamplingPlan`: the sigmas to run, the solver to run them with, and where the run starts (the
+model's prior or a noised retrieved chunk). `run_plan` then executes it for a batch in which
+every row carries its own seed and, for RAGDP, its own retrieved chunk.
+
+- Plain samplers: `ddpm` (ancestral), `ddim` (= Euler on VP timesteps), `dpmpp`
+  (DPM-Solver++(2M)) for VP models; `euler`, `heun`, `dpmpp` for VE (EDM) models.
+- `ragdp-vp` (the paper's Algorithm 1, SDEdit-like): with a base sampler's T-step schedule,
+  noise the retrieved chunk to step tau* = floor((1 - r) T) and run the remaining tau* steps.
+  r = 0 is the plain sampler, tau* = 0 returns the retrieved chunk. Valid for VP and VE models.
+- `ragdp-ve` (Algorithm 2): start at sigma_max from the retrieved chunk plus sigma_max noise and
+  take n = floor((1 - r) T) coarse steps across the full T-step sigma schedule. VE models only.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal, Sequence
+
+import torch
+
+from .noise import NoiseModel
+from .solvers import SOLVERS, Callback, Denoiser, SolverResult
+
+
+@dataclass(frozen=True)
+class SamplerInfo:
+    solver: str                 # key of solvers.SOLVERS
+    models: frozenset[str]      # noise-model kinds it is valid for
+    stochastic: bool = False
+
+
+BASE_SAMPLERS: dict[str, SamplerInfo] = {
+    "ddpm": SamplerInfo("ancestral", frozenset({"vp"}), stochastic=True),
+    "ddim": SamplerInfo("euler", frozenset({"vp"})),
+    "dpmpp": SamplerInfo("dpmpp_2m", frozenset({"vp", "ve"})),
+    "euler": SamplerInfo("euler", frozenset({"ve"})),
+    "heun": SamplerInfo("heun", frozenset({"ve"})),
+}
+RAGDP_SAMPLERS: dict[str, frozenset[str]] = {
+    "ragdp-vp": frozenset({"vp", "ve"}),
+    "ragdp-ve": frozenset({"ve"}),
+}
+SAMPLER_NAMES = (*BASE_SAMPLERS, *RAGDP_SAMPLERS)
+_EPS = 1e-9  # so that (1 - 0.9) * 100 counts as 10 steps, not 9
+
+
+class SamplingError(ValueError):
+    """A sampling request that is not valid for this model; the message says why."""
+
+
+def samplers_for(kind: str) -> list[str]:
+    base = [n for n, s in BASE_SAMPLERS.items() if kind in s.models]
+    return base + [n for n, models in RAGDP_SAMPLERS.items() if kind in models]
+
+
+def leap_steps(leap_ratio: float, num_steps: int) -> int:
+    """floor((1 - r) T), robust to floating-point error in (1 - r)."""
+    return math.floor((1.0 - leap_ratio) * num_steps + _EPS)
+
+
+@dataclass(frozen=True)
+class SamplingPlan:
+    sampler: str                 # as requested, e.g. "ragdp-ve"
+    base: str                    # the plain sampler whose solver runs, e.g. "dpmpp"
+    num_steps: int               # T of the schedule
+    leap_ratio: float
+    sigmas: torch.Tensor         # the sigmas actually run (decreasing, last is 0)
+    start: Literal["prior", "retrieved", "retrieved-only"]
+    start_sigma: float           # sigma of the start sample's noise
+
+    @property
+    def needs_retrieval(self) -> bool:
+        return self.start != "prior"
+
+    @property
+    def expected_nfe(self) -> int:
+        n = len(self.sigmas) - 1
+        if self.start == "retrieved-only":
+            return 0
+        if BASE_SAMPLERS[self.base].solver == "heun":
+            return 2 * n - 1
+        return n
+
+
+def make_plan(model: NoiseModel, sampler: str, num_steps: int | None = None,
+              leap_ratio: float | None = None, base: str | None = None,
+              start_noise: float | None = None) -> SamplingPlan:
+    """Validate a request against `model` and resolve it. Defaults come from the model config:
+    its native step count, and its default base sampler for RAGDP. `start_noise` overrides
+    RAGDP-VE's start noise scale (default sigma_max, as in Algorithm 2)."""
+    kind = model.kind
+    if sampler not in SAMPLER_NAMES:
+        raise SamplingError(f"unknown sampler {sampler!r}; known: {', '.join(SAMPLER_NAMES)}")
+    allowed = samplers_for(kind)
+    if sampler not in allowed:
+        raise SamplingError(f"sampler {sampler!r} is not valid for a {kind.upper()} model; "
+                            f"valid: {', '.join(allowed)}")
+    T = model.cfg.default_steps if num_steps is None else int(num_steps)
+    if not 1 <= T <= model.max_steps:
+        raise SamplingError(f"num_steps must be in [1, {model.max_steps}] for this model, got {T}")
+
+    if sampler in BASE_SAMPLERS:
+        if leap_ratio not in (None, 0, 0.0):
+            raise SamplingError(f"leap_ratio applies to ragdp samplers only, not {sampler!r}")
+        if base is not None and base != sampler:
+            raise SamplingError("'base' applies to ragdp samplers only")
+        sigmas = model.schedule(T)
+        return SamplingPlan(sampler, sampler, T, 0.0, sigmas, "prior", float(sigmas[0]))
+
+    r = 0.0 if leap_ratio is None else float(leap_ratio)
+    if not (0.0 <= r < 1.0) or math.isnan(r):
+        raise SamplingError(f"leap_ratio must be in [0, 1), got {leap_ratio}")
+    base = base or model.cfg.default_sampler
+    if base not in BASE_SAMPLERS:
+        raise SamplingError(f"unknown base sampler {base!r}; known: {', '.join(BASE_SAMPLERS)}")
+    if kind not in BASE_SAMPLERS[base].models:
+        raise SamplingError(f"base sampler {base!r} is not valid for a {kind.upper()} model")
+    full = model.schedule(T)
+    n = leap_steps(r, T)
+
+    if sampler == "ragdp-vp":
+        start_index = T - n
+        sigmas = full[start_index:]
+        if n == 0:
+            start = "retrieved-only"
+        else:
+            start = "prior" if start_index == 0 else "retrieved"
+        return SamplingPlan(sampler, base, T, r, sigmas, start, float(sigmas[0]))
+
+    # ragdp-ve: n coarse steps spread over the full schedule, always from sigma_max
+    if n == 0:
+        return SamplingPlan(sampler, base, T, r, full[-1:], "retrieved-only", 0.0)
+    idx = torch.round(torch.linspace(0, T, n + 1, dtype=torch.float64)).long()
+    sigmas = full[idx]
+    scale = float(sigmas[0]) if start_noise is None else float(start_noise)
+    return SamplingPlan(sampler, base, T, r, sigmas, "retrieved", scale)
+
+
+class RowNoise:
+    """Standard-normal noise where every batch row draws from its own seeded generator, so a
+    request gives the same result whether it runs alone or inside a batch."""
+
+    def __init__(self, seeds: Sequence[int], shape: Sequence[int], dtype=torch.float32,
+                 device: torch.device | str = "cpu"):
+        self.generators = [torch.Generator(device="cpu").manual_seed(int(s)) for s in seeds]
+        self.shape = tuple(shape)
+        self.dtype = dtype
+        self.device = device
+
+    def __call__(self) -> torch.Tensor:
+        rows = [torch.randn(self.shape, generator=g, dtype=self.dtype) for g in self.generators]
+        return torch.stack(rows).to(self.device)
+
+
+def run_plan(plan: SamplingPlan, model: NoiseModel, denoiser: Denoiser, noise: RowNoise,
+             retrieved: torch.Tensor | None = None,
+             callback: Callback | None = None) -> SolverResult:
+    """Run `plan` for a batch. `retrieved` (B, T_p, A) is required when the plan starts from
+    retrieval; rows of `noise` give the per-row randomness."""
+    if plan.needs_retrieval and retrieved is None:
+        raise SamplingError(f"sampler {plan.sampler!r} needs a retrieved chunk per row")
+    if plan.start == "retrieved-only":
+        return SolverResult(retrieved.clone(), 0)
+    sigmas = plan.sigmas
+    eps = noise()
+    if plan.start == "prior":
+        x = model.prior(eps, sigmas[0])
+    else:
+        x = retrieved.to(eps.dtype) + plan.start_sigma * eps
+    solve = SOLVERS[BASE_SAMPLERS[plan.base].solver]
+    return solve(denoiser, x, sigmas.to(eps.dtype).to(eps.device), noise, callback)

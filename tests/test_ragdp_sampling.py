@@ -1,0 +1,110 @@
+"""RAGDP start points (Algorithms 1 and 2) and request validation."""
+
+import pytest
+import torch
+
+from ragdp.noise import VEConfig, VENoiseModel, VPConfig, VPNoiseModel
+from ragdp.sampling import RowNoise, SamplingError, make_plan, run_plan
+
+from gmm import edm_net, standard_mixture, vp_epsilon_net
+
+GMM = standard_mixture()
+VP = VPNoiseModel(VPConfig())
+VE = VENoiseModel(VEConfig())
+NETS = {"vp": vp_epsilon_net(GMM, VP), "ve": edm_net(GMM, VE)}
+SEEDS = list(range(10, 26))
+
+
+def run(model, sampler, retrieved=None, seeds=SEEDS, **kw):
+    plan = make_plan(model, sampler, **kw)
+    den = model.denoiser(NETS[model.kind], torch.zeros(len(seeds), 1))
+    out = run_plan(plan, model, den, RowNoise(seeds, GMM.shape, dtype=torch.float64), retrieved)
+    assert out.nfe == plan.expected_nfe
+    return out
+
+
+def chunks(value, n=len(SEEDS)):
+    return torch.as_tensor(value, dtype=torch.float64).expand(n, *GMM.shape).clone()
+
+
+@pytest.mark.parametrize("model,base,steps", [(VP, "ddpm", 100), (VP, "ddim", 10),
+                                              (VP, "dpmpp", 10), (VE, "dpmpp", 40),
+                                              (VE, "heun", 10)])
+def test_ragdp_vp_at_r0_equals_the_plain_sampler(model, base, steps):
+    retrieved = chunks([0.3, -0.2])
+    plain = run(model, base, num_steps=steps)
+    rag = run(model, "ragdp-vp", retrieved, num_steps=steps, leap_ratio=0.0, base=base)
+    assert rag.nfe == plain.nfe
+    assert torch.equal(rag.x, plain.x)
+
+
+@pytest.mark.parametrize("model,base,steps", [(VP, "ddpm", 100), (VE, "dpmpp", 40)])
+def test_ragdp_vp_as_r_goes_to_1_returns_the_retrieved_chunk(model, base, steps):
+    retrieved = chunks(GMM.mu[1]) + 0.05  # near, not on, a mode
+    # floor((1 - r) T) = 0: no denoising at all, the retrieved chunk is executed as is
+    out = run(model, "ragdp-vp", retrieved, num_steps=steps, leap_ratio=0.999, base=base)
+    assert out.nfe == 0 and torch.equal(out.x, retrieved)
+    # and the output moves continuously towards it as r grows
+    dist = [float((run(model, "ragdp-vp", retrieved, num_steps=steps, leap_ratio=r,
+                       base=base).x - retrieved).norm(dim=-1).mean())
+            for r in (0.5, 0.8, 0.95)]
+    assert dist[0] > dist[1] > dist[2], dist
+
+
+def test_ragdp_vp_steers_to_the_retrieved_mode_and_counts_steps():
+    # r = 0.85 starts at sigma_15 ~ 0.25, about half the distance between modes: retrieval
+    # picks the mode (at r = 0.75, sigma_25 ~ 0.43, a few rows already cross over)
+    for j in range(3):
+        out = run(VP, "ragdp-vp", chunks(GMM.mu[j]), num_steps=100, leap_ratio=0.85)
+        assert out.nfe == 15
+        assert (GMM.assign(out.x) == j).all()
+    # the plain sampler visits several modes for the same seeds
+    assert len(set(GMM.assign(run(VP, "ddpm", num_steps=100).x).tolist())) > 1
+
+
+def test_ragdp_ve_with_zero_chunk_and_all_steps_equals_plain_ve_sampler():
+    for base in ("dpmpp", "euler", "heun"):
+        plain = run(VE, base, num_steps=40)
+        rag = run(VE, "ragdp-ve", chunks(0.0), num_steps=40, leap_ratio=0.0, base=base)
+        assert torch.equal(rag.x, plain.x), base
+
+
+@pytest.mark.parametrize("r,nfe", [(0.75, 10), (0.875, 5), (0.95, 2), (0.99, 0)])
+def test_ragdp_ve_takes_coarse_steps_over_the_full_range(r, nfe):
+    plan = make_plan(VE, "ragdp-ve", num_steps=40, leap_ratio=r)
+    assert plan.expected_nfe == nfe
+    if nfe:
+        assert float(plan.sigmas[0]) == pytest.approx(80.0)   # always from sigma_max
+        assert float(plan.sigmas[-2]) >= 0.002 and float(plan.sigmas[-1]) == 0.0
+        full = VE.schedule(40)
+        stride = 40 // nfe
+        assert torch.equal(plan.sigmas, full[::stride])     # Algorithm 2's stride T / n
+    out = run(VE, "ragdp-ve", chunks(GMM.mu[2]), num_steps=40, leap_ratio=r)
+    assert out.nfe == nfe
+
+
+def test_heun_base_counts_two_evaluations_per_step_but_the_last():
+    assert make_plan(VE, "ragdp-ve", num_steps=40, leap_ratio=0.75, base="heun").expected_nfe == 19
+
+
+@pytest.mark.parametrize("model,kw,match", [
+    (VP, dict(sampler="heun"), "not valid for a VP model"),
+    (VP, dict(sampler="ragdp-ve"), "not valid for a VP model"),
+    (VE, dict(sampler="ddpm"), "not valid for a VE model"),
+    (VP, dict(sampler="nope"), "unknown sampler 'nope'"),
+    (VP, dict(sampler="ddpm", num_steps=101), r"num_steps must be in \[1, 100\]"),
+    (VP, dict(sampler="ddpm", num_steps=0), r"num_steps must be in \[1, 100\]"),
+    (VE, dict(sampler="ragdp-ve", leap_ratio=1.0), r"leap_ratio must be in \[0, 1\)"),
+    (VE, dict(sampler="ragdp-ve", leap_ratio=-0.1), r"leap_ratio must be in \[0, 1\)"),
+    (VE, dict(sampler="ragdp-ve", leap_ratio=float("nan")), r"leap_ratio must be in \[0, 1\)"),
+    (VE, dict(sampler="dpmpp", leap_ratio=0.5), "applies to ragdp samplers only"),
+    (VE, dict(sampler="ragdp-vp", base="ddpm"), "base sampler 'ddpm' is not valid"),
+])
+def test_invalid_requests_say_what_is_wrong(model, kw, match):
+    with pytest.raises(SamplingError, match=match):
+        make_plan(model, **kw)
+
+
+def test_retrieval_samplers_need_a_chunk():
+    with pytest.raises(SamplingError, match="needs a retrieved chunk"):
+        run(VE, "ragdp-ve", None, leap_ratio=0.5)
