@@ -1,0 +1,248 @@
+"""Policy bundles: everything the server needs for one task, in one directory.
+
+    bundle.json            manifest: format and version, task, observation keys and dims,
+                           horizons, normalisers, the policies (network preset and config, noise
+                           model, default sampler, provenance) and the sha256 of every file
+    <policy>.safetensors   EMA weights of each policy
+    kb/                    the knowledge base built from the training demonstrations, shared
+                           by the bundle's policies (they share data, windows and normalisers)
+
+Loading checks the format and version, validates the manifest, and verifies every file against
+its hash before reading it, with a message that says what is wrong. Writing is atomic: a
+bundle is assembled in a temporary sibling directory and renamed into place.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import torch
+from pydantic import Field, ValidationError
+from safetensors.torch import load_file, save_file
+
+from . import __version__
+from .config import DataSpec, Frozen, Horizons, ObservationSpec, PolicySpec
+from .kb import KnowledgeBase, sha256_file
+from .normalize import Normalizer
+from .policy import Policy
+from .unet import ConditionalUnet1D
+
+FORMAT = "ragdp.bundle"
+VERSION = 1
+MANIFEST = "bundle.json"
+KB_DIR = "kb"
+
+
+class BundleError(ValueError):
+    """A bundle that cannot be loaded; the message says which file and why."""
+
+
+class Manifest(Frozen):
+    format: Literal["ragdp.bundle"]
+    version: int = Field(ge=1)
+    task: str
+    observation: ObservationSpec
+    action_dim: int = Field(ge=1)
+    horizons: Horizons
+    data: DataSpec
+    normalizers: dict[str, dict]
+    policies: list[PolicySpec] = Field(min_length=1)
+    has_kb: bool = True
+    dataset: dict = Field(default_factory=dict)
+    code_version: str = ""
+    files: dict[str, str] = Field(default_factory=dict)
+
+
+@dataclass
+class Bundle:
+    path: Path
+    manifest: Manifest
+    policies: dict[str, Policy]
+    kb: KnowledgeBase | None
+
+
+def code_version() -> str:
+    try:
+        rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+                             text=True, cwd=Path(__file__).parent, timeout=5).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        rev = ""
+    return f"{__version__}+{rev}" if rev else __version__
+
+
+def save_bundle(path: str | Path, *, task: str, observation: ObservationSpec, action_dim: int,
+                horizons: Horizons, data: DataSpec, obs_norm: Normalizer,
+                action_norm: Normalizer, policies: list[tuple[PolicySpec, dict]],
+                kb: KnowledgeBase | None, dataset: dict | None = None) -> Path:
+    """Write a bundle atomically. `policies`: (spec, EMA state dict) pairs."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
+    try:
+        files: dict[str, str] = {}
+        for spec, state in policies:
+            weights = {k: v.detach().cpu().contiguous() for k, v in state.items()}
+            save_file(weights, str(tmp / spec.weights), metadata={"policy": spec.name})
+            files[spec.weights] = sha256_file(tmp / spec.weights)
+        if kb is not None:
+            for name, digest in kb.save(tmp / KB_DIR).items():
+                files[f"{KB_DIR}/{name}"] = digest
+        manifest = Manifest(
+            format=FORMAT, version=VERSION, task=task, observation=observation,
+            action_dim=action_dim, horizons=horizons, data=data,
+            normalizers={"obs": obs_norm.to_dict(), "action": action_norm.to_dict()},
+            policies=[spec for spec, _ in policies], has_kb=kb is not None,
+            dataset=dataset or {}, code_version=code_version(), files=files)
+        (tmp / MANIFEST).write_text(manifest.model_dump_json(indent=1))
+        _replace_dir(tmp, path)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return path
+
+
+def _replace_dir(new: Path, dest: Path) -> None:
+    if dest.exists():
+        old = dest.with_name(f".{dest.name}.old")
+        shutil.rmtree(old, ignore_errors=True)
+        os.replace(dest, old)
+        os.replace(new, dest)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        os.replace(new, dest)
+
+
+def read_manifest(path: str | Path) -> Manifest:
+    path = Path(path)
+    mpath = path / MANIFEST
+    if not mpath.is_file():
+        raise BundleError(f"{path} is not a policy bundle: {MANIFEST} is missing")
+    try:
+        raw = json.loads(mpath.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise BundleError(f"{mpath}: not valid JSON ({e})") from None
+    if not isinstance(raw, dict) or raw.get("format") != FORMAT:
+        raise BundleError(f"{mpath}: not a ragdp bundle (format {raw.get('format') if isinstance(raw, dict) else None!r}, "
+                          f"expected {FORMAT!r})")
+    version = raw.get("version")
+    if not isinstance(version, int) or version > VERSION:
+        raise BundleError(f"{mpath}: bundle format version {version!r} is newer than this "
+                          f"ragdp {__version__} reads (up to {VERSION}); upgrade ragdp")
+    try:
+        return Manifest.model_validate(raw)
+    except ValidationError as e:
+        raise BundleError(f"{mpath}: invalid manifest: {e}") from None
+
+
+def verify_files(path: Path, manifest: Manifest) -> None:
+    for name, digest in manifest.files.items():
+        f = path / name
+        if not f.is_file():
+            raise BundleError(f"bundle file {f} is missing")
+        if sha256_file(f) != digest:
+            raise BundleError(f"bundle file {f} does not match its sha256 in {MANIFEST}: "
+                              f"corrupted or replaced")
+    for spec in manifest.policies:
+        if spec.weights not in manifest.files:
+            raise BundleError(f"{path / MANIFEST}: policy {spec.name!r} weights "
+                              f"{spec.weights!r} are not listed with a hash")
+
+
+def load_bundle(path: str | Path, device: str | torch.device = "cpu",
+                policies: list[str] | None = None) -> Bundle:
+    """Load and verify a bundle; `policies` restricts which of its policies are built."""
+    path = Path(path)
+    manifest = read_manifest(path)
+    verify_files(path, manifest)
+    kb = None
+    if manifest.has_kb:
+        try:
+            kb = KnowledgeBase.load(path / KB_DIR)
+        except (OSError, ValueError, KeyError) as e:
+            raise BundleError(f"{path / KB_DIR}: {e}") from None
+    obs_norm = Normalizer.from_dict(manifest.normalizers["obs"])
+    action_norm = Normalizer.from_dict(manifest.normalizers["action"])
+    if obs_norm.dim != manifest.observation.dim or action_norm.dim != manifest.action_dim:
+        raise BundleError(f"{path / MANIFEST}: normaliser sizes do not match the observation "
+                          f"({manifest.observation.dim}) and action ({manifest.action_dim}) dims")
+    built: dict[str, Policy] = {}
+    for spec in manifest.policies:
+        if policies is not None and spec.name not in policies:
+            continue
+        net = ConditionalUnet1D(spec.unet_config())
+        try:
+            state = load_file(str(path / spec.weights))
+            net.load_state_dict(state, strict=True)
+        except (RuntimeError, OSError) as e:
+            raise BundleError(f"{path / spec.weights}: weights do not fit policy "
+                              f"{spec.name!r}: {str(e).splitlines()[0]}") from None
+        built[spec.name] = Policy(spec, manifest.observation, manifest.horizons,
+                                  manifest.action_dim, obs_norm, action_norm, net, kb,
+                                  manifest.task, device)
+    if policies is not None and set(policies) - set(built):
+        raise BundleError(f"{path}: no policy named {sorted(set(policies) - set(built))}; "
+                          f"it has {[p.name for p in manifest.policies]}")
+    return Bundle(path, manifest, built, kb)
+
+
+def _load_weights(path: Path, spec: PolicySpec) -> dict[str, torch.Tensor]:
+    return load_file(str(path / spec.weights))
+
+
+def merge_bundles(out: str | Path, sources: list[str | Path]) -> Path:
+    """One bundle holding the policies of several bundles that share their task, observation,
+    horizons, normalisers and knowledge base (e.g. the DDPM and EDM policies of one dataset)."""
+    loaded = [(Path(s), read_manifest(s)) for s in sources]
+    for p, m in loaded:
+        verify_files(p, m)
+    first_path, first = loaded[0]
+    shared = ("task", "observation", "action_dim", "horizons", "data", "normalizers", "has_kb")
+    for p, m in loaded[1:]:
+        for field in shared:
+            if getattr(m, field) != getattr(first, field):
+                raise BundleError(f"cannot merge {p} into {first_path}: {field} differs")
+        kb_a = {k: v for k, v in first.files.items() if k.startswith(f"{KB_DIR}/")}
+        kb_b = {k: v for k, v in m.files.items() if k.startswith(f"{KB_DIR}/")}
+        if kb_a != kb_b:
+            raise BundleError(f"cannot merge {p} into {first_path}: knowledge bases differ")
+    names = [spec.name for _, m in loaded for spec in m.policies]
+    if len(set(names)) != len(names):
+        raise BundleError(f"policy names must be unique across the merged bundles: {names}")
+    policies = [(spec, _load_weights(p, spec)) for p, m in loaded for spec in m.policies]
+    kb = KnowledgeBase.load(first_path / KB_DIR) if first.has_kb else None
+    return save_bundle(out, task=first.task, observation=first.observation,
+                       action_dim=first.action_dim, horizons=first.horizons, data=first.data,
+                       obs_norm=Normalizer.from_dict(first.normalizers["obs"]),
+                       action_norm=Normalizer.from_dict(first.normalizers["action"]),
+                       policies=policies, kb=kb, dataset=first.dataset)
+
+
+def main(argv: list[str] | None = None) -> None:
+    import argparse
+    ap = argparse.ArgumentParser(prog="python -m ragdp.bundle",
+                                 description="Inspect, verify and merge policy bundles.")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    show = sub.add_parser("show", help="verify a bundle and print what it holds")
+    show.add_argument("bundle")
+    merge = sub.add_parser("merge", help="merge bundles sharing data and knowledge base")
+    merge.add_argument("--out", required=True)
+    merge.add_argument("sources", nargs="+")
+    args = ap.parse_args(argv)
+    if args.cmd == "merge":
+        print(merge_bundles(args.out, args.sources))
+        return
+    b = load_bundle(args.bundle)
+    print(json.dumps({"task": b.manifest.task, "code_version": b.manifest.code_version,
+                      "knowledge_base_entries": len(b.kb) if b.kb else 0,
+                      "policies": [p.describe() for p in b.policies.values()]}, indent=1))
+
+
+if __name__ == "__main__":
+    main()

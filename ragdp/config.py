@@ -1,0 +1,100 @@
+"""The typed, validated description of a policy: what it observes, what it outputs, its
+network and its noise model. Saved inside every bundle manifest."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from .noise import NoiseModel, noise_model_from_dict
+from .sampling import samplers_for
+from .unet import UNetConfig
+from .windows import WindowSpec
+
+
+class Frozen(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+
+class ObservationSpec(Frozen):
+    keys: list[str] = Field(min_length=1)
+    dims: dict[str, int]
+
+    @model_validator(mode="after")
+    def _keys_have_dims(self):
+        missing = [k for k in self.keys if k not in self.dims]
+        if missing:
+            raise ValueError(f"observation keys without a dimension: {missing}")
+        if any(d <= 0 for d in self.dims.values()):
+            raise ValueError("observation dimensions must be positive")
+        return self
+
+    @property
+    def dim(self) -> int:
+        return sum(self.dims[k] for k in self.keys)
+
+    def slices(self) -> dict[str, slice]:
+        out, i = {}, 0
+        for k in self.keys:
+            out[k] = slice(i, i + self.dims[k])
+            i += self.dims[k]
+        return out
+
+
+class Horizons(Frozen):
+    n_obs_steps: int = Field(2, ge=1)       # T_o
+    horizon: int = Field(16, ge=1)          # T_p
+    n_action_steps: int = Field(8, ge=1)    # T_a
+
+    @model_validator(mode="after")
+    def _fits(self):
+        WindowSpec(self.n_obs_steps, self.horizon, self.n_action_steps)
+        return self
+
+    @property
+    def window(self) -> WindowSpec:
+        return WindowSpec(self.n_obs_steps, self.horizon, self.n_action_steps)
+
+
+class SamplerDefaults(Frozen):
+    sampler: str
+    num_steps: int = Field(ge=1)
+    leap_ratio: float = Field(0.0, ge=0.0, lt=1.0)
+
+
+class PolicySpec(Frozen):
+    """One trained network inside a bundle."""
+
+    name: str = Field(pattern=r"^[A-Za-z0-9_.-]+$")
+    preset: str
+    network: dict
+    noise: dict
+    defaults: SamplerDefaults
+    weights: str = Field(pattern=r"^[A-Za-z0-9_.-]+\.safetensors$")
+    provenance: dict = Field(default_factory=dict)
+
+    @model_validator(mode="after")
+    def _consistent(self):
+        UNetConfig.from_dict(self.network)
+        model = noise_model_from_dict(self.noise)
+        if self.defaults.sampler not in samplers_for(model.kind):
+            raise ValueError(f"default sampler {self.defaults.sampler!r} is not valid for a "
+                             f"{model.kind.upper()} model")
+        return self
+
+    def noise_model(self) -> NoiseModel:
+        return noise_model_from_dict(self.noise)
+
+    def unet_config(self) -> UNetConfig:
+        return UNetConfig.from_dict(self.network)
+
+
+NormMode = Literal["identity", "minmax", "zscore"]
+
+
+class DataSpec(Frozen):
+    """How observations and actions are normalised for the network."""
+
+    obs_normalization: NormMode = "minmax"
+    action_normalization: NormMode = "identity"

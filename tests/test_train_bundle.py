@@ -1,0 +1,120 @@
+"""Training a tiny policy into a bundle, reloading it, and refusing broken bundles."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from ragdp.bundle import BundleError, load_bundle
+from ragdp.dataset import load_training_data
+from ragdp.policy import ObservationError
+from ragdp.train import TrainConfig, ema_decay, lr_at, train
+
+
+def _cfg(data, out, model, **kw):
+    return TrainConfig(data=str(data), model=model, preset="tiny", out=str(out), steps=30,
+                       batch_size=32, lr=1e-3, warmup=5, val_every=10, ckpt_every=15,
+                       log_every=5, threads=1, **kw)
+
+
+@pytest.fixture(scope="module")
+def trained(square_demos, tmp_path_factory):
+    root = tmp_path_factory.mktemp("runs")
+    return {m: train(_cfg(square_demos, root / m, m), progress=False) for m in ("ddpm", "edm")}
+
+
+@pytest.mark.parametrize("model,sampler,kw", [
+    ("ddpm", "ddpm", {}), ("ddpm", "ddim", {"num_steps": 10}),
+    ("ddpm", "ragdp-vp", {"leap_ratio": 0.8}), ("edm", "dpmpp", {}),
+    ("edm", "ragdp-ve", {"leap_ratio": 0.75}), ("edm", "heun", {"num_steps": 5})])
+def test_saved_bundle_reloads_and_acts_the_same(trained, square_demos, model, sampler, kw):
+    data = load_training_data(square_demos)
+    obs = np.stack([d[:2] for d in data.train.obs[:3]])           # window [o0, o1] of 3 demos
+    a = load_bundle(trained[model]).policies[model]
+    b = load_bundle(trained[model]).policies[model]
+    plan = a.plan(sampler, **kw)
+    ra, rb = a.act(obs, plan, seeds=[1, 2, 3]), b.act(obs, plan, seeds=[1, 2, 3])
+    np.testing.assert_array_equal(ra.actions, rb.actions)
+    assert ra.actions.shape == (3, 8, 7) and ra.chunks.shape == (3, 16, 7)
+    assert ra.nfe == plan.expected_nfe
+    if sampler.startswith("ragdp"):
+        # a training window retrieves itself
+        assert ra.retrieval["distance"] == pytest.approx([0, 0, 0], abs=1e-3)
+        assert ra.retrieval["step"] == [1, 1, 1]   # [o0, o1]: last observed step 1
+        assert ra.retrieval["demo"] == data.train.names[:3]
+
+
+def test_run_directory_has_log_checkpoint_and_provenance(trained):
+    run = trained["edm"].parent
+    log = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in log] == [5, 10, 15, 20, 25, 30]
+    assert all(r["val_loss"] is None or r["val_loss"] > 0 for r in log)
+    assert json.loads((run / "checkpoint" / "state.json").read_text())["step"] == 30
+    manifest = json.loads((trained["edm"] / "bundle.json").read_text())
+    prov = manifest["policies"][0]["provenance"]
+    assert prov["training_steps"] == 30 and prov["seed"] == 0
+    assert len(prov["dataset_fingerprint"]) == 64
+    assert manifest["observation"]["keys"] == ["object", "robot0_eef_pos", "robot0_eef_quat",
+                                               "robot0_gripper_qpos"]
+    assert manifest["observation"]["dims"]["object"] == 14
+
+
+def test_resume_continues_exactly(square_demos, tmp_path):
+    straight = train(_cfg(square_demos, tmp_path / "a", "ddpm"), progress=False)
+    cfg = _cfg(square_demos, tmp_path / "b", "ddpm")
+    train(cfg, progress=False, stop_at_step=15)     # "interrupted" after its checkpoint
+    resumed = train(cfg, resume=True, progress=False)
+    wa = (straight / "ddpm.safetensors").read_bytes()
+    wb = (resumed / "ddpm.safetensors").read_bytes()
+    assert wa == wb
+
+
+def test_corrupted_weights_and_future_versions_are_refused(trained, tmp_path):
+    bad = tmp_path / "bad"
+    shutil.copytree(trained["ddpm"], bad)
+    w = bytearray((bad / "ddpm.safetensors").read_bytes())
+    w[-10] ^= 0x55
+    (bad / "ddpm.safetensors").write_bytes(bytes(w))
+    with pytest.raises(BundleError, match="ddpm.safetensors does not match its sha256"):
+        load_bundle(bad)
+    future = tmp_path / "future"
+    shutil.copytree(trained["ddpm"], future)
+    m = json.loads((future / "bundle.json").read_text())
+    m["version"] = 2
+    (future / "bundle.json").write_text(json.dumps(m))
+    with pytest.raises(BundleError, match="format version 2 is newer"):
+        load_bundle(future)
+    with pytest.raises(BundleError, match="bundle.json is missing"):
+        load_bundle(tmp_path)
+
+
+def test_policy_refuses_bad_observations(trained):
+    p = load_bundle(trained["ddpm"]).policies["ddpm"]
+    plan = p.plan()
+    with pytest.raises(ObservationError, match="2 steps x 23 values"):
+        p.act(np.zeros((1, 2, 22)), plan, [0])
+    obs = np.zeros((1, 2, 23))
+    obs[0, 1, 18] = np.nan   # object 0-13, eef_pos 14-16, eef_quat 17-20
+    with pytest.raises(ObservationError, match="step 1, key 'robot0_eef_quat' element 1 is nan"):
+        p.act(obs, plan, [0])
+
+
+def test_schedules():
+    cfg = TrainConfig(data="x", model="ddpm", out="y", steps=1000, warmup=100, lr=1.0)
+    assert lr_at(cfg, 0) == pytest.approx(0.01) and lr_at(cfg, 99) == pytest.approx(1.0)
+    assert lr_at(cfg, 550) == pytest.approx(0.5) and lr_at(cfg, 1000) == pytest.approx(0.0)
+    assert ema_decay(cfg, 0) == 0.0
+    assert ema_decay(cfg, 10) == pytest.approx(1 - 11 ** -0.75)
+    assert ema_decay(cfg, 10**9) == 0.9999
+
+
+def test_merged_bundle_serves_both_policies_from_one_knowledge_base(tiny_bundle, trained):
+    b = load_bundle(tiny_bundle)
+    assert sorted(b.policies) == ["ddpm", "edm"]
+    assert b.policies["ddpm"].kb is b.policies["edm"].kb
+    assert b.policies["edm"].samplers == ["dpmpp", "euler", "heun", "ragdp-vp", "ragdp-ve"]
+    assert b.policies["ddpm"].samplers == ["ddpm", "ddim", "dpmpp", "ragdp-vp"]
+    from ragdp.bundle import merge_bundles
+    with pytest.raises(BundleError, match="policy names must be unique"):
+        merge_bundles(tiny_bundle.parent / "dup", [trained["ddpm"], trained["ddpm"]])
