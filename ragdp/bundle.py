@@ -56,6 +56,7 @@ class Manifest(Frozen):
     policies: list[PolicySpec] = Field(min_length=1)
     has_kb: bool = True
     dataset: dict = Field(default_factory=dict)
+    kb_sources: list[dict] = Field(default_factory=list)
     code_version: str = ""
     files: dict[str, str] = Field(default_factory=dict)
 
@@ -80,7 +81,8 @@ def code_version() -> str:
 def save_bundle(path: str | Path, *, task: str, observation: ObservationSpec, action_dim: int,
                 horizons: Horizons, data: DataSpec, obs_norm: Normalizer,
                 action_norm: Normalizer, policies: list[tuple[PolicySpec, dict]],
-                kb: KnowledgeBase | None, dataset: dict | None = None) -> Path:
+                kb: KnowledgeBase | None, dataset: dict | None = None,
+                kb_sources: list[dict] | None = None) -> Path:
     """Write a bundle atomically. `policies`: (spec, EMA state dict) pairs."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -99,7 +101,11 @@ def save_bundle(path: str | Path, *, task: str, observation: ObservationSpec, ac
             action_dim=action_dim, horizons=horizons, data=data,
             normalizers={"obs": obs_norm.to_dict(), "action": action_norm.to_dict()},
             policies=[spec for spec, _ in policies], has_kb=kb is not None,
-            dataset=dataset or {}, code_version=code_version(), files=files)
+            dataset=dataset or {}, code_version=code_version(), files=files,
+            kb_sources=kb_sources if kb_sources is not None else
+            ([{"path": dataset.get("path"), "sha256": dataset.get("sha256"),
+               "filter": dataset.get("train_filter"), "mode": "training data"}]
+             if dataset and kb is not None else []))
         (tmp / MANIFEST).write_text(manifest.model_dump_json(indent=1))
         _replace_dir(tmp, path)
     except BaseException:
@@ -221,7 +227,30 @@ def merge_bundles(out: str | Path, sources: list[str | Path]) -> Path:
                        action_dim=first.action_dim, horizons=first.horizons, data=first.data,
                        obs_norm=Normalizer.from_dict(first.normalizers["obs"]),
                        action_norm=Normalizer.from_dict(first.normalizers["action"]),
-                       policies=policies, kb=kb, dataset=first.dataset)
+                       policies=policies, kb=kb, dataset=first.dataset,
+                       kb_sources=first.kb_sources)
+
+
+def replace_knowledge_base(path: str | Path, kb: KnowledgeBase, source: dict) -> Path:
+    """Rewrite a bundle with a new knowledge base; weights are carried over byte for byte."""
+    path = Path(path)
+    m = read_manifest(path)
+    verify_files(path, m)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
+    try:
+        files = {k: v for k, v in m.files.items() if not k.startswith(f"{KB_DIR}/")}
+        for name in files:
+            shutil.copy2(path / name, tmp / name)
+        for name, digest in kb.save(tmp / KB_DIR).items():
+            files[f"{KB_DIR}/{name}"] = digest
+        sources = (m.kb_sources if source.get("mode") == "extend" else []) + [source]
+        new = m.model_copy(update={"files": files, "has_kb": True, "kb_sources": sources})
+        (tmp / MANIFEST).write_text(new.model_dump_json(indent=1))
+        _replace_dir(tmp, path)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return path
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -24,7 +24,7 @@ import faiss
 import numpy as np
 from safetensors.numpy import load_file, save_file
 
-from .normalize import Normalizer
+from ..normalize import Normalizer
 
 FORMAT = "ragdp.kb/1"
 FLAT = "Flat"
