@@ -1,0 +1,135 @@
+"""The one episode loop behind every success-rate number: the in-process evaluator
+(`envs.evaluate`) and the network rollout client (`client.rollout`) both run it, with
+different observation-to-actions callables, so their numbers are made the same way.
+
+Each control step the loop keeps the last T_o flat observations (the first one repeated at the
+start, as Diffusion Policy's runner does), asks the policy for a chunk, executes its first T_a
+actions, and ends on success or at the task's horizon.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import deque
+from dataclasses import asdict, dataclass, field
+from typing import Any, Callable
+
+import numpy as np
+
+from .base import TaskEnv
+
+
+@dataclass
+class Chunk:
+    actions: np.ndarray                       # (n, action_dim), n >= 1, executed in order
+    info: dict[str, Any] = field(default_factory=dict)   # nfe, server timing, retrieval, ...
+
+
+ActFn = Callable[[np.ndarray], Chunk]
+"""(observation window (T_o, obs_dim) float32) -> the next actions to execute."""
+
+
+@dataclass
+class EpisodeRecord:
+    seed: int
+    success: bool
+    length: int                               # control steps executed
+    score: dict[str, float]                   # the env's score (Push-T adds coverage)
+    calls: int
+    call_ms: list[float]                      # wall time of each policy call, as seen here
+    call_info: list[dict[str, Any]]           # what each call reported (nfe, timing_ms, ...)
+    wall_s: float
+    error: str | None = None                  # set when the episode could not be finished
+
+    def to_json(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def run_episode(env: TaskEnv, seed: int, act: ActFn, n_obs_steps: int, n_action_steps: int,
+                horizon: int | None = None) -> EpisodeRecord:
+    """Run one episode from `seed`. Exceptions raised by `act` propagate to the caller, which
+    decides whether to retry or to record an error."""
+    spec = env.spec
+    horizon = horizon or spec.horizon
+    t0 = time.perf_counter()
+    first = spec.flatten_obs(env.reset(seed))
+    history: deque[np.ndarray] = deque([first] * n_obs_steps, maxlen=n_obs_steps)
+    steps, success, call_ms, call_info = 0, False, [], []
+    while steps < horizon and not success:
+        t = time.perf_counter()
+        chunk = act(np.stack(history).astype(np.float32))
+        call_ms.append((time.perf_counter() - t) * 1e3)
+        call_info.append(chunk.info)
+        actions = np.asarray(chunk.actions, dtype=np.float64)
+        if actions.ndim != 2 or actions.shape[1] != spec.action_dim or len(actions) == 0:
+            raise ValueError(f"policy returned actions of shape {actions.shape}, expected "
+                             f"(n, {spec.action_dim})")
+        for a in actions[:n_action_steps]:
+            result = env.step(a)
+            steps += 1
+            history.append(spec.flatten_obs(result.obs))
+            if result.success:
+                success = True
+            if success or steps >= horizon:
+                break
+    return EpisodeRecord(seed=seed, success=success, length=steps, score=env.score(),
+                         calls=len(call_ms), call_ms=call_ms, call_info=call_info,
+                         wall_s=time.perf_counter() - t0)
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
+    """95% Wilson score interval of a success rate."""
+    if n == 0:
+        return (0.0, 1.0)
+    p = successes / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def _percentiles(values: list[float]) -> dict[str, float | None]:
+    if not values:
+        return {"p50": None, "p95": None, "p99": None, "mean": None}
+    v = np.asarray(values, dtype=np.float64)
+    return {"p50": float(np.percentile(v, 50)), "p95": float(np.percentile(v, 95)),
+            "p99": float(np.percentile(v, 99)), "mean": float(v.mean())}
+
+
+def summarize(records: list[EpisodeRecord]) -> dict[str, Any]:
+    """Success rate with its Wilson interval, lengths, latencies; errored episodes are counted
+    apart and never as successes."""
+    done = [r for r in records if r.error is None]
+    errors = [r for r in records if r.error is not None]
+    k = sum(r.success for r in done)
+    lo, hi = wilson_interval(k, len(done))
+    calls = [ms for r in done for ms in r.call_ms]
+    infos = [i for r in done for i in r.call_info]
+    server_total = [i["timing_ms"]["total"] for i in infos if "timing_ms" in i]
+    server_queue = [i["timing_ms"]["queue"] for i in infos if "timing_ms" in i]
+    overhead = [c - i["timing_ms"]["total"] for c, i in
+                zip(calls, infos) if "timing_ms" in i]
+    nfe = [i["nfe"] for i in infos if "nfe" in i]
+    total_actions = sum(r.length for r in done)
+    policy_time_s = sum(calls) / 1e3
+    out: dict[str, Any] = {
+        "episodes": len(done), "errors": len(errors), "successes": k,
+        "success_rate": k / len(done) if done else None, "ci95": [lo, hi],
+        "length": {"mean": float(np.mean([r.length for r in done])) if done else None,
+                   "min": min((r.length for r in done), default=None),
+                   "max": max((r.length for r in done), default=None)},
+        "calls": len(calls),
+        "call_latency_ms": _percentiles(calls),
+        "server_compute_ms": _percentiles(server_total),
+        "server_queue_ms": _percentiles(server_queue),
+        "overhead_ms": _percentiles(overhead),
+        "nfe_per_call": float(np.mean(nfe)) if nfe else None,
+        "actions_per_s": total_actions / policy_time_s if policy_time_s else None,
+        "latency_per_action_ms": policy_time_s * 1e3 / total_actions if total_actions else None,
+    }
+    if done and "coverage" in done[0].score:
+        out["mean_max_coverage"] = float(np.mean([r.score["coverage"] for r in done]))
+        out["mean_score"] = float(np.mean([r.score.get("reward", r.score["coverage"])
+                                           for r in done]))
+    return out

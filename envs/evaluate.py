@@ -1,0 +1,109 @@
+"""Evaluate a policy bundle in-process (no server): success rate and latency on a task.
+
+    python -m envs.evaluate --bundle runs/square_ph-edm/bundle --task square_ph \
+        [--policy edm] [--sampler dpmpp --num-steps 10 | --sampler ragdp-ve --leap-ratio 0.75] \
+        [--episodes 20] [--seed 100000] [--workers 2] [--out results/eval.json]
+
+Each worker process loads the bundle (torch limited to one thread) and runs the same episode
+loop as the network rollout client. This is the one module of `envs` that imports the
+algorithm (and so torch), and only inside the workers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import sys
+from pathlib import Path
+
+from .base import EVAL_SEED_START
+from .episode import Chunk, summarize
+from .runner import run_episodes, write_json_atomic
+
+
+class InProcessPolicy:
+    """An act-function over a loaded bundle; per-call seeds derive from the episode seed."""
+
+    def __init__(self, bundle: str, policy: str | None, sampler: str | None,
+                 num_steps: int | None, leap_ratio: float | None, base: str | None,
+                 threads: int = 1):
+        import torch
+
+        from ragdp.bundle import load_bundle
+        torch.set_num_threads(threads)
+        b = load_bundle(bundle)
+        if policy is None:
+            if len(b.policies) != 1:
+                raise ValueError(f"{bundle} holds {sorted(b.policies)}: choose one with --policy")
+            policy = next(iter(b.policies))
+        self.policy = b.policies[policy]
+        self.plan = self.policy.plan(sampler, num_steps, leap_ratio, base)
+        self.calls = 0
+
+    def __call__(self, obs):
+        r = self.policy.act(obs[None], self.plan, [self.calls])
+        self.calls += 1
+        return Chunk(r.actions[0], {"nfe": r.nfe, "retrieve_ms": r.retrieve_ms,
+                                    "denoise_ms": r.denoise_ms})
+
+
+def _make_policy(*args) -> InProcessPolicy:
+    return InProcessPolicy(*args)
+
+
+def describe(bundle: str, policy: str | None) -> dict:
+    from ragdp.bundle import read_manifest
+    m = read_manifest(bundle)
+    names = [p.name for p in m.policies]
+    if policy is None and len(names) == 1:
+        policy = names[0]
+    if policy not in names:
+        raise SystemExit(f"{bundle}: choose --policy from {names}")
+    return {"policy": policy, "n_obs_steps": m.horizons.n_obs_steps,
+            "n_action_steps": m.horizons.n_action_steps, "task": m.task}
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(prog="python -m envs.evaluate", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--bundle", required=True)
+    ap.add_argument("--task", required=True)
+    ap.add_argument("--policy", default=None)
+    ap.add_argument("--sampler", default=None)
+    ap.add_argument("--num-steps", type=int, default=None)
+    ap.add_argument("--leap-ratio", type=float, default=None)
+    ap.add_argument("--base", default=None, help="base solver of a ragdp sampler")
+    ap.add_argument("--episodes", type=int, default=20)
+    ap.add_argument("--seed", type=int, default=EVAL_SEED_START)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--horizon", type=int, default=None, help="override the task's horizon")
+    ap.add_argument("--out", type=Path, default=None, help="summary JSON (+ .jsonl episodes)")
+    ap.add_argument("--resume", action="store_true")
+    ap.add_argument("--no-progress", action="store_true")
+    args = ap.parse_args(argv)
+    info = describe(args.bundle, args.policy)
+    factory = functools.partial(_make_policy, args.bundle, info["policy"], args.sampler,
+                                args.num_steps, args.leap_ratio, args.base)
+    seeds = list(range(args.seed, args.seed + args.episodes))
+    jsonl = args.out.with_suffix(".jsonl") if args.out else None
+    records = run_episodes(args.task, seeds, factory, n_obs_steps=info["n_obs_steps"],
+                           n_action_steps=info["n_action_steps"], workers=args.workers,
+                           horizon=args.horizon, jsonl=jsonl, resume=args.resume,
+                           progress=not args.no_progress, desc=f"{args.task} {info['policy']}")
+    summary = {"task": args.task, "bundle": args.bundle, "policy": info["policy"],
+               "sampler": args.sampler, "num_steps": args.num_steps,
+               "leap_ratio": args.leap_ratio, "base": args.base, "seeds": [seeds[0], seeds[-1]],
+               **summarize(records)}
+    if args.out:
+        write_json_atomic(args.out, summary)
+    lo, hi = summary["ci95"]
+    print(f"{args.task} {info['policy']} {args.sampler or 'default'}: success "
+          f"{summary['successes']}/{summary['episodes']} = {summary['success_rate']:.2f} "
+          f"[{lo:.2f}, {hi:.2f}], errors {summary['errors']}, "
+          f"{summary['latency_per_action_ms']:.1f} ms/action", file=sys.stderr)
+    print(json.dumps(summary))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,118 @@
+"""Runs many episodes in worker processes: the shared machinery of `envs.evaluate` (policy in
+each worker) and `client.rollout` (policy behind the network).
+
+Each worker builds its environment and its act-function once (from a picklable factory) and
+runs `envs.episode.run_episode` per seed. Finished episodes are appended to a JSON-lines file
+as they end, so an interrupted run keeps them, and `resume` skips the seeds already there. An
+episode whose act-function keeps failing is recorded with `error` set, never as a success.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+import signal
+import traceback
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from pathlib import Path
+from typing import Any, Callable
+
+from tqdm import tqdm
+
+from .episode import ActFn, EpisodeRecord, run_episode
+
+_WORKER: dict[str, Any] = {}
+
+
+def _init_worker(task: str, make_act: Callable[[], ActFn]) -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)   # the parent handles Ctrl-C
+    from .tasks import make_env
+    _WORKER["env"] = make_env(task)
+    _WORKER["act"] = make_act()
+
+
+def _run_one(seed: int, n_obs_steps: int, n_action_steps: int, horizon: int | None) -> dict:
+    try:
+        rec = run_episode(_WORKER["env"], seed, _WORKER["act"], n_obs_steps, n_action_steps,
+                          horizon)
+    except Exception as e:  # noqa: BLE001 - recorded, not swallowed
+        rec = EpisodeRecord(seed=seed, success=False, length=0, score={}, calls=0, call_ms=[],
+                            call_info=[], wall_s=0.0,
+                            error=f"{type(e).__name__}: {e}".strip()[:2000])
+        if os.environ.get("RAGDP_DEBUG"):
+            traceback.print_exc()
+    return rec.to_json()
+
+
+def read_records(path: Path) -> list[EpisodeRecord]:
+    """Episodes already in a JSON-lines file (a torn last line from a crash is ignored)."""
+    if not path.exists():
+        return []
+    out = []
+    for line in path.read_text().splitlines():
+        try:
+            out.append(EpisodeRecord(**json.loads(line)))
+        except (json.JSONDecodeError, TypeError):
+            continue
+    return out
+
+
+def run_episodes(task: str, seeds: list[int], make_act: Callable[[], ActFn], *,
+                 n_obs_steps: int, n_action_steps: int, workers: int = 1,
+                 horizon: int | None = None, jsonl: Path | None = None, resume: bool = False,
+                 progress: bool = True, desc: str = "episodes") -> list[EpisodeRecord]:
+    """Run an episode per seed; returns the records (earlier ones first when resuming).
+    KeyboardInterrupt stops new episodes, keeps the finished ones, and re-raises."""
+    done: list[EpisodeRecord] = []
+    if jsonl is not None:
+        jsonl.parent.mkdir(parents=True, exist_ok=True)
+        if resume:
+            done = [r for r in read_records(jsonl) if r.seed in set(seeds)]
+        elif jsonl.exists():
+            jsonl.unlink()
+    finished = {r.seed for r in done}
+    todo = [s for s in seeds if s not in finished]
+    bar = tqdm(total=len(seeds), initial=len(finished), desc=desc, disable=not progress,
+               dynamic_ncols=True)
+    sink = open(jsonl, "a") if jsonl is not None else None
+    ctx = mp.get_context("spawn")
+    pool = ProcessPoolExecutor(max_workers=max(1, min(workers, len(todo) or 1)), mp_context=ctx,
+                               initializer=_init_worker, initargs=(task, make_act))
+    pending: set[Future] = set()
+    queue = list(todo)
+    try:
+        while queue or pending:
+            while queue and len(pending) < 2 * workers:
+                pending.add(pool.submit(_run_one, queue.pop(0), n_obs_steps, n_action_steps,
+                                        horizon))
+            finished_now, pending = wait(pending, return_when=FIRST_COMPLETED)
+            for fut in finished_now:
+                rec = EpisodeRecord(**fut.result())
+                done.append(rec)
+                if sink is not None:
+                    sink.write(json.dumps(rec.to_json()) + "\n")
+                    sink.flush()
+                    os.fsync(sink.fileno())
+                bar.update(1)
+                k = sum(r.success for r in done if r.error is None)
+                n = sum(r.error is None for r in done)
+                bar.set_postfix(success=f"{k}/{n}", errors=len(done) - n)
+    except KeyboardInterrupt:
+        for fut in pending:
+            fut.cancel()
+        raise
+    finally:
+        pool.shutdown(wait=False, cancel_futures=True)
+        bar.close()
+        if sink is not None:
+            sink.close()
+    order = {s: i for i, s in enumerate(seeds)}
+    return sorted(done, key=lambda r: order.get(r.seed, -1))
+
+
+def write_json_atomic(path: Path, payload: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(payload, indent=1))
+    os.replace(tmp, path)

@@ -1,0 +1,60 @@
+"""The in-process evaluator on a real simulator: the shared episode loop, its output files,
+and an end-to-end alignment check (executing retrieved expert chunks on the demos' own seeds
+reproduces their success)."""
+
+import json
+import subprocess
+import sys
+
+import h5py
+
+from envs.episode import EpisodeRecord, summarize, wilson_interval
+
+
+def _evaluate(*args):
+    out = subprocess.run([sys.executable, "-m", "envs.evaluate", "--no-progress", *map(str, args)],
+                         check=True, capture_output=True, text=True, timeout=600)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def test_executing_retrieved_chunks_on_demo_seeds_succeeds(tiny_bundle, square_demos, tmp_path):
+    with h5py.File(square_demos) as f:
+        seeds = sorted(int(f[f"data/{n.decode()}"].attrs["seed"]) for n in f["mask/train"][:])
+    # r = 0.995 on the 100-step DDPM model: floor(0.005 * 100) = 0 denoising steps, so the
+    # retrieved expert chunk is executed as is (the paper's r -> 1)
+    summary = _evaluate("--bundle", tiny_bundle, "--task", "square_ph", "--policy", "ddpm",
+                        "--sampler", "ragdp-vp", "--leap-ratio", "0.995", "--episodes", 1,
+                        "--seed", seeds[0], "--workers", 1, "--out", tmp_path / "s0.json")
+    assert summary["nfe_per_call"] == 0
+    wins = summary["successes"]
+    for s in seeds[1:]:
+        wins += _evaluate("--bundle", tiny_bundle, "--task", "square_ph", "--policy", "ddpm",
+                          "--sampler", "ragdp-vp", "--leap-ratio", "0.995", "--episodes", 1,
+                          "--seed", s, "--workers", 1)["successes"]
+    assert wins >= len(seeds) - 1, (wins, seeds)
+
+
+def test_evaluator_writes_summary_and_episode_lines_and_resumes(tiny_bundle, tmp_path):
+    out = tmp_path / "ev.json"
+    args = ["--bundle", tiny_bundle, "--task", "square_ph", "--policy", "edm", "--sampler",
+            "dpmpp", "--num-steps", 3, "--horizon", 16, "--workers", 2, "--out", out]
+    s = _evaluate(*args, "--episodes", 2)
+    lines = [json.loads(x) for x in out.with_suffix(".jsonl").read_text().splitlines()]
+    assert sorted(r["seed"] for r in lines) == [100000, 100001]
+    assert all(r["length"] == 16 and r["calls"] == 2 for r in lines)   # T_a = 8
+    assert s["episodes"] == 2 and s["errors"] == 0 and s["nfe_per_call"] == 3
+    assert json.loads(out.read_text())["episodes"] == 2
+    s = _evaluate(*args, "--episodes", 3, "--resume")
+    lines = [json.loads(x) for x in out.with_suffix(".jsonl").read_text().splitlines()]
+    assert sorted(r["seed"] for r in lines) == [100000, 100001, 100002]   # only one new
+    assert s["episodes"] == 3
+
+
+def test_summary_counts_errors_apart_and_wilson_matches_closed_form():
+    ok = EpisodeRecord(1, True, 10, {"success": 1.0}, 2, [5.0, 7.0], [{"nfe": 4}, {"nfe": 4}], 1.0)
+    bad = EpisodeRecord(2, False, 0, {}, 0, [], [], 0.0, error="ConnectionError: refused")
+    s = summarize([ok, bad])
+    assert (s["episodes"], s["errors"], s["successes"]) == (1, 1, 1)
+    assert s["nfe_per_call"] == 4 and s["latency_per_action_ms"] == 1.2
+    lo, hi = wilson_interval(40, 50)
+    assert round(lo, 4) == 0.6696 and round(hi, 4) == 0.8876
