@@ -27,7 +27,9 @@ class Chunk:
 
 
 ActFn = Callable[[np.ndarray], Chunk]
-"""(observation window (T_o, obs_dim) float32) -> the next actions to execute."""
+"""(observation window (T_o, obs_dim) float32) -> the next actions to execute. An act-function
+may also define `begin_episode(seed)`, called before each episode (e.g. to derive per-call
+sampling seeds from the episode seed, so results do not depend on which worker ran it)."""
 
 
 @dataclass
@@ -53,6 +55,8 @@ def run_episode(env: TaskEnv, seed: int, act: ActFn, n_obs_steps: int, n_action_
     spec = env.spec
     horizon = horizon or spec.horizon
     t0 = time.perf_counter()
+    if hasattr(act, "begin_episode"):
+        act.begin_episode(seed)
     first = spec.flatten_obs(env.reset(seed))
     history: deque[np.ndarray] = deque([first] * n_obs_steps, maxlen=n_obs_steps)
     steps, success, call_ms, call_info = 0, False, [], []
@@ -76,6 +80,11 @@ def run_episode(env: TaskEnv, seed: int, act: ActFn, n_obs_steps: int, n_action_
     return EpisodeRecord(seed=seed, success=success, length=steps, score=env.score(),
                          calls=len(call_ms), call_ms=call_ms, call_info=call_info,
                          wall_s=time.perf_counter() - t0)
+
+
+def call_seed(episode_seed: int, call: int) -> int:
+    """The sampling seed of a policy call: unique per (episode, call), reproducible."""
+    return episode_seed * 10_000 + call
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:

@@ -18,7 +18,7 @@ import sys
 from pathlib import Path
 
 from .base import EVAL_SEED_START
-from .episode import Chunk, summarize
+from .episode import Chunk, call_seed, summarize
 from .runner import run_episodes, write_json_atomic
 
 
@@ -39,10 +39,13 @@ class InProcessPolicy:
             policy = next(iter(b.policies))
         self.policy = b.policies[policy]
         self.plan = self.policy.plan(sampler, num_steps, leap_ratio, base)
-        self.calls = 0
+        self.episode_seed, self.calls = 0, 0
+
+    def begin_episode(self, seed: int) -> None:
+        self.episode_seed, self.calls = seed, 0
 
     def __call__(self, obs):
-        r = self.policy.act(obs[None], self.plan, [self.calls])
+        r = self.policy.act(obs[None], self.plan, [call_seed(self.episode_seed, self.calls)])
         self.calls += 1
         return Chunk(r.actions[0], {"nfe": r.nfe, "retrieve_ms": r.retrieve_ms,
                                     "denoise_ms": r.denoise_ms})

@@ -3,7 +3,7 @@ each worker) and `client.rollout` (policy behind the network).
 
 Each worker builds its environment and its act-function once (from a picklable factory) and
 runs `envs.episode.run_episode` per seed. Finished episodes are appended to a JSON-lines file
-as they end, so an interrupted run keeps them, and `resume` skips the seeds already there. An
+as they end, so an interrupted run keeps them, and `resume` skips the seeds already finished there (errored ones run again). An
 episode whose act-function keeps failing is recorded with `error` set, never as a success.
 """
 
@@ -46,16 +46,18 @@ def _run_one(seed: int, n_obs_steps: int, n_action_steps: int, horizon: int | No
 
 
 def read_records(path: Path) -> list[EpisodeRecord]:
-    """Episodes already in a JSON-lines file (a torn last line from a crash is ignored)."""
+    """Episodes in a JSON-lines file, the last record of each seed (a resumed run re-runs
+    errored episodes); a torn last line from a crash is ignored."""
     if not path.exists():
         return []
-    out = []
+    by_seed: dict[int, EpisodeRecord] = {}
     for line in path.read_text().splitlines():
         try:
-            out.append(EpisodeRecord(**json.loads(line)))
+            rec = EpisodeRecord(**json.loads(line))
         except (json.JSONDecodeError, TypeError):
             continue
-    return out
+        by_seed[rec.seed] = rec
+    return list(by_seed.values())
 
 
 def run_episodes(task: str, seeds: list[int], make_act: Callable[[], ActFn], *,
@@ -67,8 +69,8 @@ def run_episodes(task: str, seeds: list[int], make_act: Callable[[], ActFn], *,
     done: list[EpisodeRecord] = []
     if jsonl is not None:
         jsonl.parent.mkdir(parents=True, exist_ok=True)
-        if resume:
-            done = [r for r in read_records(jsonl) if r.seed in set(seeds)]
+        if resume:   # finished episodes are kept; errored ones run again
+            done = [r for r in read_records(jsonl) if r.seed in set(seeds) and r.error is None]
         elif jsonl.exists():
             jsonl.unlink()
     finished = {r.seed for r in done}

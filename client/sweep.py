@@ -1,0 +1,222 @@
+"""Speed/accuracy sweeps: the paper's grid (or your own) against a running server.
+
+    python -m client.sweep --task square_ph --grid paper [--episodes 50] [--server URL]
+        [--out results/sweeps/square_ph-paper] [--num-envs 4]
+    python -m client.sweep --task square_ph --grid my_grid.yaml
+
+The paper grid, per task (policies "<task>-ddpm" and "<task>-edm"):
+  DDPM policy: ddpm-100 (base); dpmpp at 25, 10, 5 steps; ragdp-vp (DDPM-100 schedule) at
+               r = 0.75, 0.9, 0.95 (25, 10, 5 steps)
+  EDM policy:  dpmpp-40 (base); dpmpp at 10, 4, 2 steps; ragdp-ve at r = 0.75, 0.875, 0.95
+  CTM policy:  ctm at 1..4 steps, when the server offers a "<task>-ctm" policy
+A custom grid is a YAML or JSON list of {name, policy, sampler, num_steps?, leap_ratio?,
+base?, reference?}: `policy` is a full name or a suffix after "<task>-"; `reference` names the
+config whose success is the recovery-rate denominator (a config without one is its own).
+
+Every configuration is one rollout with its own result file in OUT/, so a sweep resumes
+configuration by configuration (and inside an unfinished one, episode by episode). At the end
+it writes OUT/table.md, OUT/table.csv and the plots OUT/success_vs_steps.png and
+OUT/success_vs_latency.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+from envs.base import EVAL_SEED_START
+from envs.tasks import task_names
+
+from .rollout import rollout
+from .transport import ActParams, RetryPolicy, connect
+
+
+def paper_grid() -> list[dict[str, Any]]:
+    g: list[dict[str, Any]] = [{"name": "ddpm-100", "policy": "ddpm", "sampler": "ddpm",
+                                "num_steps": 100}]
+    for n in (25, 10, 5):
+        g.append({"name": f"ddpm-dpmpp-{n}", "policy": "ddpm", "sampler": "dpmpp",
+                  "num_steps": n, "reference": "ddpm-100"})
+    for r in (0.75, 0.9, 0.95):
+        g.append({"name": f"ddpm-ragdp-vp-{r}", "policy": "ddpm", "sampler": "ragdp-vp",
+                  "num_steps": 100, "leap_ratio": r, "base": "ddpm", "reference": "ddpm-100"})
+    g.append({"name": "edm-dpmpp-40", "policy": "edm", "sampler": "dpmpp", "num_steps": 40})
+    for n in (10, 4, 2):
+        g.append({"name": f"edm-dpmpp-{n}", "policy": "edm", "sampler": "dpmpp",
+                  "num_steps": n, "reference": "edm-dpmpp-40"})
+    for r in (0.75, 0.875, 0.95):
+        g.append({"name": f"edm-ragdp-ve-{r}", "policy": "edm", "sampler": "ragdp-ve",
+                  "num_steps": 40, "leap_ratio": r, "reference": "edm-dpmpp-40"})
+    for n in (1, 2, 4):
+        g.append({"name": f"ctm-{n}", "policy": "ctm", "sampler": "ctm", "num_steps": n,
+                  "reference": "edm-dpmpp-40", "optional": True})
+    return g
+
+
+def load_grid(spec: str) -> list[dict[str, Any]]:
+    if spec == "paper":
+        return paper_grid()
+    text = Path(spec).read_text()
+    if spec.endswith((".yaml", ".yml")):
+        import yaml
+        grid = yaml.safe_load(text)
+    else:
+        grid = json.loads(text)
+    if not isinstance(grid, list) or not all(isinstance(c, dict) and "name" in c and "policy" in c
+                                             and "sampler" in c for c in grid):
+        raise SystemExit(f"{spec}: a grid is a list of {{name, policy, sampler, ...}} entries")
+    names = [c["name"] for c in grid]
+    if len(set(names)) != len(names):
+        raise SystemExit(f"{spec}: configuration names must be unique")
+    return grid
+
+
+def resolve(grid: list[dict], task: str, offered: dict[str, dict]) -> list[dict]:
+    """Full policy names; drop optional configs whose policy or sampler is not served."""
+    out = []
+    for c in grid:
+        name = c["policy"] if c["policy"] in offered else f"{task}-{c['policy']}"
+        ok = name in offered and c["sampler"] in offered[name]["samplers"]
+        if not ok:
+            if c.get("optional"):
+                continue
+            raise SystemExit(f"configuration {c['name']!r}: the server offers no policy "
+                             f"{name!r} with sampler {c['sampler']!r} (it serves "
+                             f"{ {k: v['samplers'] for k, v in offered.items()} })")
+        out.append({**c, "policy": name})
+    return out
+
+
+def table_rows(configs: list[dict], results: dict[str, dict]) -> list[dict[str, Any]]:
+    rows = []
+    for c in configs:
+        s = results[c["name"]]
+        ref = results.get(c.get("reference", c["name"]))
+        base_rate = ref["success_rate"] if ref else None
+        recovery = (s["success_rate"] / base_rate) if base_rate else None
+        rows.append({
+            "config": c["name"], "policy": c["policy"], "sampler": c["sampler"],
+            "num_steps": s.get("num_steps"), "leap_ratio": s.get("leap_ratio"),
+            "episodes": s["episodes"], "errors": s["errors"], "success": s["success_rate"],
+            "ci_low": s["ci95"][0], "ci_high": s["ci95"][1], "recovery": recovery,
+            "nfe": s["nfe_per_call"], "latency_p50_ms": s["call_latency_ms"]["p50"],
+            "latency_per_action_ms": s["latency_per_action_ms"],
+            "coverage": s.get("mean_max_coverage"),
+        })
+    return rows
+
+
+def _fmt(v: Any, pct: bool = False) -> str:
+    if v is None:
+        return "-"
+    if pct:
+        return f"{100 * v:.1f}%"
+    return f"{v:.1f}" if isinstance(v, float) else str(v)
+
+
+def write_table(rows: list[dict], out: Path) -> None:
+    with open(out / "table.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    lines = ["| config | sampler | NFE | success | 95% CI | recovery | latency p50 (ms/call) | ms/action | episodes (errors) |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['config']} | {r['sampler']} | {_fmt(r['nfe'])} | {_fmt(r['success'], True)} | "
+                     f"[{_fmt(r['ci_low'], True)}, {_fmt(r['ci_high'], True)}] | {_fmt(r['recovery'], True)} | "
+                     f"{_fmt(r['latency_p50_ms'])} | {_fmt(r['latency_per_action_ms'])} | {r['episodes']} ({r['errors']}) |")
+    (out / "table.md").write_text("\n".join(lines) + "\n")
+
+
+def family(r: dict) -> str:
+    return f"{r['sampler']} ({r['policy'].rsplit('-', 1)[-1]})"
+
+
+def write_plots(rows: list[dict], out: Path, task: str) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    groups: dict[str, list[dict]] = {}
+    for r in rows:
+        groups.setdefault(family(r), []).append(r)
+    for x_key, label, fname in (("nfe", "network evaluations per action chunk", "success_vs_steps.png"),
+                                ("latency_p50_ms", "round-trip latency per call, p50 (ms)", "success_vs_latency.png")):
+        fig, ax = plt.subplots(figsize=(6.4, 4.2))
+        for name, rs in sorted(groups.items()):
+            rs = sorted((r for r in rs if r[x_key]), key=lambda r: r[x_key])
+            if not rs:
+                continue
+            xs = [r[x_key] for r in rs]
+            ys = [r["success"] for r in rs]
+            err = [[y - r["ci_low"] for y, r in zip(ys, rs)], [r["ci_high"] - y for y, r in zip(ys, rs)]]
+            ax.errorbar(xs, ys, yerr=err, marker="o", capsize=3, label=name)
+        ax.set_xscale("log")
+        ax.set_xlabel(label)
+        ax.set_ylabel("success rate (95% Wilson CI)")
+        ax.set_ylim(-0.02, 1.02)
+        ax.set_title(f"{task}: success against {'steps' if x_key == 'nfe' else 'latency'}")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        fig.savefig(out / fname, dpi=120)
+        plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m client.sweep", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--task", required=True, choices=task_names())
+    ap.add_argument("--grid", default="paper", help='"paper" or a YAML/JSON grid file')
+    ap.add_argument("--server", default=os.environ.get("RAGDP_SERVER", "http://127.0.0.1:8000"))
+    ap.add_argument("--episodes", type=int, default=50)
+    ap.add_argument("--seed", type=int, default=EVAL_SEED_START)
+    ap.add_argument("--num-envs", type=int, default=4)
+    ap.add_argument("--horizon", type=int, default=None)
+    ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument("--timeout", type=float, default=60.0)
+    ap.add_argument("--retries", type=int, default=3)
+    ap.add_argument("--api-key", default=os.environ.get("RAGDP_API_KEY"))
+    ap.add_argument("--no-progress", action="store_true")
+    args = ap.parse_args(argv)
+    out = args.out or Path("results") / "sweeps" / f"{args.task}-{Path(args.grid).stem}"
+    out.mkdir(parents=True, exist_ok=True)
+    probe = connect(args.server, args.api_key, args.timeout, RetryPolicy(attempts=args.retries + 1))
+    offered = {p["name"]: p for p in probe.policies()}
+    probe.close()
+    configs = resolve(load_grid(args.grid), args.task, offered)
+    (out / "grid.json").write_text(json.dumps(configs, indent=1))
+    results: dict[str, dict] = {}
+    for i, c in enumerate(configs, 1):
+        path = out / f"{c['name']}.json"
+        if path.exists():
+            prev = json.loads(path.read_text())
+            if prev.get("complete") and prev["episodes"] == args.episodes:
+                results[c["name"]] = prev
+                print(f"[{i}/{len(configs)}] {c['name']}: done earlier", file=sys.stderr)
+                continue
+        params = ActParams(policy=c["policy"], sampler=c["sampler"], num_steps=c.get("num_steps"),
+                           leap_ratio=c.get("leap_ratio"), base=c.get("base"))
+        print(f"[{i}/{len(configs)}] {c['name']}", file=sys.stderr)
+        try:
+            results[c["name"]] = rollout(args.task, args.server, params, args.episodes, args.seed,
+                                         args.num_envs, path, resume=True, api_key=args.api_key,
+                                         timeout_s=args.timeout, retries=args.retries,
+                                         horizon=args.horizon, progress=not args.no_progress)
+        except KeyboardInterrupt:
+            print(f"interrupted in {c['name']}: rerun the same command to resume", file=sys.stderr)
+            return 130
+    rows = table_rows(configs, results)
+    write_table(rows, out)
+    write_plots(rows, out, args.task)
+    print((out / "table.md").read_text())
+    print(f"sweep results in {out}", file=sys.stderr)
+    return 0 if all(r["errors"] == 0 for r in rows) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

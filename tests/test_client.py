@@ -1,0 +1,190 @@
+"""The rollout client against a real server process on loopback, on the real simulator:
+both transports, output files, a server killed mid-run, resume, Ctrl-C, and no torch."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import pytest
+
+from test_service_support import free_port
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+class ServerProcess:
+    def __init__(self, bundle: Path, http_port: int | None = None, grpc_port: int | None = None):
+        self.http_port = http_port or free_port()
+        self.grpc_port = grpc_port or free_port()
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "service", "--bundle", str(bundle), "--http-port",
+             str(self.http_port), "--grpc-port", str(self.grpc_port)], cwd=ROOT,
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        deadline = time.time() + 120
+        while time.time() < deadline:
+            try:
+                if httpx.get(f"{self.http}/readyz", timeout=1).status_code == 200:
+                    return
+            except httpx.TransportError:
+                pass
+            assert self.proc.poll() is None, "server exited during start-up"
+            time.sleep(0.3)
+        raise TimeoutError("server not ready")
+
+    @property
+    def http(self) -> str:
+        return f"http://127.0.0.1:{self.http_port}"
+
+    @property
+    def grpc(self) -> str:
+        return f"grpc://127.0.0.1:{self.grpc_port}"
+
+    def kill(self) -> None:
+        self.proc.kill()
+        self.proc.wait(10)
+
+
+@pytest.fixture(scope="module")
+def server(tiny_bundle):
+    s = ServerProcess(tiny_bundle)
+    yield s
+    s.kill()
+
+
+def rollout(*args, check=True, **kw):
+    return subprocess.run([sys.executable, "-m", "client.rollout", "--no-progress", *map(str, args)],
+                          cwd=ROOT, capture_output=True, text=True, timeout=600, check=check, **kw)
+
+
+@pytest.mark.parametrize("transport", ["http", "grpc"])
+def test_rollout_over_each_transport_writes_summary_and_episodes(server, tmp_path, transport):
+    out = tmp_path / "r.json"
+    url = server.http if transport == "http" else server.grpc
+    rollout("--task", "square_ph", "--server", url, "--policy", "square_ph-edm", "--sampler",
+            "ragdp-ve", "--leap-ratio", 0.75, "--episodes", 3, "--num-envs", 2, "--horizon", 24,
+            "--out", out)
+    s = json.loads(out.read_text())
+    assert (s["episodes"], s["errors"], s["complete"]) == (3, 0, True)
+    assert s["sampler"] == "ragdp-ve" and s["num_steps"] == 40 and s["nfe_per_call"] == 10
+    assert s["success_rate"] == s["successes"] / 3
+    lo, hi = s["ci95"]
+    assert 0 <= lo <= s["success_rate"] <= hi <= 1
+    for key in ("call_latency_ms", "server_compute_ms", "server_queue_ms", "overhead_ms"):
+        assert s[key]["p50"] is not None and s[key]["p99"] >= s[key]["p50"]
+    assert s["call_latency_ms"]["p50"] >= s["server_compute_ms"]["p50"]
+    lines = [json.loads(x) for x in out.with_suffix(".jsonl").read_text().splitlines()]
+    assert sorted(r["seed"] for r in lines) == [100000, 100001, 100002]
+    for r in lines:
+        assert r["length"] == 24 and r["calls"] == 3 and len(r["call_ms"]) == 3
+        assert r["call_info"][0]["retrieval"]["demo"].startswith("demo_")
+
+
+def test_rollout_is_reproducible_for_the_same_seeds(server, tmp_path):
+    def run(name, envs):
+        out = tmp_path / f"{name}.json"
+        rollout("--task", "square_ph", "--server", server.http, "--policy", "square_ph-ddpm",
+                "--sampler", "ddpm", "--num-steps", 10, "--episodes", 2, "--num-envs", envs,
+                "--horizon", 16, "--out", out)
+        return {r["seed"]: r["score"] for r in map(json.loads, out.with_suffix(".jsonl").read_text().splitlines())}
+    assert run("a", 1) == run("b", 2)
+
+
+def test_bad_request_fails_fast_with_a_message(server, tmp_path):
+    r = rollout("--task", "square_ph", "--server", server.http, "--policy", "square_ph-ddpm",
+                "--sampler", "heun", "--episodes", 1, "--out", tmp_path / "x.json", check=False)
+    assert r.returncode == 2 and "sampler 'heun' is not offered by square_ph-ddpm" in r.stderr
+    assert not (tmp_path / "x.jsonl").exists()
+    r = rollout("--task", "square_ph", "--server", server.http, "--policy", "nope", check=False)
+    assert r.returncode == 2 and "no policy 'nope'" in r.stderr
+    r = rollout("--task", "pusht", "--server", server.http, "--policy", "square_ph-ddpm", check=False)
+    assert r.returncode == 2 and "task 'pusht' provides" in r.stderr
+    r = rollout("--task", "square_ph", "--server", "http://127.0.0.1:1", "--retries", 0, check=False)
+    assert r.returncode == 2 and "Connect" in r.stderr
+
+
+def test_server_killed_mid_run_records_errors_then_resume_completes(tiny_bundle, tmp_path):
+    srv = ServerProcess(tiny_bundle)
+    out = tmp_path / "k.json"
+    args = ["--task", "square_ph", "--server", srv.http, "--policy", "square_ph-edm",
+            "--sampler", "dpmpp", "--num-steps", 2, "--episodes", 4, "--num-envs", 1,
+            "--horizon", 120, "--timeout", 2, "--retries", 1, "--out", out]
+    proc = subprocess.Popen([sys.executable, "-m", "client.rollout", "--no-progress", *map(str, args)],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    jsonl = out.with_suffix(".jsonl")
+    deadline = time.time() + 300
+    while time.time() < deadline and not (jsonl.exists() and jsonl.read_text().count("\n") >= 1):
+        time.sleep(0.2)
+    srv.kill()
+    proc.communicate(timeout=300)
+    s = json.loads(out.read_text())
+    assert s["episodes"] >= 1 and s["errors"] >= 1 and s["episodes"] + s["errors"] == 4
+    assert s["complete"] is False
+    errored = [r for r in map(json.loads, jsonl.read_text().splitlines()) if r["error"]]
+    assert all(("Connect" in r["error"] or "UNAVAILABLE" in r["error"] or "Timeout" in r["error"])
+               and not r["success"] for r in errored)
+    finished_before = {r["seed"] for r in map(json.loads, jsonl.read_text().splitlines()) if not r["error"]}
+    srv = ServerProcess(tiny_bundle, srv.http_port, srv.grpc_port)
+    try:
+        rollout(*args, "--resume")
+    finally:
+        srv.kill()
+    s = json.loads(out.read_text())
+    assert (s["episodes"], s["errors"], s["complete"]) == (4, 0, True)
+    lines = [json.loads(x) for x in jsonl.read_text().splitlines()]
+    rerun = [r["seed"] for r in lines if r["seed"] in finished_before]
+    assert len(rerun) == len(finished_before)        # finished seeds were not repeated
+
+
+def test_ctrl_c_leaves_a_valid_partial_result(server, tmp_path):
+    out = tmp_path / "c.json"
+    proc = subprocess.Popen([sys.executable, "-m", "client.rollout", "--no-progress", "--task",
+                             "square_ph", "--server", server.http, "--policy", "square_ph-ddpm",
+                             "--sampler", "ddim", "--num-steps", "3", "--episodes", "20",
+                             "--num-envs", "1", "--horizon", "64", "--out", str(out)],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    jsonl = out.with_suffix(".jsonl")
+    deadline = time.time() + 300
+    while time.time() < deadline and not (jsonl.exists() and jsonl.read_text().count("\n") >= 1):
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    s = json.loads(out.read_text())
+    assert s["complete"] is False and 1 <= s["episodes"] < 20
+    assert s["episodes"] == len(jsonl.read_text().splitlines())
+
+
+def test_client_package_never_imports_torch():
+    code = ("import sys, client.rollout, client.transport, client.sweep, envs.runner, envs.tasks;"
+            "envs.tasks.make_env('square_ph');"
+            "bad = [m for m in sys.modules if m == 'torch' or m.startswith('torch.')];"
+            "assert not bad, bad")
+    subprocess.run([sys.executable, "-c", code], cwd=ROOT, check=True,
+                   env={**os.environ, "MUJOCO_GL": "disable"})
+
+
+def test_sweep_runs_a_custom_grid_resumes_and_writes_table_and_plots(server, tmp_path):
+    grid = tmp_path / "grid.yaml"
+    grid.write_text(
+        "- {name: base, policy: edm, sampler: dpmpp, num_steps: 4}\n"
+        "- {name: fast, policy: edm, sampler: dpmpp, num_steps: 2, reference: base}\n"
+        "- {name: rag, policy: square_ph-edm, sampler: ragdp-ve, leap_ratio: 0.95, reference: base}\n")
+    out = tmp_path / "sweep"
+    args = [sys.executable, "-m", "client.sweep", "--no-progress", "--task", "square_ph",
+            "--grid", grid, "--server", server.http, "--episodes", 2, "--num-envs", 2,
+            "--horizon", 16, "--out", out]
+    subprocess.run(list(map(str, args)), cwd=ROOT, check=True, capture_output=True, timeout=600)
+    rows = {r["config"]: r for r in __import__("csv").DictReader(open(out / "table.csv"))}
+    assert set(rows) == {"base", "fast", "rag"}
+    assert float(rows["fast"]["nfe"]) == 2 and float(rows["rag"]["nfe"]) == 2
+    assert "| rag | ragdp-ve | 2.0 |" in (out / "table.md").read_text()
+    assert (out / "success_vs_steps.png").stat().st_size > 1000
+    assert (out / "success_vs_latency.png").stat().st_size > 1000
+    again = subprocess.run(list(map(str, args)), cwd=ROOT, check=True, capture_output=True,
+                           text=True, timeout=600)
+    assert again.stderr.count("done earlier") == 3
