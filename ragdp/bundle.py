@@ -114,7 +114,17 @@ def save_bundle(path: str | Path, *, task: str, observation: ObservationSpec, ac
     return path
 
 
+def _publish_permissions(root: Path) -> None:
+    """mkdtemp makes 0700 directories and safetensors writes 0600 files: give the bundle the
+    ordinary umask-based modes, so another user (a container's non-root server) can read it."""
+    umask = os.umask(0)
+    os.umask(umask)
+    for p in [root, *root.rglob("*")]:
+        os.chmod(p, (0o777 if p.is_dir() else 0o666) & ~umask)
+
+
 def _replace_dir(new: Path, dest: Path) -> None:
+    _publish_permissions(new)
     if dest.exists():
         old = dest.with_name(f".{dest.name}.old")
         shutil.rmtree(old, ignore_errors=True)

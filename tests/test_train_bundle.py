@@ -118,3 +118,8 @@ def test_merged_bundle_serves_both_policies_from_one_knowledge_base(tiny_bundle,
     from ragdp.bundle import merge_bundles
     with pytest.raises(BundleError, match="policy names must be unique"):
         merge_bundles(tiny_bundle.parent / "dup", [trained["ddpm"], trained["ddpm"]])
+
+
+def test_bundle_files_are_readable_by_other_users(tiny_bundle):
+    for p in [tiny_bundle, *tiny_bundle.rglob("*")]:
+        assert p.stat().st_mode & 0o004, p   # world-readable (umask 022 in tests)
