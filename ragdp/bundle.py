@@ -32,6 +32,7 @@ from .config import DataSpec, Frozen, Horizons, ObservationSpec, PolicySpec
 from .kb import KnowledgeBase, sha256_file
 from .normalize import Normalizer
 from .policy import Policy
+from .quat import QuaternionCanonicalizer
 from .unet import ConditionalUnet1D
 
 FORMAT = "ragdp.bundle"
@@ -81,7 +82,8 @@ def code_version() -> str:
 def save_bundle(path: str | Path, *, task: str, observation: ObservationSpec, action_dim: int,
                 horizons: Horizons, data: DataSpec, obs_norm: Normalizer,
                 action_norm: Normalizer, policies: list[tuple[PolicySpec, dict]],
-                kb: KnowledgeBase | None, dataset: dict | None = None,
+                kb: KnowledgeBase | None, quat: QuaternionCanonicalizer | None = None,
+                dataset: dict | None = None,
                 kb_sources: list[dict] | None = None) -> Path:
     """Write a bundle atomically. `policies`: (spec, EMA state dict) pairs."""
     path = Path(path)
@@ -99,7 +101,8 @@ def save_bundle(path: str | Path, *, task: str, observation: ObservationSpec, ac
         manifest = Manifest(
             format=FORMAT, version=VERSION, task=task, observation=observation,
             action_dim=action_dim, horizons=horizons, data=data,
-            normalizers={"obs": obs_norm.to_dict(), "action": action_norm.to_dict()},
+            normalizers={"obs": obs_norm.to_dict(), "action": action_norm.to_dict(),
+                         **({"quaternions": quat.to_dict()} if quat is not None else {})},
             policies=[spec for spec, _ in policies], has_kb=kb is not None,
             dataset=dataset or {}, code_version=code_version(), files=files,
             kb_sources=kb_sources if kb_sources is not None else
@@ -185,6 +188,7 @@ def load_bundle(path: str | Path, device: str | torch.device = "cpu",
             raise BundleError(f"{path / KB_DIR}: {e}") from None
     obs_norm = Normalizer.from_dict(manifest.normalizers["obs"])
     action_norm = Normalizer.from_dict(manifest.normalizers["action"])
+    quat = manifest_quat(manifest)
     if obs_norm.dim != manifest.observation.dim or action_norm.dim != manifest.action_dim:
         raise BundleError(f"{path / MANIFEST}: normaliser sizes do not match the observation "
                           f"({manifest.observation.dim}) and action ({manifest.action_dim}) dims")
@@ -201,11 +205,16 @@ def load_bundle(path: str | Path, device: str | torch.device = "cpu",
                               f"{spec.name!r}: {str(e).splitlines()[0]}") from None
         built[spec.name] = Policy(spec, manifest.observation, manifest.horizons,
                                   manifest.action_dim, obs_norm, action_norm, net, kb,
-                                  manifest.task, device)
+                                  manifest.task, device, quat)
     if policies is not None and set(policies) - set(built):
         raise BundleError(f"{path}: no policy named {sorted(set(policies) - set(built))}; "
                           f"it has {[p.name for p in manifest.policies]}")
     return Bundle(path, manifest, built, kb)
+
+
+def manifest_quat(manifest: Manifest) -> QuaternionCanonicalizer | None:
+    d = manifest.normalizers.get("quaternions")
+    return QuaternionCanonicalizer.from_dict(d) if d else None
 
 
 def _load_weights(path: Path, spec: PolicySpec) -> dict[str, torch.Tensor]:
@@ -237,7 +246,7 @@ def merge_bundles(out: str | Path, sources: list[str | Path]) -> Path:
                        action_dim=first.action_dim, horizons=first.horizons, data=first.data,
                        obs_norm=Normalizer.from_dict(first.normalizers["obs"]),
                        action_norm=Normalizer.from_dict(first.normalizers["action"]),
-                       policies=policies, kb=kb, dataset=first.dataset,
+                       policies=policies, kb=kb, quat=manifest_quat(first), dataset=first.dataset,
                        kb_sources=first.kb_sources)
 
 

@@ -98,3 +98,4 @@ class DataSpec(Frozen):
 
     obs_normalization: NormMode = "minmax"
     action_normalization: NormMode = "identity"
+    canonical_quaternions: bool = True   # see ragdp/quat.py

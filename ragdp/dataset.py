@@ -15,6 +15,7 @@ import numpy as np
 from .config import DataSpec, Horizons, ObservationSpec
 from .kb import KnowledgeBase, sha256_file
 from .normalize import Normalizer
+from .quat import QuaternionCanonicalizer
 from .robomimic import RobomimicFormatError, open_dataset
 from .windows import Windows, cut_all
 
@@ -50,22 +51,28 @@ class TrainingData:
     obs_norm: Normalizer
     action_norm: Normalizer
     embed: Normalizer
+    quat: QuaternionCanonicalizer | None
     train: DemoSet
     valid: DemoSet | None
     info: dict                  # dataset provenance for the bundle manifest
+
+    def prepare_obs(self, obs: np.ndarray) -> np.ndarray:
+        """Raw observations -> what the normalisers and the knowledge base see."""
+        return self.quat.apply(obs) if self.quat is not None else np.asarray(obs, np.float32)
 
     def normalized_windows(self, which: str = "train") -> tuple[np.ndarray, np.ndarray]:
         """(obs windows (W, T_o, obs_dim), action chunks (W, T_p, A)), both normalised."""
         demos = self.train if which == "train" else self.valid
         w = demos.windows(self.horizons)
-        return (self.obs_norm.normalize(w.obs).astype(np.float32),
+        return (self.obs_norm.normalize(self.prepare_obs(w.obs)).astype(np.float32),
                 self.action_norm.normalize(w.actions).astype(np.float32))
 
     def knowledge_base(self, demos: DemoSet | None = None, index_factory: str = "Flat",
                        search_params: str = "") -> KnowledgeBase:
         demos = demos or self.train
         w = demos.windows(self.horizons)
-        return KnowledgeBase.from_windows(w.obs, self.action_norm.normalize(w.actions), w.demo,
+        return KnowledgeBase.from_windows(self.prepare_obs(w.obs),
+                                          self.action_norm.normalize(w.actions), w.demo,
                                           w.step, self.embed, demo_names=demos.names,
                                           index_factory=index_factory, search_params=search_params)
 
@@ -118,6 +125,10 @@ def load_training_data(path: str | Path, horizons: Horizons = Horizons(),
                                                                       "identity"))
     all_obs = np.concatenate(train.obs)
     all_actions = np.concatenate(train.actions)
+    quat = QuaternionCanonicalizer.for_layout(env_args["env_name"], spec, all_obs) \
+        if data.canonical_quaternions else None
+    if quat is not None:
+        all_obs = quat.apply(all_obs)
     info = {
         "path": str(path), "sha256": sha256_file(path), "env_name": env_args["env_name"],
         "train_filter": train_filter, "valid_filter": valid_filter if valid else None,
@@ -129,7 +140,7 @@ def load_training_data(path: str | Path, horizons: Horizons = Horizons(),
         observation=spec, action_dim=int(all_actions.shape[1]), horizons=horizons, data=data,
         obs_norm=Normalizer.fit(all_obs, data.obs_normalization),
         action_norm=Normalizer.fit(all_actions, data.action_normalization),
-        embed=Normalizer.fit(all_obs, "zscore"),
+        embed=Normalizer.fit(all_obs, "zscore"), quat=quat,
         train=train, valid=valid, info=info)
 
 

@@ -19,6 +19,7 @@ from .config import Horizons, ObservationSpec, PolicySpec
 from .kb import KnowledgeBase
 from .noise import NoiseModel
 from .normalize import Normalizer
+from .quat import QuaternionCanonicalizer
 from .sampling import RowNoise, SamplingError, SamplingPlan, make_plan, run_plan, samplers_for
 from .unet import ConditionalUnet1D
 
@@ -41,10 +42,11 @@ class Policy:
     def __init__(self, spec: PolicySpec, observation: ObservationSpec, horizons: Horizons,
                  action_dim: int, obs_norm: Normalizer, action_norm: Normalizer,
                  net: ConditionalUnet1D, kb: KnowledgeBase | None, task: str,
-                 device: torch.device | str = "cpu"):
+                 device: torch.device | str = "cpu",
+                 quat: QuaternionCanonicalizer | None = None):
         self.spec, self.observation, self.horizons = spec, observation, horizons
         self.action_dim, self.task = action_dim, task
-        self.obs_norm, self.action_norm = obs_norm, action_norm
+        self.obs_norm, self.action_norm, self.quat = obs_norm, action_norm, quat
         self.device = torch.device(device)
         self.net = net.to(self.device).eval()
         self.noise_model: NoiseModel = spec.noise_model()
@@ -110,6 +112,8 @@ class Policy:
     @torch.inference_mode()
     def act(self, obs: np.ndarray, plan: SamplingPlan, seeds: list[int]) -> ActResult:
         obs = self.check_obs(obs)
+        if self.quat is not None:
+            obs = self.quat.apply(obs)
         B = len(obs)
         if len(seeds) != B:
             raise ValueError(f"{len(seeds)} seeds for {B} observations")

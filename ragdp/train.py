@@ -199,7 +199,7 @@ class Trainer:
             self.out / "bundle", task=_task_name(self.data), observation=self.data.observation,
             action_dim=self.data.action_dim, horizons=self.data.horizons, data=self.data.data,
             obs_norm=self.data.obs_norm, action_norm=self.data.action_norm,
-            policies=[(spec, self.ema)],
+            policies=[(spec, self.ema)], quat=self.data.quat,
             kb=self.data.knowledge_base(index_factory=cfg.kb_index,
                                         search_params=cfg.kb_search_params),
             dataset=self.data.info)

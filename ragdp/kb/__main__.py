@@ -17,7 +17,7 @@ import sys
 
 import numpy as np
 
-from ..bundle import load_bundle, read_manifest, replace_knowledge_base
+from ..bundle import load_bundle, manifest_quat, read_manifest, replace_knowledge_base
 from ..dataset import read_demo_set
 from ..normalize import Normalizer
 from ..robomimic import RobomimicFormatError
@@ -43,6 +43,9 @@ def build(bundle: str, data: str, filter: str | None = None, extend: bool = Fals
         raise RobomimicFormatError(f"{data}: action dim {sorted(width)} != bundle's "
                                    f"{manifest.action_dim}")
     action_norm = Normalizer.from_dict(manifest.normalizers["action"])
+    quat = manifest_quat(manifest)
+    if quat is not None:
+        demos.obs = [quat.apply(o) for o in demos.obs]
     embed = Normalizer.fit(np.concatenate(demos.obs), "zscore") if refit_embedding or current is None \
         else current.embed
     w = demos.windows(manifest.horizons)
