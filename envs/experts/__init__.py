@@ -1,0 +1,1 @@
+"""Scripted experts that read privileged simulator state (one module per task family)."""

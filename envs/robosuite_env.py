@@ -1,0 +1,166 @@
+"""Headless robosuite tasks (NutAssemblySquare, ToolHang) behind the `TaskEnv` interface.
+
+One robosuite env is built per `RobosuiteTaskEnv` and reused across episodes: `reset(seed)`
+reseeds robosuite's own generator *in place* (the placement samplers and the robot's
+initialisation noise hold a reference to `env.rng`) and does a soft reset, so the same seed
+gives the same scene without the ~0.3 s model rebuild of a hard reset.
+
+The low-dim "object" vector is assembled from named observables in robomimic's order
+(pos, quat, to_eef_pos, to_eef_quat per object), not from robosuite 1.5.2's "object-state",
+which orders the per-object pieces differently.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+import numpy as np
+
+from envs.base import StepResult, TaskSpec
+
+os.environ.setdefault("MUJOCO_GL", "disable")
+
+ROBOT_OBS_KEYS: tuple[str, ...] = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
+
+
+def _object_pose_keys(obj: str) -> tuple[str, ...]:
+    """robomimic's per-object order: world pose first, then pose relative to the eef."""
+    return (f"{obj}_pos", f"{obj}_quat", f"{obj}_to_robot0_eef_pos", f"{obj}_to_robot0_eef_quat")
+
+
+OBJECT_OBS_KEYS: dict[str, tuple[str, ...]] = {
+    # 3 + 4 + 3 + 4 = 14
+    "NutAssemblySquare": _object_pose_keys("SquareNut"),
+    # 3 objects x 14 + 2 flags = 44 (robosuite's offline_study order used by robomimic)
+    "ToolHang": (*_object_pose_keys("base"), *_object_pose_keys("frame"),
+                 *_object_pose_keys("tool"), "frame_is_assembled", "tool_on_frame"),
+}
+
+DEFAULT_ENV_KWARGS: dict[str, Any] = dict(
+    robots="Panda",                 # default composite controller: arm OSC_POSE (delta) + gripper
+    control_freq=20,
+    reward_shaping=False,
+    ignore_done=True,
+    has_renderer=False,
+    has_offscreen_renderer=False,
+    use_camera_obs=False,
+    use_object_obs=True,
+    hard_reset=False,               # soft reset: reuse the compiled model across episodes
+)
+
+
+class RobosuiteTaskEnv:
+    """A robosuite task with a fixed low-dim observation layout.
+
+    Attributes:
+        spec: the task spec (obs keys/dims, horizon, action dim).
+        raw: the underlying robosuite env, for experts that read privileged state.
+    """
+
+    def __init__(self, spec: TaskSpec):
+        import robosuite  # lazy: importing envs must not pull in the simulator
+
+        if spec.env_name not in OBJECT_OBS_KEYS:
+            raise ValueError(f"RobosuiteTaskEnv has no observation layout for {spec.env_name!r}; "
+                             f"known: {sorted(OBJECT_OBS_KEYS)}")
+        self.spec = spec
+        kwargs = {**DEFAULT_ENV_KWARGS, **spec.env_kwargs}
+        self.raw = robosuite.make(spec.env_name, **kwargs)
+        self._object_keys = OBJECT_OBS_KEYS[spec.env_name]
+        self._t = 0
+        self._success_seen = False
+        self._check_layout(self.raw.reset())
+
+    # -- observations -----------------------------------------------------------------------
+
+    def _check_layout(self, raw_obs: dict[str, np.ndarray]) -> None:
+        missing = [k for k in (*self._object_keys, *ROBOT_OBS_KEYS) if k not in raw_obs]
+        if missing:
+            raise KeyError(f"{self.spec.env_name} observation lacks {missing}; "
+                           f"available: {sorted(raw_obs)}")
+        obs = self._convert(raw_obs)
+        wrong = {k: (obs[k].shape[0], self.spec.obs_dims[k])
+                 for k in self.spec.obs_keys if obs[k].shape[0] != self.spec.obs_dims[k]}
+        if wrong:
+            raise ValueError(f"{self.spec.name}: observation dims (got, spec) differ: {wrong}")
+
+    def _convert(self, raw_obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        obj = np.concatenate([np.asarray(raw_obs[k], dtype=np.float64).reshape(-1)
+                              for k in self._object_keys])
+        obs = {"object": obj}
+        for k in ROBOT_OBS_KEYS:
+            obs[k] = np.asarray(raw_obs[k], dtype=np.float64).reshape(-1).copy()
+        return obs
+
+    def _observe(self) -> dict[str, np.ndarray]:
+        return self._convert(self.raw._get_observations(force_update=True))
+
+    # -- TaskEnv ----------------------------------------------------------------------------
+
+    def reset(self, seed: int) -> dict[str, np.ndarray]:
+        seed = int(seed)
+        # Reseed in place: samplers and robots keep references to this Generator object.
+        self.raw.rng.bit_generator.state = np.random.default_rng(seed).bit_generator.state
+        np.random.seed(seed % 2**32)
+        raw_obs = self.raw.reset()
+        self._t = 0
+        self._success_seen = False
+        return self._convert(raw_obs)
+
+    def step(self, action: np.ndarray) -> StepResult:
+        action = np.asarray(action, dtype=np.float64).reshape(-1)
+        if action.shape[0] != self.spec.action_dim:
+            raise ValueError(f"{self.spec.name}: action has {action.shape[0]} dims, "
+                             f"expected {self.spec.action_dim}")
+        raw_obs, reward, _, info = self.raw.step(np.clip(action, -1.0, 1.0))
+        self._t += 1
+        success = bool(self.raw._check_success())
+        self._success_seen |= success
+        done = success or self._t >= self.spec.horizon
+        return StepResult(obs=self._convert(raw_obs), reward=float(reward), done=done,
+                          success=success, info=dict(info, t=self._t))
+
+    def score(self) -> dict[str, float]:
+        return {"success": float(self._success_seen)}
+
+    def get_state(self) -> np.ndarray:
+        return np.asarray(self.raw.sim.get_state().flatten(), dtype=np.float64)
+
+    def reset_to_state(self, state: np.ndarray) -> dict[str, np.ndarray]:
+        """Restore a flattened MuJoCo state (from `get_state`) and return its observation."""
+        state = np.asarray(state, dtype=np.float64).reshape(-1)
+        expected = self.get_state().shape[0]
+        if state.shape[0] != expected:
+            raise ValueError(f"{self.spec.name}: state has {state.shape[0]} entries, "
+                             f"this simulator expects {expected}")
+        self.raw.reset()  # cheap soft reset: fresh controllers, timestep 0, observables cleared
+        self.raw.sim.set_state_from_flattened(state)
+        self.raw.sim.forward()
+        self._refresh_controllers()
+        self._t = 0
+        self._success_seen = False
+        # robosuite's relative-pose observables read object poses cached by the previous
+        # observation pass; one extra pass makes them describe the restored state.
+        self.raw._get_observations(force_update=True)
+        return self._observe()
+
+    def _refresh_controllers(self) -> None:
+        """Make the controllers read the restored state instead of the one they cached.
+
+        The restored posture also becomes the OSC nullspace target (`initial_joint`), which
+        a fresh reset sets from the robot's noisy initial joints: this makes restoring a demo's
+        first state match the original episode (for a mid-episode state it is an approximation).
+        """
+        for robot in self.raw.robots:
+            for controller in robot.part_controllers.values():
+                controller.update(force=True)
+                for initial, current in (("initial_joint", "joint_pos"),
+                                         ("initial_ref_pos", "ref_pos"),
+                                         ("initial_ref_ori_mat", "ref_ori_mat")):
+                    if hasattr(controller, initial) and hasattr(controller, current):
+                        setattr(controller, initial, np.array(getattr(controller, current)))
+                controller.reset_goal()
+
+    def close(self) -> None:
+        self.raw.close()

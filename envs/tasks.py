@@ -1,0 +1,104 @@
+"""The task registry: one frozen `TaskSpec` per task, plus factories for envs and experts.
+
+Simulators and experts are imported lazily, so a missing or broken one only breaks its own
+task (and importing `envs` never needs torch or a simulator).
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Callable, Mapping
+from types import MappingProxyType
+from typing import Any
+
+import numpy as np
+
+from envs.base import Expert, TaskEnv, TaskSpec
+
+_ROBOT_DIMS = {"robot0_eef_pos": 3, "robot0_eef_quat": 4, "robot0_gripper_qpos": 2}
+_ROBOSUITE_KWARGS: dict[str, Any] = dict(
+    robots="Panda", control_freq=20, reward_shaping=False, ignore_done=True,
+    has_renderer=False, has_offscreen_renderer=False, use_camera_obs=False,
+    use_object_obs=True, hard_reset=False)
+
+
+def _robosuite_spec(name: str, env_name: str, object_dim: int, horizon: int) -> TaskSpec:
+    return TaskSpec(
+        name=name, env_name=env_name, env_type=1,
+        obs_keys=("object", *_ROBOT_DIMS), obs_dims={"object": object_dim, **_ROBOT_DIMS},
+        action_dim=7, horizon=horizon, control_freq=20, action_normalization="identity",
+        env_kwargs=dict(_ROBOSUITE_KWARGS))
+
+
+TASKS: Mapping[str, TaskSpec] = MappingProxyType({
+    "square_ph": _robosuite_spec("square_ph", "NutAssemblySquare", 14, 400),
+    "square_mh": _robosuite_spec("square_mh", "NutAssemblySquare", 14, 500),
+    "toolhang_ph": _robosuite_spec("toolhang_ph", "ToolHang", 44, 700),
+    "pusht": TaskSpec(
+        name="pusht", env_name="gym_pusht/PushT-v0", env_type=2,
+        obs_keys=("agent_pos", "environment_state"),
+        obs_dims={"agent_pos": 2, "environment_state": 16},
+        action_dim=2, horizon=300, control_freq=10, action_normalization="minmax",
+        env_kwargs={"obs_type": "environment_state_agent_pos"}),
+})
+
+# task name -> (module, class) of its env and expert; imported only when asked for.
+_ENV_CLASSES: dict[str, tuple[str, str]] = {
+    "square_ph": ("envs.robosuite_env", "RobosuiteTaskEnv"),
+    "square_mh": ("envs.robosuite_env", "RobosuiteTaskEnv"),
+    "toolhang_ph": ("envs.robosuite_env", "RobosuiteTaskEnv"),
+    "pusht": ("envs.pusht_env", "PushTTaskEnv"),
+}
+_EXPERT_CLASSES: dict[str, tuple[str, str]] = {
+    "square_ph": ("envs.experts.square", "SquareExpert"),
+    "square_mh": ("envs.experts.square", "SquareExpert"),
+    "toolhang_ph": ("envs.experts.toolhang", "ToolHangExpert"),
+    "pusht": ("envs.experts.pusht", "PushTExpert"),
+}
+# Tasks whose demos come from several operator profiles (robomimic "MH": better/okay/worse).
+PROFILES: Mapping[str, tuple[str, ...]] = MappingProxyType({
+    "square_mh": ("better", "okay", "worse"),
+})
+
+
+def task_names() -> list[str]:
+    return sorted(TASKS)
+
+
+def get_task(name: str) -> TaskSpec:
+    try:
+        return TASKS[name]
+    except KeyError:
+        raise KeyError(f"unknown task {name!r}; valid tasks: {', '.join(task_names())}") from None
+
+
+def _load(name: str, table: dict[str, tuple[str, str]], what: str) -> Callable[..., Any]:
+    get_task(name)
+    module_name, class_name = table[name]
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as e:
+        raise ImportError(f"the {what} for task {name!r} lives in {module_name}, "
+                          f"which cannot be imported: {e}") from e
+    try:
+        return getattr(module, class_name)
+    except AttributeError:
+        raise ImportError(f"{module_name} defines no {class_name} ({what} for {name!r})") from None
+
+
+def make_env(name: str) -> TaskEnv:
+    """Build the headless simulator for a task."""
+    return _load(name, _ENV_CLASSES, "environment")(get_task(name))
+
+
+def make_expert(name: str, env: TaskEnv, rng: np.random.Generator,
+                profile: str | None = None) -> Expert:
+    """Build the scripted expert of a task; `profile` picks an operator style (MH tasks)."""
+    cls = _load(name, _EXPERT_CLASSES, "expert")
+    if profile is None:
+        return cls(env, rng)
+    allowed = PROFILES.get(name, ())
+    if profile not in allowed:
+        raise ValueError(f"task {name!r} has no operator profile {profile!r}; "
+                         f"profiles: {list(allowed) or 'none'}")
+    return cls(env, rng, profile=profile)
