@@ -92,7 +92,9 @@ def save_bundle(path: str | Path, *, task: str, observation: ObservationSpec, ac
     try:
         files: dict[str, str] = {}
         for spec, state in policies:
-            weights = {k: v.detach().cpu().contiguous() for k, v in state.items()}
+            dtype = getattr(torch, spec.weights_dtype)
+            weights = {k: (v.detach().cpu().to(dtype) if v.is_floating_point() else v.detach().cpu())
+                       .contiguous() for k, v in state.items()}
             save_file(weights, str(tmp / spec.weights), metadata={"policy": spec.name})
             files[spec.weights] = sha256_file(tmp / spec.weights)
         if kb is not None:
@@ -198,7 +200,8 @@ def load_bundle(path: str | Path, device: str | torch.device = "cpu",
             continue
         net = ConditionalUnet1D(spec.unet_config())
         try:
-            state = load_file(str(path / spec.weights))
+            state = {k: v.float() if v.is_floating_point() else v
+                     for k, v in load_file(str(path / spec.weights)).items()}
             net.load_state_dict(state, strict=True)
         except (RuntimeError, OSError) as e:
             raise BundleError(f"{path / spec.weights}: weights do not fit policy "
@@ -221,7 +224,8 @@ def _load_weights(path: Path, spec: PolicySpec) -> dict[str, torch.Tensor]:
     return load_file(str(path / spec.weights))
 
 
-def merge_bundles(out: str | Path, sources: list[str | Path]) -> Path:
+def merge_bundles(out: str | Path, sources: list[str | Path],
+                  weights_dtype: str | None = None) -> Path:
     """One bundle holding the policies of several bundles that share their task, observation,
     horizons, normalisers and knowledge base (e.g. the DDPM and EDM policies of one dataset)."""
     loaded = [(Path(s), read_manifest(s)) for s in sources]
@@ -240,7 +244,8 @@ def merge_bundles(out: str | Path, sources: list[str | Path]) -> Path:
     names = [spec.name for _, m in loaded for spec in m.policies]
     if len(set(names)) != len(names):
         raise BundleError(f"policy names must be unique across the merged bundles: {names}")
-    policies = [(spec, _load_weights(p, spec)) for p, m in loaded for spec in m.policies]
+    policies = [(spec.model_copy(update={"weights_dtype": weights_dtype or spec.weights_dtype}),
+                 _load_weights(p, spec)) for p, m in loaded for spec in m.policies]
     kb = KnowledgeBase.load(first_path / KB_DIR) if first.has_kb else None
     return save_bundle(out, task=first.task, observation=first.observation,
                        action_dim=first.action_dim, horizons=first.horizons, data=first.data,
@@ -282,9 +287,11 @@ def main(argv: list[str] | None = None) -> None:
     merge = sub.add_parser("merge", help="merge bundles sharing data and knowledge base")
     merge.add_argument("--out", required=True)
     merge.add_argument("sources", nargs="+")
+    merge.add_argument("--weights-dtype", choices=["float32", "float16"], default=None,
+                       help="store the weights in this dtype (float16 halves the size)")
     args = ap.parse_args(argv)
     if args.cmd == "merge":
-        print(merge_bundles(args.out, args.sources))
+        print(merge_bundles(args.out, args.sources, args.weights_dtype))
         return
     b = load_bundle(args.bundle)
     print(json.dumps({"task": b.manifest.task, "code_version": b.manifest.code_version,

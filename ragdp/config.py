@@ -72,6 +72,7 @@ class PolicySpec(Frozen):
     noise: dict
     defaults: SamplerDefaults
     weights: str = Field(pattern=r"^[A-Za-z0-9_.-]+\.safetensors$")
+    weights_dtype: Literal["float32", "float16"] = "float32"   # on disk; loaded as float32
     provenance: dict = Field(default_factory=dict)
 
     @model_validator(mode="after")

@@ -123,3 +123,16 @@ def test_merged_bundle_serves_both_policies_from_one_knowledge_base(tiny_bundle,
 def test_bundle_files_are_readable_by_other_users(tiny_bundle):
     for p in [tiny_bundle, *tiny_bundle.rglob("*")]:
         assert p.stat().st_mode & 0o004, p   # world-readable (umask 022 in tests)
+
+
+def test_float16_weights_halve_the_files_and_barely_move_the_actions(trained, square_demos, tmp_path):
+    from ragdp.bundle import merge_bundles
+    half = merge_bundles(tmp_path / "half", [trained["edm"]], weights_dtype="float16")
+    full_size = (trained["edm"] / "edm.safetensors").stat().st_size
+    assert (half / "edm.safetensors").stat().st_size < 0.6 * full_size
+    obs = np.stack([d[:2] for d in load_training_data(square_demos).train.obs[:2]])
+    a, b = load_bundle(trained["edm"]).policies["edm"], load_bundle(half).policies["edm"]
+    ra = a.act(obs, a.plan("dpmpp", 10), [3, 4]).actions
+    rb = b.act(obs, b.plan("dpmpp", 10), [3, 4]).actions
+    np.testing.assert_allclose(ra, rb, atol=2e-2)
+    assert not np.array_equal(ra, rb)
