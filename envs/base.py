@@ -16,6 +16,18 @@ EVAL_SEED_START = 100_000
 """Evaluation seeds start here; training/demo seeds must stay below it."""
 
 
+def parse_seeds(text: str) -> list[int]:
+    """'0:100' (a range), '1,5,9', or a mix such as '0:10,100000'."""
+    seeds: list[int] = []
+    for part in text.split(","):
+        if ":" in part:
+            low, high = part.split(":")
+            seeds.extend(range(int(low), int(high)))
+        elif part.strip():
+            seeds.append(int(part))
+    return seeds
+
+
 @dataclass(frozen=True)
 class TaskSpec:
     name: str                              # "square_ph", "square_mh", "toolhang_ph", "pusht"

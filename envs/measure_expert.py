@@ -10,36 +10,22 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import time
 from pathlib import Path
 
 import numpy as np
 
+from envs.base import parse_seeds
+from envs.episode import wilson_interval
 from envs.tasks import task_names
-
-
-def wilson_interval(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """Wilson score interval of a binomial proportion k/n."""
-    if n == 0:
-        return 0.0, 1.0
-    p = k / n
-    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return max(0.0, centre - half), min(1.0, centre + half)
-
-
-def _seed_range(text: str) -> range:
-    start, _, stop = text.partition(":")
-    return range(int(start), int(stop))
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m envs.measure_expert",
                                 description=__doc__.split("\n")[0])
     p.add_argument("--task", required=True, choices=task_names())
-    p.add_argument("--seeds", type=_seed_range, default=range(100), help="START:STOP")
+    p.add_argument("--seeds", type=parse_seeds, default=list(range(100)), help="START:STOP or a,b,c")
     p.add_argument("--profile", default=None)
     p.add_argument("--json", type=Path, default=None)
     args = p.parse_args(argv)

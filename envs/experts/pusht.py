@@ -35,6 +35,8 @@ from shapely.geometry import Polygon
 from shapely.geometry.polygon import orient
 from shapely.ops import unary_union
 
+from envs.base import parse_seeds
+from envs.episode import wilson_interval
 from envs.pusht_env import PushTTaskEnv
 from envs.tasks import get_task
 
@@ -616,16 +618,6 @@ def run_episode(env: PushTTaskEnv, expert: PushTExpert, seed: int) -> EpisodeRes
                          time.perf_counter() - start, time.process_time() - start_cpu)
 
 
-def wilson_interval(successes: int, trials: int, z: float = 1.959964) -> tuple[float, float]:
-    if trials == 0:
-        return 0.0, 1.0
-    p = successes / trials
-    denom = 1 + z * z / trials
-    centre = (p + z * z / (2 * trials)) / denom
-    half = z * math.sqrt(p * (1 - p) / trials + z * z / (4 * trials * trials)) / denom
-    return max(0.0, centre - half), min(1.0, centre + half)
-
-
 def summarize(results: list[EpisodeResult]) -> str:
     n = len(results)
     wins = sum(r.success for r in results)
@@ -641,17 +633,6 @@ def summarize(results: list[EpisodeResult]) -> str:
             f"failed seeds {failed}")
 
 
-def _parse_seeds(text: str) -> list[int]:
-    seeds: list[int] = []
-    for part in text.split(","):
-        if ":" in part:
-            low, high = part.split(":")
-            seeds.extend(range(int(low), int(high)))
-        else:
-            seeds.append(int(part))
-    return seeds
-
-
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description="Run the scripted Push-T expert on seeds.")
     parser.add_argument("--seeds", default="0:100", help="e.g. 0:100 or 100000:100020 or 1,5,9")
@@ -661,7 +642,7 @@ def main(argv: list[str] | None = None) -> None:
     env = PushTTaskEnv(get_task("pusht"))
     expert = PushTExpert(env, np.random.default_rng(args.rng_seed))
     results = []
-    for seed in _parse_seeds(args.seeds):
+    for seed in parse_seeds(args.seeds):
         results.append(run_episode(env, expert, seed))
         if args.verbose:
             r = results[-1]

@@ -32,6 +32,9 @@ from typing import Any
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from envs.base import parse_seeds
+from envs.episode import wilson_interval
+
 POS_SCALE = 0.05  # m per unit action (controller output_max)
 ROT_SCALE = 0.5  # rad per unit action
 OPEN, CLOSED = -1.0, 1.0
@@ -476,16 +479,6 @@ class ToolHangExpert:
 
 
 # ---------------------------------------------------------------------- measurement entry point
-def _wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    if n == 0:
-        return 0.0, 1.0
-    p = k / n
-    d = 1 + z * z / n
-    c = (p + z * z / (2 * n)) / d
-    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
-    return max(0.0, c - h), min(1.0, c + h)
-
-
 def run_episode(env: Any, expert: ToolHangExpert, seed: int, horizon: int,
                 verbose: bool = False) -> dict[str, Any]:
     obs = env.reset(seed)
@@ -507,17 +500,6 @@ def run_episode(env: Any, expert: ToolHangExpert, seed: int, horizon: int,
             "tool_on_frame": bool(raw._check_tool_on_frame())}
 
 
-def _parse_seeds(s: str) -> list[int]:
-    out: list[int] = []
-    for part in s.split(","):
-        if ":" in part:
-            a, b = part.split(":")
-            out.extend(range(int(a), int(b)))
-        else:
-            out.append(int(part))
-    return out
-
-
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", default="1000:1040", help="e.g. 1000:1040 or 1,2,5")
@@ -527,7 +509,7 @@ def main(argv: list[str] | None = None) -> int:
     from envs.tasks import make_env
 
     env = make_env("toolhang_ph")
-    seeds = _parse_seeds(args.seeds)
+    seeds = parse_seeds(args.seeds)
     results = []
     by_stage: dict[str, int] = {}
     t0 = time.time()
@@ -545,7 +527,7 @@ def main(argv: list[str] | None = None) -> int:
               f"tool_on_frame={int(r['tool_on_frame'])}", flush=True)
     k = sum(r["success"] for r in results)
     n = len(results)
-    lo, hi = _wilson(k, n)
+    lo, hi = wilson_interval(k, n)
     lens = [r["length"] for r in results if r["success"]]
     print(f"success {k}/{n} = {k / max(n, 1):.3f}  95% Wilson [{lo:.3f}, {hi:.3f}]  "
           f"mean success length {np.mean(lens) if lens else float('nan'):.1f}  "
