@@ -10,7 +10,8 @@ weights (power 0.75, max 0.9999), validation loss of the EMA network on the vali
 The run directory holds `config.json`, `log.jsonl` (loss, validation loss, lr, steps/s),
 `checkpoint/` (weights, EMA, optimiser and RNG state in safetensors; written atomically every
 --ckpt-every steps; `--resume` continues from it bit-for-bit) and `bundle/`, the servable policy
-bundle with the EMA weights and the knowledge base, refreshed at every checkpoint.
+bundle with the EMA weights and the knowledge base, refreshed at every checkpoint
+(`--snapshots 1` also keeps each one as `snapshots/step-N/`).
 """
 
 from __future__ import annotations
@@ -65,6 +66,7 @@ class TrainConfig(BaseModel):
     kb_index: str = "Flat"
     kb_search_params: str = ""
     val_windows: int = Field(2048, ge=1)
+    snapshots: bool = False   # keep every checkpoint's bundle in OUT/snapshots/step-N
 
 
 def lr_at(cfg: TrainConfig, step: int) -> float:
@@ -257,8 +259,12 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True,
         extra = {"loss": running, "val_loss": val,
                  "elapsed_s": elapsed + time.perf_counter() - t_start}
         trainer.save_checkpoint(extra)
-        trainer.export_bundle({"final_loss": running, "final_val_loss": val,
-                               "training_time_s": extra["elapsed_s"]})
+        bundle = trainer.export_bundle({"final_loss": running, "final_val_loss": val,
+                                        "training_time_s": extra["elapsed_s"]})
+        if cfg.snapshots:   # for success-against-training-time curves
+            snap = out / "snapshots" / f"step-{trainer.step}"
+            shutil.rmtree(snap, ignore_errors=True)
+            shutil.copytree(bundle, snap)
 
     out_of_time = False
     try:
@@ -302,10 +308,14 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--resume", action="store_true",
                     help="continue from OUT/checkpoint (its config wins, except --steps)")
     for name, field in TrainConfig.model_fields.items():
-        if name in ("data", "model", "preset", "out") or field.annotation not in (int, float, str, int | None):
+        flag = f"--{name.replace('_', '-')}"
+        if name in ("data", "model", "preset", "out"):
             continue
-        ap.add_argument(f"--{name.replace('_', '-')}", type=float if field.annotation is float else
-                        (str if field.annotation is str else int), default=None)
+        if field.annotation is bool:
+            ap.add_argument(flag, action="store_const", const=True, default=None)
+        elif field.annotation in (int, float, str, int | None):
+            ap.add_argument(flag, type=float if field.annotation is float else
+                            (str if field.annotation is str else int), default=None)
     ap.add_argument("--obs-keys", nargs="+", default=None)
     ap.add_argument("--no-progress", action="store_true")
     ap.add_argument("--stop-at-step", type=int, default=None,
