@@ -11,7 +11,7 @@ The run directory holds `config.json`, `log.jsonl` (loss, validation loss, lr, s
 `checkpoint/` (weights, EMA, optimiser and RNG state in safetensors; written atomically every
 --ckpt-every steps; `--resume` continues from it bit-for-bit) and `bundle/`, the servable policy
 bundle with the EMA weights and the knowledge base, refreshed at every checkpoint
-(`--snapshots 1` also keeps each one as `snapshots/step-N/`).
+(`--snapshots` also keeps each one as `snapshots/step-N/`).
 """
 
 from __future__ import annotations
