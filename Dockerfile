@@ -1,0 +1,86 @@
+# The ragdp policy server: HTTP on 8000, gRPC on 50051, serving the shipped bundle.
+#
+#   docker build --target server -t ragdp-server .
+#   docker run --rm -p 127.0.0.1:8000:8000 -p 127.0.0.1:50051:50051 ragdp-server
+#
+# Only debian:bookworm-slim is assumed (Python 3.11 from Debian). pip reaches PyPI through
+# whatever proxy the build has: *.crt files in docker/ca-certificates/ are trusted first.
+# torch: the CPU build, from a wheel in docker/wheels/ if there is one, else from
+# TORCH_INDEX_URL (PyPI's own Linux torch is the multi-GB CUDA build).
+FROM debian:bookworm-slim AS build
+
+ARG TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu
+ENV DEBIAN_FRONTEND=noninteractive PIP_DISABLE_PIP_VERSION_CHECK=1 PIP_NO_CACHE_DIR=1 \
+    PIP_DEFAULT_TIMEOUT=120 PIP_CERT=/etc/ssl/certs/ca-certificates.crt
+
+RUN apt-get update \
+ && apt-get install -y --no-install-recommends python3 python3-venv ca-certificates \
+ && rm -rf /var/lib/apt/lists/*
+COPY docker/ca-certificates/ /tmp/ca/
+RUN (cp /tmp/ca/*.crt /usr/local/share/ca-certificates/ 2>/dev/null || true) \
+ && update-ca-certificates && rm -rf /tmp/ca
+
+RUN python3 -m venv /opt/venv
+ENV PATH=/opt/venv/bin:$PATH
+COPY docker/wheels/ /tmp/wheels/
+# torch first, on its own layer: it is the big one and changes least
+RUN if ls /tmp/wheels/torch-*.whl >/dev/null 2>&1; then idx=""; \
+    else idx="--extra-index-url $TORCH_INDEX_URL"; fi \
+ && pip install --find-links /tmp/wheels $idx "torch==2.13.0" \
+ && python -c "import torch; assert not torch.version.cuda, 'got a CUDA build of torch'"
+
+WORKDIR /src
+COPY pyproject.toml README.md ./
+COPY ragdp/ ragdp/
+COPY service/ service/
+COPY proto/ proto/
+RUN pip install --find-links /tmp/wheels ".[serve]"
+
+# -- the server (target `server`)  ---------------------------------------------------------
+FROM debian:bookworm-slim AS server
+ENV DEBIAN_FRONTEND=noninteractive
+# (`chmod 755 /` is belt and braces: a base image imported from a 0700 temp dir has a / that
+# the non-root user cannot traverse; a plain RUN cannot always fix that, see docs/serving.md)
+RUN chmod 755 / \
+ && apt-get update \
+ && apt-get install -y --no-install-recommends python3 libgomp1 curl ca-certificates \
+ && rm -rf /var/lib/apt/lists/* \
+ && useradd --system --uid 10001 --home-dir /app --shell /usr/sbin/nologin ragdp
+COPY --from=build /opt/venv /opt/venv
+WORKDIR /app
+# the shipped bundle(s); the server refuses to start with a clear message if models/square_ph
+# is missing and no other bundle is named (RAGDP_BUNDLES)
+COPY --chown=ragdp:ragdp models/ /app/models/
+ENV PATH=/opt/venv/bin:$PATH PYTHONUNBUFFERED=1 PYTHONDONTWRITEBYTECODE=1 \
+    RAGDP_HOST=0.0.0.0 RAGDP_HTTP_PORT=8000 RAGDP_GRPC_PORT=50051 \
+    RAGDP_BUNDLES=/app/models/square_ph RAGDP_TORCH_THREADS=1 MUJOCO_GL=disable
+USER ragdp
+EXPOSE 8000 50051
+HEALTHCHECK --interval=10s --timeout=3s --start-period=60s --retries=3 \
+    CMD curl -fsS "http://127.0.0.1:${RAGDP_HTTP_PORT}/readyz" >/dev/null || exit 1
+CMD ["python", "-m", "service"]
+
+# -- the rollout client (docker compose --profile rollout): simulators, no torch -------------
+FROM debian:bookworm-slim AS client
+ENV DEBIAN_FRONTEND=noninteractive PIP_DISABLE_PIP_VERSION_CHECK=1 PIP_NO_CACHE_DIR=1 \
+    PIP_CERT=/etc/ssl/certs/ca-certificates.crt
+RUN chmod 755 / \
+ && apt-get update \
+ && apt-get install -y --no-install-recommends python3 python3-venv ca-certificates libgl1 \
+      libglib2.0-0 libegl1 \
+ && rm -rf /var/lib/apt/lists/*
+COPY docker/ca-certificates/ /tmp/ca/
+RUN (cp /tmp/ca/*.crt /usr/local/share/ca-certificates/ 2>/dev/null || true) \
+ && update-ca-certificates && rm -rf /tmp/ca \
+ && python3 -m venv /opt/venv \
+ && useradd --system --uid 10001 --home-dir /app --shell /usr/sbin/nologin ragdp
+ENV PATH=/opt/venv/bin:$PATH PYTHONUNBUFFERED=1 MUJOCO_GL=disable
+WORKDIR /app
+COPY pyproject.toml README.md ./
+COPY ragdp/ ragdp/
+COPY envs/ envs/
+COPY client/ client/
+COPY proto/ proto/
+RUN pip install ".[client]"
+USER ragdp
+CMD ["python", "-m", "client.rollout", "--help"]

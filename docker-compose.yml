@@ -1,0 +1,45 @@
+# docker compose up                      -> the policy server: HTTP on localhost:8000, gRPC 50051
+# docker compose --profile rollout up    -> also a rollout client against it
+# (docker-compose v1 reads this file too.)
+services:
+  server:
+    build:
+      context: .
+      target: server
+    image: ragdp-server:latest
+    environment:
+      RAGDP_HOST: 0.0.0.0
+      RAGDP_BUNDLES: /app/models/square_ph
+      RAGDP_MAX_BATCH: "16"
+      RAGDP_MAX_WAIT_MS: "2"
+      RAGDP_QUEUE_SIZE: "64"
+      RAGDP_TORCH_THREADS: "1"
+      RAGDP_API_KEY: ${RAGDP_API_KEY:-}
+    ports:
+      - "127.0.0.1:8000:8000"
+      - "127.0.0.1:50051:50051"
+    healthcheck:
+      test: ["CMD", "curl", "-fsS", "http://127.0.0.1:8000/readyz"]
+      interval: 10s
+      timeout: 3s
+      start_period: 60s
+      retries: 3
+    restart: unless-stopped
+
+  rollout:
+    profiles: ["rollout"]
+    build:
+      context: .
+      target: client
+    image: ragdp-client:latest
+    command: ["python", "-m", "client.rollout", "--task", "square_ph", "--episodes", "10",
+              "--out", "/app/results/rollout.json"]
+    environment:
+      RAGDP_SERVER: http://server:8000
+      RAGDP_API_KEY: ${RAGDP_API_KEY:-}
+      MUJOCO_GL: disable
+    volumes:
+      - ./results:/app/results
+    depends_on:
+      server:
+        condition: service_healthy

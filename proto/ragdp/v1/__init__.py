@@ -1,0 +1,1 @@
+"""Generated from policy.proto by `python -m proto.generate`; do not edit by hand."""

@@ -1,0 +1,54 @@
+"""python -m service: serve policy bundles over HTTP and gRPC (see `python -m service -h`)."""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import signal
+import sys
+
+from ragdp.bundle import BundleError
+
+from .config import Settings, load_settings
+from .registry import check_bundles
+from .server import Server
+
+log = logging.getLogger("service")
+
+
+async def serve(settings: Settings) -> int:
+    server = Server(settings)
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, stop.set)
+    await server.start()
+    loaded = asyncio.ensure_future(server.loaded())
+    stopped = asyncio.ensure_future(stop.wait())
+    await asyncio.wait([loaded, stopped], return_when=asyncio.FIRST_COMPLETED)
+    code = 0
+    if loaded.done() and loaded.result() == "failed":
+        log.error("exiting: %s", server.service.error)
+        code = 1
+    else:
+        await stopped
+        log.info("stopping")
+    stopped.cancel()
+    await server.stop()
+    return code
+
+
+def main(argv: list[str] | None = None) -> None:
+    settings = load_settings(argv)
+    logging.basicConfig(level=settings.log_level.upper(),
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        check_bundles(settings.bundle_refs)
+    except BundleError as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)
+    sys.exit(asyncio.run(serve(settings)))
+
+
+if __name__ == "__main__":
+    main()

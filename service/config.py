@@ -1,0 +1,119 @@
+"""Server settings: command-line flags over RAGDP_* environment variables over defaults."""
+
+from __future__ import annotations
+
+import argparse
+import os
+from collections.abc import Mapping
+from pathlib import Path
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+ROOT = Path(__file__).resolve().parents[1]
+# The shipped default bundle, served when no bundle is named.
+DEFAULT_BUNDLE = ROOT / "models" / "square_ph"
+ENV_PREFIX = "RAGDP_"
+
+
+class BundleRef(BaseModel):
+    """A bundle to serve; its policies are registered as "<name>-<policy>" where name is the
+    given NAME or, by default, the bundle's task."""
+    model_config = ConfigDict(frozen=True)
+    path: Path
+    name: str | None = None
+
+    @classmethod
+    def parse(cls, text: str) -> BundleRef:
+        name, sep, path = text.partition("=")
+        if sep and name and "/" not in name:
+            return cls(path=Path(path), name=name)
+        return cls(path=Path(text))
+
+
+class Settings(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    bundles: list[BundleRef] = Field(default_factory=list)
+    host: str = "127.0.0.1"
+    http_port: int = Field(8000, ge=0, le=65535)
+    grpc_port: int = Field(50051, ge=0, le=65535)
+    api_key: str | None = None
+    max_batch: int = Field(16, ge=1, le=1024)        # requests merged into one forward pass
+    max_wait_ms: float = Field(2.0, ge=0, le=1000)   # how long the oldest request waits for company
+    queue_size: int = Field(64, ge=1)               # waiting requests before 503 / RESOURCE_EXHAUSTED
+    workers: int = Field(1, ge=1, le=64)             # inference threads
+    torch_threads: int = Field(1, ge=1, le=256)      # torch intra-op threads (1 is fastest for small nets)
+    max_body_bytes: int = Field(1 << 20, ge=1024)    # HTTP body and gRPC message limit
+    device: str = "cpu"
+    log_level: str = "info"
+    shutdown_grace_s: float = Field(5.0, ge=0)
+
+    @field_validator("api_key")
+    @classmethod
+    def _empty_key_is_none(cls, v: str | None) -> str | None:
+        return v or None
+
+    @property
+    def bundle_refs(self) -> list[BundleRef]:
+        return self.bundles or [BundleRef(path=DEFAULT_BUNDLE)]
+
+
+_ENV_FIELDS = {name: f"{ENV_PREFIX}{name.upper()}" for name in Settings.model_fields}
+
+
+def from_env(environ: Mapping[str, str] | None = None) -> dict:
+    """Raw values from RAGDP_* variables (RAGDP_BUNDLES is a comma-separated [NAME=]DIR list)."""
+    environ = os.environ if environ is None else environ
+    raw: dict = {}
+    for field, var in _ENV_FIELDS.items():
+        value = environ.get(var)
+        if value is None or value == "":
+            continue
+        if field == "bundles":
+            raw[field] = [BundleRef.parse(p.strip()) for p in value.split(",") if p.strip()]
+        else:
+            raw[field] = value
+    return raw
+
+
+def parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog="python -m service",
+        description="Serve ragdp policy bundles over HTTP and gRPC. Every flag can also be set "
+                    "with an environment variable (RAGDP_<FLAG>, e.g. RAGDP_MAX_BATCH).")
+    ap.add_argument("--bundle", dest="bundles", action="append", metavar="[NAME=]DIR",
+                    help=f"a bundle to serve (repeatable; env RAGDP_BUNDLES, comma-separated). "
+                         f"Default: {DEFAULT_BUNDLE.relative_to(ROOT)}")
+    ap.add_argument("--host", help="bind address (default 127.0.0.1)")
+    ap.add_argument("--http-port", type=int, help="HTTP port (default 8000; 0 = any free)")
+    ap.add_argument("--grpc-port", type=int, help="gRPC port (default 50051; 0 = any free)")
+    ap.add_argument("--max-batch", type=int, help="max requests per batch (default 16)")
+    ap.add_argument("--max-wait-ms", type=float, help="max batching wait (default 2 ms)")
+    ap.add_argument("--queue-size", type=int, help="max waiting requests (default 64)")
+    ap.add_argument("--workers", type=int, help="inference threads (default 1)")
+    ap.add_argument("--torch-threads", type=int, help="torch intra-op threads (default 1)")
+    ap.add_argument("--max-body-bytes", type=int, help="request size limit (default 1 MiB)")
+    ap.add_argument("--device", help="torch device (default cpu)")
+    ap.add_argument("--log-level", help="debug, info, warning, error (default info)")
+    # no --api-key flag on purpose: a key on the command line shows in `ps`; use RAGDP_API_KEY
+    return ap
+
+
+def load_settings(argv: list[str] | None = None,
+                  environ: Mapping[str, str] | None = None) -> Settings:
+    """Settings from flags, then the environment, then defaults; exits with a message on
+    invalid values."""
+    ap = parser()
+    args = ap.parse_args(argv)
+    raw = from_env(environ)
+    for key, value in vars(args).items():
+        if value is None:
+            continue
+        raw[key] = [BundleRef.parse(v) for v in value] if key == "bundles" else value
+    try:
+        return Settings(**raw)
+    except ValidationError as e:
+        lines = [f"  {_ENV_FIELDS.get(str(err['loc'][0]), err['loc'][0])} / "
+                 f"--{str(err['loc'][0]).replace('_', '-')}: {err['msg']}" for err in e.errors()]
+        ap.error("invalid settings:\n" + "\n".join(lines))
+        raise  # unreachable

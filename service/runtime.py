@@ -1,0 +1,178 @@
+"""The inference runtime shared by both transports: a bounded queue and worker threads that
+merge concurrent requests sharing (policy, plan) into one batch.
+
+- `submit` never blocks: a full queue raises RESOURCE_EXHAUSTED at once.
+- A worker takes the oldest waiting job and waits up to `max_wait_s` (counted from that job's
+  arrival) for up to `max_batch` jobs with the same key, then runs them as one `Policy.act`.
+  Every row keeps its own seed, so a request's result does not depend on its batch.
+- Jobs whose deadline passed while queued are dropped with DEADLINE_EXCEEDED, and cancelled
+  jobs (the client went away) are dropped without being computed.
+- Inference never runs on the event loop: callers await the returned future.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from concurrent.futures import Future
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import Code, ServiceError
+from .requests import Job
+
+log = logging.getLogger("service.runtime")
+
+
+@dataclass
+class JobResult:
+    actions: np.ndarray          # (T_a, A)
+    chunk: np.ndarray            # (T_p, A)
+    nfe: int
+    retrieval: dict | None       # {distance, demo, step} of this row
+    queue_ms: float              # arrival -> batch start
+    retrieve_ms: float           # of the whole batch
+    denoise_ms: float            # of the whole batch
+    batch_size: int
+
+
+@dataclass(eq=False)             # identity: a queue entry is unique
+class _Queued:
+    job: Job
+    future: Future
+
+
+class RuntimeHooks:
+    """What the runtime reports (the metrics implement it)."""
+
+    def queue_depth(self, depth: int) -> None: ...
+    def batch(self, policy: str, size: int, seconds: float) -> None: ...
+    def dropped(self, policy: str, reason: str) -> None: ...
+
+
+class Runtime:
+    def __init__(self, max_batch: int = 16, max_wait_s: float = 0.002, queue_size: int = 64,
+                 workers: int = 1, hooks: RuntimeHooks | None = None,
+                 thread_init: Callable[[], None] | None = None):
+        self.max_batch, self.max_wait_s, self.queue_size = max_batch, max_wait_s, queue_size
+        self.hooks = hooks or RuntimeHooks()
+        self._pending: deque[_Queued] = deque()
+        self._cond = threading.Condition()
+        self._closing = False
+        self._thread_init = thread_init
+        self._threads = [threading.Thread(target=self._loop, name=f"ragdp-infer-{i}", daemon=True)
+                         for i in range(workers)]
+
+    def start(self) -> None:
+        for t in self._threads:
+            t.start()
+
+    def close(self, timeout: float | None = None) -> None:
+        """Stop accepting; finish what is queued; join the workers."""
+        with self._cond:
+            self._closing = True
+            self._cond.notify_all()
+        for t in self._threads:
+            if t.is_alive():
+                t.join(timeout)
+
+    @property
+    def depth(self) -> int:
+        return len(self._pending)
+
+    # -- submission ---------------------------------------------------------------------------
+    def submit(self, job: Job) -> Future:
+        fut: Future = Future()
+        item = _Queued(job, fut)
+        with self._cond:
+            if self._closing:
+                raise ServiceError(Code.UNAVAILABLE, "the server is shutting down")
+            if len(self._pending) >= self.queue_size:
+                raise ServiceError(Code.RESOURCE_EXHAUSTED,
+                                   f"the server is at capacity ({self.queue_size} requests "
+                                   f"waiting); retry later")
+            self._pending.append(item)
+            self.hooks.queue_depth(len(self._pending))
+            self._cond.notify_all()
+        fut.add_done_callback(lambda f: self._forget(item) if f.cancelled() else None)
+        return fut
+
+    def _forget(self, item: _Queued) -> None:
+        """A cancelled job leaves the queue at once, freeing its slot."""
+        with self._cond:
+            try:
+                self._pending.remove(item)
+            except ValueError:
+                return
+            self.hooks.queue_depth(len(self._pending))
+        expired = item.job.deadline is not None and item.job.deadline <= time.monotonic()
+        self.hooks.dropped(item.job.entry.name, "deadline" if expired else "cancelled")
+
+    # -- the worker ---------------------------------------------------------------------------
+    def _next_batch(self) -> list[_Queued] | None:
+        with self._cond:
+            while True:
+                if not self._pending:
+                    if self._closing:
+                        return None
+                    self._cond.wait()
+                    continue
+                head = self._pending[0]
+                same = [q for q in self._pending if q.job.key == head.job.key]
+                wait = head.job.arrived + self.max_wait_s - time.monotonic()
+                if len(same) >= self.max_batch or wait <= 0 or self._closing:
+                    batch = same[:self.max_batch]
+                    for q in batch:
+                        self._pending.remove(q)
+                    self.hooks.queue_depth(len(self._pending))
+                    return batch
+                self._cond.wait(wait)
+
+    def _loop(self) -> None:
+        if self._thread_init is not None:
+            self._thread_init()
+        while True:
+            batch = self._next_batch()
+            if batch is None:
+                return
+            now = time.monotonic()
+            live = []
+            for q in batch:
+                if not q.future.set_running_or_notify_cancel():
+                    continue                                   # cancelled by the client
+                if q.job.deadline is not None and q.job.deadline <= now:
+                    q.future.set_exception(ServiceError(
+                        Code.DEADLINE_EXCEEDED,
+                        f"deadline passed after {(now - q.job.arrived) * 1e3:.1f} ms in the "
+                        f"queue; not computed"))
+                    self.hooks.dropped(q.job.entry.name, "deadline")
+                    continue
+                live.append(q)
+            if live:
+                self._run(live, now)
+
+    def _run(self, batch: list[_Queued], start: float) -> None:
+        jobs = [q.job for q in batch]
+        entry, plan = jobs[0].entry, jobs[0].plan
+        t = time.perf_counter()
+        try:
+            res = entry.policy.act(np.stack([j.obs for j in jobs]), plan, [j.seed for j in jobs])
+        except Exception as e:
+            log.exception("inference failed for %s (batch of %d)", entry.name, len(jobs))
+            err = ServiceError(Code.INTERNAL, f"inference failed: {type(e).__name__}: {e}")
+            for q in batch:
+                q.future.set_exception(err)
+            return
+        self.hooks.batch(entry.name, len(jobs), time.perf_counter() - t)
+        for i, q in enumerate(batch):
+            retrieval = None
+            if res.retrieval is not None:
+                retrieval = {k: v[i] for k, v in res.retrieval.items()}
+            q.future.set_result(JobResult(
+                actions=res.actions[i], chunk=res.chunks[i], nfe=res.nfe, retrieval=retrieval,
+                queue_ms=(start - q.job.arrived) * 1e3, retrieve_ms=res.retrieve_ms,
+                denoise_ms=res.denoise_ms, batch_size=len(jobs)))

@@ -1,0 +1,155 @@
+"""Both transports in one asyncio event loop over one PolicyService.
+
+`Server` opens the ports first (so /healthz answers and /readyz says 503 while loading), then
+loads and warms up the policies in a thread. `BackgroundServer` runs one in a thread of its
+own, for tests, benchmarks and notebooks."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import socket
+import threading
+
+import grpc
+import uvicorn
+
+from .config import Settings
+from .grpc_server import start_grpc
+from .http import create_app
+from .registry import Loader
+from .service import PolicyService
+
+log = logging.getLogger("service.server")
+
+
+class _Uvicorn(uvicorn.Server):
+    """uvicorn without its own signal handling: the process's owner decides when to stop."""
+
+    @contextlib.contextmanager
+    def capture_signals(self):
+        yield
+
+
+def _bind(host: str, port: int) -> socket.socket:
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    # proto=IPPROTO_TCP matters: asyncio sets TCP_NODELAY on accepted connections only for
+    # sockets that say they are TCP; without it keep-alive responses stall ~40 ms (Nagle +
+    # delayed ACK)
+    sock = socket.socket(family, socket.SOCK_STREAM, socket.IPPROTO_TCP)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    sock.bind((host, port))
+    sock.listen(2048)
+    sock.set_inheritable(True)
+    return sock
+
+
+class Server:
+    def __init__(self, settings: Settings, loader: Loader | None = None):
+        self.settings = settings
+        self.service = PolicyService(settings, loader)
+        self.http_port: int | None = None
+        self.grpc_port: int | None = None
+        self._grpc: grpc.aio.Server | None = None
+        self._uvicorn: _Uvicorn | None = None
+        self._tasks: list[asyncio.Task] = []
+
+    async def start(self) -> None:
+        s = self.settings
+        self._grpc, self.grpc_port = await start_grpc(self.service, s.host, s.grpc_port)
+        sock = _bind(s.host, s.http_port)
+        self.http_port = sock.getsockname()[1]
+        config = uvicorn.Config(create_app(self.service), log_level=s.log_level.lower(),
+                                access_log=False, lifespan="off", timeout_graceful_shutdown=
+                                max(1, int(s.shutdown_grace_s)))
+        self._uvicorn = _Uvicorn(config)
+        self._tasks.append(asyncio.create_task(self._uvicorn.serve(sockets=[sock])))
+        while not self._uvicorn.started:
+            if self._tasks[0].done():
+                self._tasks[0].result()          # raises what stopped uvicorn
+                raise RuntimeError("the HTTP server stopped during start-up")
+            await asyncio.sleep(0.01)
+        log.info("HTTP on %s:%d, gRPC on %s:%d; loading policies", s.host, self.http_port,
+                 s.host, self.grpc_port)
+        self._tasks.append(asyncio.create_task(self.service.load()))
+
+    async def loaded(self) -> str:
+        """Wait for loading to end; returns the service state ("ready" or "failed")."""
+        await self._tasks[1]
+        return self.service.state
+
+    async def stop(self) -> None:
+        """Graceful: readiness drops, in-flight requests finish, then the ports close."""
+        grace = self.settings.shutdown_grace_s
+        if len(self._tasks) > 1 and not self._tasks[1].done():
+            self._tasks[1].cancel()
+        await self.service.close()
+        if self._grpc is not None:
+            await self._grpc.stop(grace)
+        if self._uvicorn is not None:
+            self._uvicorn.should_exit = True
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._tasks[0]
+
+
+class BackgroundServer:
+    """A Server in a thread with its own event loop:
+
+        with BackgroundServer(settings) as srv:
+            srv.wait_ready(); httpx.post(f"{srv.http_url}/act", ...)
+    """
+
+    def __init__(self, settings: Settings, loader: Loader | None = None):
+        self.server = Server(settings, loader)
+        self._loop = asyncio.new_event_loop()
+        self._started = threading.Event()
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, name="ragdp-server", daemon=True)
+
+    @property
+    def service(self) -> PolicyService:
+        return self.server.service
+
+    @property
+    def http_url(self) -> str:
+        return f"http://{self.server.settings.host}:{self.server.http_port}"
+
+    @property
+    def grpc_target(self) -> str:
+        return f"{self.server.settings.host}:{self.server.grpc_port}"
+
+    def _run(self) -> None:
+        asyncio.set_event_loop(self._loop)
+        try:
+            self._loop.run_until_complete(self.server.start())
+        except BaseException as e:  # noqa: BLE001 - handed to the starting thread
+            self._error = e
+            self._started.set()
+            return
+        self._started.set()
+        self._loop.run_forever()
+
+    def start(self) -> BackgroundServer:
+        self._thread.start()
+        self._started.wait(60)
+        if self._error is not None:
+            raise self._error
+        return self
+
+    def wait_ready(self, timeout: float = 120) -> None:
+        state = asyncio.run_coroutine_threadsafe(self.server.loaded(), self._loop).result(timeout)
+        if state != "ready":
+            raise RuntimeError(f"server did not become ready: {self.service.error}")
+
+    def stop(self) -> None:
+        if self._thread.is_alive():
+            asyncio.run_coroutine_threadsafe(self.server.stop(), self._loop).result(60)
+            self._loop.call_soon_threadsafe(self._loop.stop)
+            self._thread.join(10)
+
+    def __enter__(self) -> BackgroundServer:
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()

@@ -1,0 +1,219 @@
+"""The shared runtime through both transports: micro-batching (and that it does not change
+results), the bounded queue, deadlines, readiness and the API key."""
+
+from __future__ import annotations
+
+import asyncio
+import re
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+
+import grpc
+import httpx
+import numpy as np
+import pytest
+from grpc_health.v1 import health_pb2, health_pb2_grpc
+from test_service_support import flat, running, stub, windows
+
+from proto.ragdp.v1 import policy_pb2 as pb
+from service.config import BundleRef
+from service.grpc_server import array_to_tensor, tensor_to_array
+from service.registry import load_entries
+
+EDM, DDPM = "square_ph-edm", "square_ph-ddpm"
+SLOW = {"policy": EDM, "sampler": "euler", "num_steps": 800}     # ~0.1-0.3 s on this machine
+
+
+def metric(text: str, name: str, **labels) -> float:
+    sel = ",".join(f'{k}="{v}"' for k, v in sorted(labels.items()))
+    m = re.search(rf"^{re.escape(name)}{{{re.escape(sel)}}} (\S+)$", text, re.MULTILINE) if labels else \
+        re.search(rf"^{re.escape(name)} (\S+)$", text, re.MULTILINE)
+    return float(m.group(1)) if m else 0.0
+
+
+@pytest.fixture(scope="module")
+def wins(square_demos):
+    return windows(square_demos, 6)
+
+
+def _ragdp_request(w, seed):
+    return {"policy": DDPM, "sampler": "ragdp-vp", "leap_ratio": 0.5, "num_steps": 20,
+            "seed": seed, "observation": flat(w).tolist(), "return_chunk": True}
+
+
+def test_batching_across_transports_keeps_results(tiny_bundle, wins):
+    """Six concurrent requests with one plan (3 HTTP, 3 gRPC) run as one batch of 6, and each
+    row equals the same request computed alone."""
+    seeds = [5, 6, 7, 8, 9, 10]
+    with running(tiny_bundle, max_batch=8, max_wait_ms=400) as srv:
+        channel, s = stub(srv.grpc_target)
+        barrier = threading.Barrier(6)
+
+        def call(i: int):
+            body = _ragdp_request(wins[i], seeds[i])
+            barrier.wait()
+            if i % 2 == 0:
+                r = httpx.post(f"{srv.http_url}/act", json=body, timeout=30).json()
+                return np.array(r["chunk"]), r["batch_size"], r["retrieval"]["demo"]
+            r = s.Act(pb.ActRequest(policy=DDPM, flat=array_to_tensor(flat(wins[i])),
+                                    sampler="ragdp-vp", leap_ratio=0.5, num_steps=20,
+                                    seed=seeds[i], return_chunk=True), timeout=30)
+            return tensor_to_array(r.chunk, "chunk"), r.batch_size, r.retrieval.demo
+
+        with ThreadPoolExecutor(6) as ex:
+            batched = list(ex.map(call, range(6)))
+        channel.close()
+        text = httpx.get(f"{srv.http_url}/metrics").text
+    assert [b for _, b, _ in batched] == [6] * 6
+    assert metric(text, "ragdp_batch_size_count", policy=DDPM) == 1
+    assert metric(text, "ragdp_batch_size_sum", policy=DDPM) == 6
+    assert metric(text, "ragdp_batch_size_bucket", policy=DDPM, le="4.0") == 0
+    assert metric(text, "ragdp_batch_size_bucket", policy=DDPM, le="8.0") == 1
+
+    with running(tiny_bundle, max_batch=1) as srv:
+        with httpx.Client(base_url=srv.http_url, timeout=30) as c:
+            alone = [c.post("/act", json=_ragdp_request(w, sd)).json()
+                     for w, sd in zip(wins, seeds)]
+    for (chunk, _, demo), a in zip(batched, alone):
+        assert a["batch_size"] == 1 and a["retrieval"]["demo"] == demo
+        np.testing.assert_allclose(chunk, np.array(a["chunk"]), rtol=1e-5, atol=1e-5)
+    # different seeds give different rows: the seeds really are per row
+    assert not np.allclose(batched[0][0], batched[2][0])
+
+
+def test_overload_is_refused_at_once(tiny_bundle, wins):
+    obs = flat(wins[0]).tolist()
+    with running(tiny_bundle, max_batch=1, queue_size=1) as srv:
+        async def fire(n: int):
+            async with httpx.AsyncClient(base_url=srv.http_url, timeout=60) as c:
+                async def one():
+                    t = time.perf_counter()
+                    r = await c.post("/act", json={**SLOW, "observation": obs})
+                    return r, time.perf_counter() - t
+                return await asyncio.gather(*(one() for _ in range(n)))
+
+        t0 = time.perf_counter()
+        results = asyncio.run(fire(10))
+        wall = time.perf_counter() - t0
+        ok = [r for r, _ in results if r.status_code == 200]
+        refused = [(r, dt) for r, dt in results if r.status_code == 503]
+        assert len(ok) + len(refused) == 10
+        assert ok and refused, [r.status_code for r, _ in results]
+        assert len(ok) <= 6           # 1 running + 1 queued at any time
+        for r, dt in refused:
+            assert r.json()["code"] == "resource_exhausted" and "capacity" in r.json()["detail"]
+            assert r.headers["retry-after"] == "1"
+            assert dt < wall
+        assert all(len(r.json()["actions"]) == 8 for r in ok)
+
+        channel, s = stub(srv.grpc_target)
+        req = pb.ActRequest(policy=EDM, flat=array_to_tensor(flat(wins[0])), sampler="euler",
+                            num_steps=800)
+        futures = [s.Act.future(req, timeout=60) for _ in range(10)]
+        codes = []
+        for f in futures:
+            try:
+                f.result()
+                codes.append(grpc.StatusCode.OK)
+            except grpc.RpcError as e:
+                codes.append(e.code())
+        channel.close()
+        assert grpc.StatusCode.OK in codes and grpc.StatusCode.RESOURCE_EXHAUSTED in codes
+        assert set(codes) <= {grpc.StatusCode.OK, grpc.StatusCode.RESOURCE_EXHAUSTED}
+        text = httpx.get(f"{srv.http_url}/metrics").text
+        assert metric(text, "ragdp_requests_total", policy=EDM, sampler="euler",
+                      transport="http", status="resource_exhausted") == len(refused)
+        assert metric(text, "ragdp_queue_depth") == 0
+        # and it still serves normally afterwards
+        assert httpx.post(f"{srv.http_url}/act", json={"policy": EDM, "observation": obs}
+                          ).status_code == 200
+
+
+def test_deadline_while_queued_is_not_computed(tiny_bundle, wins):
+    obs = flat(wins[0]).tolist()
+    with running(tiny_bundle, max_batch=1, queue_size=8) as srv:
+        with ThreadPoolExecutor(3) as ex:
+            slow = [ex.submit(httpx.post, f"{srv.http_url}/act",
+                              json={**SLOW, "observation": obs}, timeout=60) for _ in range(2)]
+            time.sleep(0.05)
+            late = httpx.post(f"{srv.http_url}/act", timeout=60,
+                              json={**SLOW, "observation": obs, "timeout_ms": 30})
+            header = httpx.post(f"{srv.http_url}/act", timeout=60,
+                                json={**SLOW, "observation": obs},
+                                headers={"X-Request-Timeout-Ms": "30"})
+            channel, s = stub(srv.grpc_target)
+            with pytest.raises(grpc.RpcError) as e:
+                s.Act(pb.ActRequest(policy=EDM, flat=array_to_tensor(flat(wins[0])),
+                                    sampler="euler", num_steps=800), timeout=0.03)
+            channel.close()
+            assert all(f.result().status_code == 200 for f in slow)
+        assert late.status_code == 504 and "deadline" in late.json()["detail"]
+        assert header.status_code == 504
+        assert e.value.code() == grpc.StatusCode.DEADLINE_EXCEEDED
+        time.sleep(0.5)
+        text = httpx.get(f"{srv.http_url}/metrics").text
+    # only the two slow requests ran; the three late ones were dropped from the queue
+    assert metric(text, "ragdp_batch_size_sum", policy=EDM) == 2
+    assert metric(text, "ragdp_dropped_total", policy=EDM, reason="deadline") + \
+        metric(text, "ragdp_dropped_total", policy=EDM, reason="cancelled") == 3
+
+
+def test_not_ready_until_loaded_and_warmed(tiny_bundle, wins):
+    gate = threading.Event()
+    refs = [BundleRef(path=tiny_bundle)]
+
+    def slow_loader():
+        assert gate.wait(60)
+        return load_entries(refs)
+
+    with running(tiny_bundle, loader=slow_loader, ready=False) as srv:
+        with httpx.Client(base_url=srv.http_url, timeout=10) as c:
+            r = c.get("/readyz")
+            assert r.status_code == 503 and "loading" in r.json()["detail"]
+            assert c.get("/healthz").status_code == 200
+            act = c.post("/act", json={"policy": EDM, "observation": flat(wins[0]).tolist()})
+            assert act.status_code == 503 and act.json()["code"] == "unavailable"
+            assert "ragdp_ready 0.0" in c.get("/metrics").text
+            with grpc.insecure_channel(srv.grpc_target) as ch:
+                h = health_pb2_grpc.HealthStub(ch)
+                assert h.Check(health_pb2.HealthCheckRequest(), timeout=5).status == \
+                    health_pb2.HealthCheckResponse.NOT_SERVING
+                gate.set()
+                srv.wait_ready()
+                assert h.Check(health_pb2.HealthCheckRequest(), timeout=5).status == \
+                    health_pb2.HealthCheckResponse.SERVING
+            assert c.get("/readyz").status_code == 200
+
+
+def test_api_key_on_both_transports(tiny_bundle, wins):
+    key = "s3cret-key"
+    body = {"policy": EDM, "observation": flat(wins[0]).tolist(), "num_steps": 4}
+    with running(tiny_bundle, api_key=key) as srv:
+        with httpx.Client(base_url=srv.http_url, timeout=10) as c:
+            assert c.get("/healthz").status_code == 200 and c.get("/readyz").status_code == 200
+            for headers in ({}, {"Authorization": "Bearer wrong"}, {"x-api-key": "wrong"}):
+                r = c.post("/act", json=body, headers=headers)
+                assert r.status_code == 401 and "API key" in r.json()["detail"]
+            assert c.get("/v1/policies").status_code == 401
+            assert c.get("/metrics").status_code == 401
+            assert c.post("/act", json=body, headers={"Authorization": f"Bearer {key}"}
+                          ).status_code == 200
+            assert c.post("/act", json=body, headers={"x-api-key": key}).status_code == 200
+        channel, s = stub(srv.grpc_target)
+        req = pb.ActRequest(policy=EDM, flat=array_to_tensor(flat(wins[0])), num_steps=4)
+        for md in ((), (("authorization", "Bearer wrong"),)):
+            with pytest.raises(grpc.RpcError) as e:
+                s.Act(req, metadata=md, timeout=10)
+            assert e.value.code() == grpc.StatusCode.UNAUTHENTICATED
+        with pytest.raises(grpc.RpcError) as e:
+            list(s.StreamAct(iter([req]), timeout=10))
+        assert e.value.code() == grpc.StatusCode.UNAUTHENTICATED
+        assert s.Act(req, metadata=(("authorization", f"Bearer {key}"),), timeout=10).nfe == 4
+        assert s.Act(req, metadata=(("x-api-key", key),), timeout=10).nfe == 4
+        assert len(s.ListPolicies(pb.ListPoliciesRequest(), metadata=(("x-api-key", key),),
+                                  timeout=10).policies) == 2
+        health = health_pb2_grpc.HealthStub(channel)
+        assert health.Check(health_pb2.HealthCheckRequest(), timeout=5).status == \
+            health_pb2.HealthCheckResponse.SERVING
+        channel.close()

@@ -1,0 +1,63 @@
+"""Helpers for the server tests (no tests here): real observation windows from the demos,
+servers on free loopback ports, gRPC stubs."""
+
+from __future__ import annotations
+
+import contextlib
+import socket
+from collections.abc import Iterator
+from pathlib import Path
+
+import grpc
+import h5py
+import numpy as np
+
+from service.config import BundleRef, Settings
+from service.registry import Loader
+from service.server import BackgroundServer
+
+KEYS = ["object", "robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos"]
+
+
+def windows(demos: Path, n: int, T: int = 2) -> list[dict[str, np.ndarray]]:
+    """n real observation windows (key -> (T, dim)) from consecutive demo steps."""
+    out = []
+    with h5py.File(demos, "r") as f:
+        g = f["data/demo_0/obs"]
+        for i in range(n):
+            out.append({k: np.asarray(g[k][i * 3:i * 3 + T], np.float32) for k in KEYS})
+    return out
+
+
+def flat(window: dict[str, np.ndarray]) -> np.ndarray:
+    return np.concatenate([window[k] for k in KEYS], axis=1)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def settings(bundle: Path, **kw) -> Settings:
+    base = dict(bundles=[BundleRef(path=bundle)], host="127.0.0.1", http_port=0, grpc_port=0,
+                max_wait_ms=0.0, log_level="warning")
+    return Settings(**{**base, **kw})
+
+
+@contextlib.contextmanager
+def running(bundle: Path, loader: Loader | None = None, ready: bool = True,
+            **kw) -> Iterator[BackgroundServer]:
+    srv = BackgroundServer(settings(bundle, **kw), loader).start()
+    try:
+        if ready:
+            srv.wait_ready()
+        yield srv
+    finally:
+        srv.stop()
+
+
+def stub(target: str):
+    from proto.ragdp.v1 import policy_pb2_grpc
+    channel = grpc.insecure_channel(target)
+    return channel, policy_pb2_grpc.PolicyServiceStub(channel)
