@@ -153,3 +153,8 @@ def test_other_tasks_generate(tmp_path, task, expert_module):
     (demo,) = read_demos(out, spec.obs_keys)
     assert demo["actions"].shape[1] == spec.action_dim
     assert {k: v.shape[1] for k, v in demo["obs"].items()} == dict(spec.obs_dims)
+    # replay from the recorded first state (not bit-exact in either simulator, see
+    # docs/data.md, but this seed's first demo replays to success in both)
+    from envs.replay import replay_dataset
+    (result,) = replay_dataset(out, demos=1, verbose=False)
+    assert result.steps == len(demo["actions"]) and result.success
