@@ -14,6 +14,7 @@ bundle is assembled in a temporary sibling directory and renamed into place.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -21,7 +22,7 @@ import subprocess
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Iterator, Literal
 
 import torch
 from pydantic import Field, ValidationError
@@ -88,8 +89,7 @@ def save_bundle(path: str | Path, *, task: str, observation: ObservationSpec, ac
     """Write a bundle atomically. `policies`: (spec, EMA state dict) pairs."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
-    try:
+    with _staged(path) as tmp:
         files: dict[str, str] = {}
         for spec, state in policies:
             dtype = getattr(torch, spec.weights_dtype)
@@ -112,11 +112,20 @@ def save_bundle(path: str | Path, *, task: str, observation: ObservationSpec, ac
                "filter": dataset.get("train_filter"), "mode": "training data"}]
              if dataset and kb is not None else []))
         (tmp / MANIFEST).write_text(manifest.model_dump_json(indent=1))
-        _replace_dir(tmp, path)
+    return path
+
+
+@contextlib.contextmanager
+def _staged(dest: Path) -> Iterator[Path]:
+    """A temporary sibling directory that replaces `dest` when the block succeeds and is
+    removed when it fails, so a bundle on disk is always complete."""
+    tmp = Path(tempfile.mkdtemp(prefix=f".{dest.name}.", dir=dest.parent))
+    try:
+        yield tmp
+        _replace_dir(tmp, dest)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    return path
 
 
 def _publish_permissions(root: Path) -> None:
@@ -260,8 +269,7 @@ def replace_knowledge_base(path: str | Path, kb: KnowledgeBase, source: dict) ->
     path = Path(path)
     m = read_manifest(path)
     verify_files(path, m)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
-    try:
+    with _staged(path) as tmp:
         files = {k: v for k, v in m.files.items() if not k.startswith(f"{KB_DIR}/")}
         for name in files:
             shutil.copy2(path / name, tmp / name)
@@ -270,10 +278,6 @@ def replace_knowledge_base(path: str | Path, kb: KnowledgeBase, source: dict) ->
         sources = (m.kb_sources if source.get("mode") == "extend" else []) + [source]
         new = m.model_copy(update={"files": files, "has_kb": True, "kb_sources": sources})
         (tmp / MANIFEST).write_text(new.model_dump_json(indent=1))
-        _replace_dir(tmp, path)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return path
 
 
