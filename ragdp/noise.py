@@ -223,14 +223,85 @@ class VENoiseModel:
         return {"kind": self.kind, **asdict(self.cfg)}
 
 
-NoiseModel = VPNoiseModel | VENoiseModel
+@dataclass(frozen=True)
+class CTMConfig(VEConfig):
+    default_sampler: str = "ctm"
+    default_steps: int = 2
+    max_steps: int = 40
+
+
+class CTMJumper:
+    """A CTM student wrapped once: `jump(x, t, s)` = G(x_t, t, s), the estimate of the
+    probability-flow ODE's solution at sigma s from x at sigma t; calling it as a denoiser
+    D(x, sigma) is the jump to 0."""
+
+    def __init__(self, model: "CTMNoiseModel", net: Net, cond: torch.Tensor):
+        self.model, self.net, self.cond = model, net, cond
+
+    def jump(self, x: torch.Tensor, t: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
+        return self.model.jump(self.net, x, t, s, self.cond)
+
+    def __call__(self, x: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:
+        return self.jump(x, sigma, torch.zeros_like(sigma))
+
+
+class CTMNoiseModel(VENoiseModel):
+    """A consistency-trajectory student (Kim et al. 2024; Consistency Policy) of an EDM
+    teacher: G(x_t, t, s) = (s/t) x_t + (1 - s/t) g(x_t, t, s), where g is the EDM-
+    preconditioned network that also sees the target sigma s. The distillation objective lives
+    in ragdp/distill.py (it needs the teacher); `loss` here is the denoising term alone."""
+
+    kind = "ctm"
+
+    def __init__(self, cfg: CTMConfig = CTMConfig()):
+        super().__init__(cfg)
+
+    def schedule(self, n: int) -> torch.Tensor:
+        """n jumps: n + 1 Karras sigmas from sigma_max to sigma_min whose last is replaced by
+        0, so that every jump moves (n = 1 is sigma_max -> 0, n = 2 goes through ~2.5)."""
+        if not 1 <= n <= self.cfg.max_steps:
+            raise ValueError(f"num_steps must be in [1, {self.cfg.max_steps}] for this CTM "
+                             f"model, got {n}")
+        return torch.cat([super().schedule(n + 1)[:-2], torch.zeros(1, dtype=torch.float64)])
+
+    def target_input(self, s: torch.Tensor) -> torch.Tensor:
+        """The network's input for the target sigma (sigma_min stands in for 0)."""
+        return torch.log(s.clamp(min=self.cfg.sigma_min)) / 4
+
+    def g(self, net: Net, x: torch.Tensor, t: torch.Tensor, s: torch.Tensor,
+          cond: torch.Tensor) -> torch.Tensor:
+        """t, s broadcastable to x (per-row in training, scalars when sampling)."""
+        c_skip, c_out, c_in, c_noise = self.preconditioning(t)
+        B = x.shape[0]
+        step = c_noise.reshape(-1).expand(B) if c_noise.numel() == 1 else c_noise.reshape(-1)
+        tgt = self.target_input(s).reshape(-1)
+        tgt = tgt.expand(B) if tgt.numel() == 1 else tgt
+        return c_skip * x + c_out * net(c_in * x, step, cond, tgt)
+
+    def jump(self, net: Net, x: torch.Tensor, t: torch.Tensor, s: torch.Tensor,
+             cond: torch.Tensor) -> torch.Tensor:
+        t, s = t.to(x.dtype), s.to(x.dtype)
+        ratio = s / t
+        return _clip(ratio * x + (1 - ratio) * self.g(net, x, t, s, cond), self.cfg.clip_sample)
+
+    def denoiser(self, net: Net, cond: torch.Tensor) -> CTMJumper:
+        return CTMJumper(self, net, cond)
+
+    def loss(self, net: Net, x0: torch.Tensor, cond: torch.Tensor,
+             generator: torch.Generator | None = None) -> torch.Tensor:
+        """EDM's weighted denoising loss on g(x_t, t, t) (CTM's DSM term)."""
+        return super().loss(lambda x, step, c: net(x, step, c, step), x0, cond, generator)
+
+
+NoiseModel = VPNoiseModel | VENoiseModel | CTMNoiseModel
+_KINDS = {"vp": (VPNoiseModel, VPConfig), "ve": (VENoiseModel, VEConfig),
+          "ctm": (CTMNoiseModel, CTMConfig)}
 
 
 def noise_model_from_dict(d: dict) -> NoiseModel:
     d = dict(d)
     kind = d.pop("kind", None)
-    if kind == "vp":
-        return VPNoiseModel(VPConfig(**d))
-    if kind == "ve":
-        return VENoiseModel(VEConfig(**d))
-    raise ValueError(f"unknown noise model kind {kind!r} (expected 'vp' or 've')")
+    if kind not in _KINDS:
+        raise ValueError(f"unknown noise model kind {kind!r} (expected one of {sorted(_KINDS)})")
+    model_cls, cfg_cls = _KINDS[kind]
+    return model_cls(cfg_cls(**d))

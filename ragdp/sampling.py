@@ -7,6 +7,8 @@ every row carries its own seed and, for RAGDP, its own retrieved chunk.
 
 - Plain samplers: `ddpm` (ancestral), `ddim` (= Euler on VP timesteps), `dpmpp`
   (DPM-Solver++(2M)) for VP models; `euler`, `heun`, `dpmpp` for VE (EDM) models.
+- `ctm`: 1 to a few jumps of a distilled consistency-trajectory student (ragdp/distill.py),
+  the Consistency Policy baseline.
 - `ragdp-vp` (the paper's Algorithm 1, SDEdit-like): with a base sampler's T-step schedule,
   noise the retrieved chunk to step tau* = floor((1 - r) T) and run the remaining tau* steps.
   r = 0 is the plain sampler, tau* = 0 returns the retrieved chunk. Valid for VP and VE models.
@@ -39,6 +41,7 @@ BASE_SAMPLERS: dict[str, SamplerInfo] = {
     "dpmpp": SamplerInfo("dpmpp_2m", frozenset({"vp", "ve"})),
     "euler": SamplerInfo("euler", frozenset({"ve"})),
     "heun": SamplerInfo("heun", frozenset({"ve"})),
+    "ctm": SamplerInfo("ctm", frozenset({"ctm"})),
 }
 RAGDP_SAMPLERS: dict[str, frozenset[str]] = {
     "ragdp-vp": frozenset({"vp", "ve"}),

@@ -120,6 +120,19 @@ def dpmpp_2m(denoiser: Denoiser, x: torch.Tensor, sigmas: torch.Tensor,
     return SolverResult(x, d.calls)
 
 
+def ctm_jumps(denoiser, x: torch.Tensor, sigmas: torch.Tensor,
+              noise: NoiseSource | None = None, callback: Callback | None = None) -> SolverResult:
+    """Multistep sampling of a consistency-trajectory student: jump along the ODE from each
+    sigma to the next with G(x, sigma, sigma_next) (CTM's deterministic gamma = 0 sampling).
+    `denoiser` must offer `jump(x, t, s)`, as ragdp.noise.CTMJumper does."""
+    if not hasattr(denoiser, "jump"):
+        raise ValueError("the ctm sampler needs a CTM student (a denoiser with jump(x, t, s))")
+    for i, (sigma, sigma_next) in enumerate(zip(sigmas[:-1], sigmas[1:])):
+        x = denoiser.jump(x, sigma, sigma_next)
+        _report(callback, i, x)
+    return SolverResult(x, len(sigmas) - 1)
+
+
 def _report(callback: Callback | None, i: int, x: torch.Tensor) -> None:
     if callback is not None:
         callback(i, x)
@@ -130,4 +143,5 @@ SOLVERS: dict[str, Callable[..., SolverResult]] = {
     "heun": heun,
     "ancestral": ancestral,
     "dpmpp_2m": dpmpp_2m,
+    "ctm": ctm_jumps,
 }

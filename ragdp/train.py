@@ -1,7 +1,14 @@
-"""Train a DDPM or EDM Diffusion Policy on a robomimic-format file into a policy bundle.
+"""Train a DDPM or EDM Diffusion Policy on a robomimic-format file into a policy bundle, or
+distil a consistency-trajectory (CTM) student from an EDM policy.
 
     python -m ragdp.train --data data/square_ph.hdf5 --model edm --preset cpu \
         --out runs/square_ph-edm [--steps 20000] [--resume]
+    python -m ragdp.train --data data/square_ph.hdf5 --model ctm --teacher models/square_ph \
+        [--teacher-policy edm] --out runs/square_ph-ctm [--steps 5000]
+
+A CTM student has the teacher's network (plus a target-step input), starts from its weights and
+its normalisers and must be trained on the teacher's dataset (the fingerprints are compared);
+see ragdp/distill.py for the objective.
 
 The Diffusion Policy recipe: windows of T_o observations and T_p actions with edge padding,
 normalisers fitted on the training split, AdamW with a cosine schedule and linear warm-up, EMA
@@ -24,25 +31,27 @@ import shutil
 import sys
 import tempfile
 import time
+from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Literal
 
 import torch
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 from safetensors.torch import load_file, save_file
 from tqdm import tqdm
 
 from .bundle import save_bundle
 from .config import Horizons, PolicySpec, SamplerDefaults
 from .dataset import TrainingData, load_training_data
-from .noise import VEConfig, VENoiseModel, VPConfig, VPNoiseModel
+from .distill import CTMObjective
+from .noise import CTMConfig, CTMNoiseModel, VEConfig, VENoiseModel, VPConfig, VPNoiseModel
 from .unet import ConditionalUnet1D, count_parameters, preset_config
 
 
 class TrainConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
     data: str
-    model: Literal["ddpm", "edm"]
+    model: Literal["ddpm", "edm", "ctm"]
     preset: str = "cpu"
     out: str
     steps: int = Field(20_000, ge=1)
@@ -67,6 +76,17 @@ class TrainConfig(BaseModel):
     kb_search_params: str = ""
     val_windows: int = Field(2048, ge=1)
     snapshots: bool = False   # keep every checkpoint's bundle in OUT/snapshots/step-N
+    # CTM distillation only
+    teacher: str | None = None          # bundle directory holding the EDM teacher
+    teacher_policy: str | None = None   # its policy name, when it holds several
+    ctm_bins: int = Field(40, ge=2)     # the teacher's Karras grid the sigmas are drawn on
+    ctm_dsm_weight: float = Field(1.0, ge=0)
+
+    @model_validator(mode="after")
+    def _teacher_iff_ctm(self):
+        if (self.model == "ctm") != (self.teacher is not None):
+            raise ValueError("--teacher is required for --model ctm and only valid with it")
+        return self
 
 
 def lr_at(cfg: TrainConfig, step: int) -> float:
@@ -88,6 +108,28 @@ def make_noise_model(kind: str):
     return VPNoiseModel(VPConfig()) if kind == "ddpm" else VENoiseModel(VEConfig())
 
 
+def load_teacher(cfg: TrainConfig, data: TrainingData):
+    """The EDM policy a CTM student distils, checked against the training data."""
+    from .bundle import load_bundle
+    bundle = load_bundle(cfg.teacher)
+    names = sorted(bundle.policies)
+    name = cfg.teacher_policy or (names[0] if len(names) == 1 else None)
+    if name not in bundle.policies:
+        raise ValueError(f"{cfg.teacher} holds {names}: choose the teacher with --teacher-policy")
+    teacher = bundle.policies[name]
+    if teacher.noise_model.kind != "ve":
+        raise ValueError(f"the teacher must be an EDM (VE) policy; {name!r} is "
+                         f"{teacher.noise_model.kind.upper()}")
+    fp = teacher.spec.provenance.get("dataset_fingerprint")
+    if fp != data.info["fingerprint"]:
+        raise ValueError(f"{cfg.data} is not the dataset teacher {name!r} was trained on "
+                         f"(fingerprint {data.info['fingerprint'][:12]} vs {str(fp)[:12]}): the "
+                         "student must see the teacher's normalisation")
+    for p in teacher.net.parameters():
+        p.requires_grad_(False)
+    return teacher
+
+
 class Trainer:
     def __init__(self, cfg: TrainConfig, data: TrainingData):
         self.cfg, self.data = cfg, data
@@ -95,12 +137,31 @@ class Trainer:
         self.device = torch.device(("cuda" if torch.cuda.is_available() else "cpu")
                                    if cfg.device == "auto" else cfg.device)
         torch.manual_seed(cfg.seed)
-        self.noise_model = make_noise_model(cfg.model)
         cond_dim = data.observation.dim * cfg.n_obs_steps
-        self.net_cfg = preset_config(cfg.preset, data.action_dim, cond_dim)
-        self.net = ConditionalUnet1D(self.net_cfg).to(self.device)
+        if cfg.model == "ctm":
+            teacher = load_teacher(cfg, data)
+            ve = {k: v for k, v in asdict(teacher.noise_model.cfg).items()
+                  if k not in ("default_sampler", "default_steps", "max_steps")}
+            self.noise_model = CTMNoiseModel(CTMConfig(**ve))
+            self.net_cfg = replace(teacher.spec.unet_config(), target_step=True)
+            self.preset = teacher.spec.preset
+            self.net = ConditionalUnet1D(self.net_cfg).to(self.device)
+            missing, unexpected = self.net.load_state_dict(teacher.net.state_dict(), strict=False)
+            assert not unexpected and all(k.startswith("target_encoder.") for k in missing)
+        else:
+            self.noise_model = make_noise_model(cfg.model)
+            self.net_cfg = preset_config(cfg.preset, data.action_dim, cond_dim)
+            self.preset = cfg.preset
+            self.net = ConditionalUnet1D(self.net_cfg).to(self.device)
         self.ema = {k: v.detach().clone() for k, v in self.net.state_dict().items()}
-        self.ema_net = ConditionalUnet1D(self.net_cfg).to(self.device).eval()
+        self.ema_net = ConditionalUnet1D(self.net_cfg).to(self.device).eval().requires_grad_(False)
+        if cfg.model == "ctm":
+            # the target network of the consistency loss is the EMA student
+            self.objective = CTMObjective(self.noise_model, teacher.noise_model,
+                                          teacher.net.to(self.device), self.ema_net,
+                                          bins=cfg.ctm_bins, dsm_weight=cfg.ctm_dsm_weight)
+        else:
+            self.objective = self.noise_model.loss
         self.opt = torch.optim.AdamW(self.net.parameters(), lr=cfg.lr, betas=cfg.betas,
                                      weight_decay=cfg.weight_decay)
         obs, act = data.normalized_windows("train")
@@ -124,7 +185,9 @@ class Trainer:
         idx = idx.to(self.device)
         for group in self.opt.param_groups:
             group["lr"] = lr_at(cfg, self.step)
-        loss = self.noise_model.loss(self.net, self.actions[idx], self.cond[idx], self.noise_rng)
+        if self.cfg.model == "ctm":
+            self.ema_net.load_state_dict(self.ema)
+        loss = self.objective(self.net, self.actions[idx], self.cond[idx], self.noise_rng)
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         self.opt.step()
@@ -188,9 +251,9 @@ class Trainer:
         cfg = self.cfg
         defaults = SamplerDefaults(sampler=self.noise_model.cfg.default_sampler,
                                    num_steps=self.noise_model.cfg.default_steps,
-                                   leap_ratio=0.75 if cfg.model == "edm" else 0.75)
+                                   leap_ratio=0.0 if cfg.model == "ctm" else 0.75)
         spec = PolicySpec(
-            name=cfg.model, preset=cfg.preset, network=self.net_cfg.to_dict(),
+            name=cfg.model, preset=self.preset, network=self.net_cfg.to_dict(),
             noise=self.noise_model.to_dict(), defaults=defaults,
             weights=f"{cfg.model}.safetensors",
             provenance={"training_steps": self.step, "seed": cfg.seed,
@@ -298,24 +361,31 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True,
     return out / "bundle"
 
 
+# What a resumed run may change: the schedule's length and the bookkeeping, never the data,
+# model or optimiser settings it was started with.
+RESUME_OVERRIDES = ("steps", "snapshots", "threads", "ckpt_every", "val_every", "log_every")
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(prog="python -m ragdp.train", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", required=True)
-    ap.add_argument("--model", choices=["ddpm", "edm"], required=True)
+    ap.add_argument("--model", choices=["ddpm", "edm", "ctm"], required=True)
     ap.add_argument("--preset", default="cpu")
     ap.add_argument("--out", required=True)
     ap.add_argument("--resume", action="store_true",
-                    help="continue from OUT/checkpoint (its config wins, except --steps)")
+                    help="continue from OUT/checkpoint (its config wins, except the flags in "
+                         "RESUME_OVERRIDES: --steps, --snapshots, --threads, --ckpt-every, "
+                         "--val-every, --log-every)")
     for name, field in TrainConfig.model_fields.items():
         flag = f"--{name.replace('_', '-')}"
         if name in ("data", "model", "preset", "out"):
             continue
         if field.annotation is bool:
             ap.add_argument(flag, action="store_const", const=True, default=None)
-        elif field.annotation in (int, float, str, int | None):
-            ap.add_argument(flag, type=float if field.annotation is float else
-                            (str if field.annotation is str else int), default=None)
+        elif field.annotation in (int, float, str, int | None, str | None):
+            kind = {float: float, int: int, int | None: int}.get(field.annotation, str)
+            ap.add_argument(flag, type=kind, default=None)
     ap.add_argument("--obs-keys", nargs="+", default=None)
     ap.add_argument("--no-progress", action="store_true")
     ap.add_argument("--stop-at-step", type=int, default=None,
@@ -328,7 +398,7 @@ def main(argv: list[str] | None = None) -> None:
     out = Path(args.out)
     if args.resume and (out / "config.json").exists():
         saved = json.loads((out / "config.json").read_text())
-        cfg = TrainConfig(**{**saved, **({"steps": given["steps"]} if "steps" in given else {})})
+        cfg = TrainConfig(**{**saved, **{k: v for k, v in given.items() if k in RESUME_OVERRIDES}})
     else:
         cfg = TrainConfig(**given)
     print(f"training {cfg.model} ({cfg.preset}) on {cfg.data} -> {cfg.out}", file=sys.stderr)

@@ -30,6 +30,10 @@ class UNetConfig:
     n_groups: int = 8
     step_embed_dim: int = 256
     cond_predict_scale: bool = True
+    # A second step input, the jump target s of a consistency-trajectory (CTM) student. Its
+    # embedding is added to the step embedding through a zero-initialised last layer, so a
+    # student built from a teacher starts as exactly the teacher.
+    target_step: bool = False
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -68,6 +72,10 @@ class SinusoidalEmbedding(nn.Module):
     def forward(self, t: torch.Tensor) -> torch.Tensor:
         arg = t.float()[:, None] * self.freqs[None, :]
         return torch.cat([arg.sin(), arg.cos()], dim=-1)
+
+
+def _step_mlp(e: int) -> nn.Sequential:
+    return nn.Sequential(SinusoidalEmbedding(e), nn.Linear(e, 4 * e), nn.Mish(), nn.Linear(4 * e, e))
 
 
 class ConvBlock(nn.Sequential):
@@ -110,8 +118,12 @@ class ConditionalUnet1D(nn.Module):
         self.cfg = cfg
         k, g, s = cfg.kernel_size, cfg.n_groups, cfg.cond_predict_scale
         e = cfg.step_embed_dim
-        self.step_encoder = nn.Sequential(
-            SinusoidalEmbedding(e), nn.Linear(e, 4 * e), nn.Mish(), nn.Linear(4 * e, e))
+        self.step_encoder = _step_mlp(e)
+        self.target_encoder = None
+        if cfg.target_step:
+            self.target_encoder = _step_mlp(e)
+            nn.init.zeros_(self.target_encoder[-1].weight)
+            nn.init.zeros_(self.target_encoder[-1].bias)
         cond_dim = e + cfg.cond_dim
 
         def block(c_in: int, c_out: int) -> FiLMResidualBlock:
@@ -137,11 +149,22 @@ class ConditionalUnet1D(nn.Module):
         start = cfg.down_dims[0]
         self.final = nn.Sequential(ConvBlock(start, start, k, g), nn.Conv1d(start, cfg.input_dim, 1))
 
-    def forward(self, sample: torch.Tensor, step: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
-        """sample (B, T, input_dim), step (B,) float, cond (B, cond_dim) -> (B, T, input_dim)."""
+    def forward(self, sample: torch.Tensor, step: torch.Tensor, cond: torch.Tensor,
+                target: torch.Tensor | None = None) -> torch.Tensor:
+        """sample (B, T, input_dim), step (B,) float, cond (B, cond_dim) -> (B, T, input_dim).
+        `target` (B,) is the jump target's step input, for networks built with target_step."""
         if step.ndim == 0:
             step = step.expand(sample.shape[0])
-        c = torch.cat([self.step_encoder(step), cond], dim=-1)
+        emb = self.step_encoder(step)
+        if self.target_encoder is not None:
+            if target is None:
+                raise ValueError("this network needs a target step (it is a CTM student)")
+            if target.ndim == 0:
+                target = target.expand(sample.shape[0])
+            emb = emb + self.target_encoder(target)
+        elif target is not None:
+            raise ValueError("this network takes no target step")
+        c = torch.cat([emb, cond], dim=-1)
         x = sample.transpose(1, 2)
         skips = []
         for res1, res2, downsample in self.down:
