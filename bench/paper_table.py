@@ -1,0 +1,111 @@
+"""The paper's speed/accuracy table from `client.sweep --grid paper` outputs.
+
+    python -m bench.paper_table docs/sweeps/square_ph [docs/sweeps/square_mh ...] \
+        [--out bench/results/paper_table.json]
+
+For every method (base model) and speed-up x4 / x10 / x20 it prints success, its 95 % Wilson
+interval and the recovery rate (success / the base sampler's success) per task, the average
+over the tasks given, and the paper's average recovery rate beside it. Configurations a sweep
+did not run are shown as "-".
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+# method -> (base config, {speed-up: config name}); names are those of client.sweep's paper grid
+METHODS: dict[str, tuple[str, dict[str, str]]] = {
+    "DPM++ (DDPM-100)": ("ddpm-100", {"x4": "ddpm-dpmpp-25", "x10": "ddpm-dpmpp-10",
+                                      "x20": "ddpm-dpmpp-5"}),
+    "RAGDP-VP (DDPM-100)": ("ddpm-100", {"x4": "ddpm-ragdp-vp-0.75", "x10": "ddpm-ragdp-vp-0.9",
+                                         "x20": "ddpm-ragdp-vp-0.95"}),
+    "DPM++ (EDM-40)": ("edm-dpmpp-40", {"x4": "edm-dpmpp-10", "x10": "edm-dpmpp-4",
+                                        "x20": "edm-dpmpp-2"}),
+    "CP / CTM (EDM-40 teacher)": ("edm-dpmpp-40", {"x10": "ctm-4", "x20": "ctm-2"}),
+    "RAGDP-VE (EDM-40)": ("edm-dpmpp-40", {"x4": "edm-ragdp-ve-0.75", "x10": "edm-ragdp-ve-0.875",
+                                           "x20": "edm-ragdp-ve-0.95"}),
+}
+# The paper's average recovery rates (reference notes, from its table)
+PAPER = {"DPM++ (DDPM-100)": (0.9997, 0.6114, 0.1646), "RAGDP-VP (DDPM-100)": (0.7258, 0.6851, 0.6398),
+         "DPM++ (EDM-40)": (0.9629, 0.9184, 0.7962), "CP / CTM (EDM-40 teacher)": (None, 0.7593, 0.6944),
+         "RAGDP-VE (EDM-40)": (1.0336, 0.9572, 0.8186)}
+SPEEDUPS = ("x4", "x10", "x20")
+
+
+def load(sweep: Path) -> dict[str, dict]:
+    out = {}
+    for p in sweep.glob("*.json"):
+        if p.name == "grid.json":
+            continue
+        d = json.loads(p.read_text())
+        if "success_rate" in d:
+            out[p.stem] = d
+    return out
+
+
+def cells(results: dict[str, dict]) -> dict[str, dict[str, dict]]:
+    table: dict[str, dict[str, dict]] = {}
+    for method, (base, configs) in METHODS.items():
+        b = results.get(base)
+        row = {}
+        for sp in SPEEDUPS:
+            r = results.get(configs.get(sp, ""))
+            if r is None:
+                continue
+            rec = r["success_rate"] / b["success_rate"] if b and b["success_rate"] else None
+            row[sp] = {"config": configs[sp], "success": r["success_rate"], "ci95": r["ci95"],
+                       "episodes": r["episodes"], "recovery": rec,
+                       "latency_per_action_ms": r.get("latency_per_action_ms")}
+        table[method] = row
+    return table
+
+
+def pct(v: float | None) -> str:
+    return "-" if v is None else f"{100 * v:.0f}%"
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(prog="python -m bench.paper_table", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("sweeps", type=Path, nargs="+", help="client.sweep output folders, one per task")
+    ap.add_argument("--out", type=Path, default=None)
+    args = ap.parse_args(argv)
+    per_task = {s.name: cells(load(s)) for s in args.sweeps}
+    bases = {s.name: {b: load(s).get(b) for b in ("ddpm-100", "edm-dpmpp-40")} for s in args.sweeps}
+    lines = ["| method (base) | " + " | ".join(
+        f"{sp} {t}" for sp in SPEEDUPS for t in per_task) +
+        (" | " + " | ".join(f"{sp} mean recovery" for sp in SPEEDUPS) if len(per_task) > 1 else "")
+        + " | " + " | ".join(f"{sp} paper" for sp in SPEEDUPS) + " |"]
+    ncols = len(SPEEDUPS) * len(per_task) + (len(SPEEDUPS) if len(per_task) > 1 else 0) + len(SPEEDUPS)
+    lines.append("|---" * (ncols + 1) + "|")
+    for method in METHODS:
+        row = [method]
+        for sp in SPEEDUPS:
+            for t in per_task:
+                c = per_task[t][method].get(sp)
+                row.append("-" if c is None else
+                           f"{pct(c['recovery'])} ({pct(c['success'])} [{pct(c['ci95'][0])}, "
+                           f"{pct(c['ci95'][1])}])")
+        if len(per_task) > 1:
+            for sp in SPEEDUPS:
+                recs = [per_task[t][method][sp]["recovery"] for t in per_task
+                        if sp in per_task[t][method] and per_task[t][method][sp]["recovery"] is not None]
+                row.append(pct(sum(recs) / len(recs)) if len(recs) == len(per_task) else "-")
+        row += [pct(v) for v in PAPER[method]]
+        lines.append("| " + " | ".join(row) + " |")
+    for t, b in bases.items():
+        for name, r in b.items():
+            if r:
+                lines.append(f"\nbase {t} {name}: {r['successes']}/{r['episodes']} = "
+                             f"{pct(r['success_rate'])} [{pct(r['ci95'][0])}, {pct(r['ci95'][1])}]")
+    text = "\n".join(lines)
+    print(text)
+    if args.out:
+        from envs.runner import write_json_atomic
+        write_json_atomic(args.out, {"tasks": per_task, "bases": bases, "paper": PAPER})
+
+
+if __name__ == "__main__":
+    main()
