@@ -108,7 +108,7 @@ def format_summary(s: dict[str, Any]) -> str:
                            f"max {s['length']['max']}"),
         ("NFE per call", "-" if s["nfe_per_call"] is None else f"{s['nfe_per_call']:.1f}"),
     ]
-    for label, key in (("round trip ms", "call_latency_ms"), ("server compute ms", "server_compute_ms"),
+    for label, key in (("round trip ms", "call_latency_ms"), ("server total ms", "server_compute_ms"),
                        ("server queue ms", "server_queue_ms"), ("overhead ms", "overhead_ms")):
         d = s[key]
         rows.append((label, f"p50 {ms(d, 'p50')}  p95 {ms(d, 'p95')}  p99 {ms(d, 'p99')}"))

@@ -144,7 +144,7 @@ def test_ctrl_c_leaves_a_valid_partial_result(server, tmp_path):
     out = tmp_path / "c.json"
     proc = subprocess.Popen([sys.executable, "-m", "client.rollout", "--no-progress", "--task",
                              "square_ph", "--server", server.http, "--policy", "square_ph-ddpm",
-                             "--sampler", "ddim", "--num-steps", "3", "--episodes", "20",
+                             "--sampler", "ddim", "--num-steps", "3", "--episodes", "500",
                              "--num-envs", "1", "--horizon", "64", "--out", str(out)],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     jsonl = out.with_suffix(".jsonl")
@@ -155,7 +155,7 @@ def test_ctrl_c_leaves_a_valid_partial_result(server, tmp_path):
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, err
     s = json.loads(out.read_text())
-    assert s["complete"] is False and 1 <= s["episodes"] < 20
+    assert s["complete"] is False and 1 <= s["episodes"] < 500
     assert s["episodes"] == len(jsonl.read_text().splitlines())
 
 

@@ -46,7 +46,7 @@ def square_run(tmp_path_factory):
     while time.time() < deadline and proc.poll() is None:
         if journal.exists() and journal.read_text().count("\n") >= 1:
             break
-        time.sleep(0.2)
+        time.sleep(0.05)
     assert proc.poll() is None, f"generation ended before the interrupt: {proc.communicate()}"
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=120)
