@@ -12,6 +12,7 @@ from pathlib import Path
 import httpx
 import pytest
 
+from procs import interruptible
 from test_service_support import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -114,7 +115,8 @@ def test_server_killed_mid_run_records_errors_then_resume_completes(tiny_bundle,
             "--sampler", "dpmpp", "--num-steps", 2, "--episodes", 4, "--num-envs", 1,
             "--horizon", 120, "--timeout", 2, "--retries", 1, "--out", out]
     proc = subprocess.Popen([sys.executable, "-m", "client.rollout", "--no-progress", *map(str, args)],
-                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=interruptible)
     jsonl = out.with_suffix(".jsonl")
     deadline = time.time() + 300
     while time.time() < deadline and not (jsonl.exists() and jsonl.read_text().count("\n") >= 1):
@@ -146,7 +148,8 @@ def test_ctrl_c_leaves_a_valid_partial_result(server, tmp_path):
                              "square_ph", "--server", server.http, "--policy", "square_ph-ddpm",
                              "--sampler", "ddim", "--num-steps", "3", "--episodes", "500",
                              "--num-envs", "1", "--horizon", "64", "--out", str(out)],
-                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=interruptible)
     jsonl = out.with_suffix(".jsonl")
     deadline = time.time() + 300
     while time.time() < deadline and not (jsonl.exists() and jsonl.read_text().count("\n") >= 1):

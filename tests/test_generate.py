@@ -18,6 +18,7 @@ os.environ.setdefault("MUJOCO_GL", "disable")
 pytest.importorskip("robosuite", reason="robosuite (the 'sim' extra) is not installed")
 
 from envs.tasks import get_task
+from procs import interruptible
 from ragdp.robomimic import open_dataset, read_demos
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -41,7 +42,8 @@ def square_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("gen") / "square_ph.hdf5"
     journal = out.with_name(out.name + ".parts") / "attempts.jsonl"
     proc = subprocess.Popen(_cli("square_ph", out, SQUARE_DEMOS), cwd=ROOT, text=True,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            preexec_fn=interruptible)
     deadline = time.time() + 180
     while time.time() < deadline and proc.poll() is None:
         if journal.exists() and journal.read_text().count("\n") >= 1:
