@@ -21,9 +21,7 @@ import sys
 from pathlib import Path
 
 from envs.base import EVAL_SEED_START
-from envs.episode import summarize
-from envs.evaluate import InProcessPolicy, describe
-from envs.runner import run_episodes, write_json_atomic
+from envs.evaluate import InProcessPolicy, describe, evaluate
 
 
 class ZeroChunks:
@@ -75,18 +73,14 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--out", type=Path, required=True)
     args = ap.parse_args(argv)
     info = describe(args.bundle, args.policy)
-    factory = functools.partial(_make, args.chunk == "zeros", args.start_noise, args.bundle, info["policy"], args.sampler, args.num_steps,
-                                args.leap_ratio, args.base)
-    seeds = list(range(args.seed, args.seed + args.episodes))
-    records = run_episodes(args.task, seeds, factory, n_obs_steps=info["n_obs_steps"],
-                           n_action_steps=info["n_action_steps"], workers=args.workers,
-                           jsonl=args.out.with_suffix(".jsonl"), resume=True, progress=False,
-                           desc="ablation")
-    summary = {"task": args.task, "bundle": args.bundle, "policy": info["policy"],
-               "sampler": args.sampler, "leap_ratio": args.leap_ratio, "chunk": args.chunk,
-               "start_noise": args.start_noise,
-               "seeds": [seeds[0], seeds[-1]], **summarize(records)}
-    write_json_atomic(args.out, summary)
+    factory = functools.partial(_make, args.chunk == "zeros", args.start_noise, args.bundle,
+                                info["policy"], args.sampler, args.num_steps, args.leap_ratio,
+                                args.base)
+    summary = evaluate(args.task, args.bundle, info, factory,
+                       list(range(args.seed, args.seed + args.episodes)),
+                       {"sampler": args.sampler, "leap_ratio": args.leap_ratio,
+                        "chunk": args.chunk, "start_noise": args.start_noise},
+                       workers=args.workers, out=args.out, resume=True, progress=False)
     print(f"{args.sampler} r={args.leap_ratio} chunk {args.chunk} start noise "
           f"{args.start_noise or 'sigma_max'}: {summary['successes']}/"
           f"{summary['episodes']} {summary['ci95']}", file=sys.stderr)

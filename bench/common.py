@@ -47,3 +47,36 @@ def write_json(path: str | Path, payload: dict) -> None:
     tmp.write_text(json.dumps(payload, indent=2))
     os.replace(tmp, path)
     print(f"wrote {path}")
+
+
+def new_figure(size: tuple[float, float] = (6, 4)):
+    """(fig, ax) on the headless Agg backend."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    return plt.subplots(figsize=size)
+
+
+def success_errorbar(ax, x: list[float], points: list[dict], **kw) -> None:
+    """Success in % with its 95 % Wilson interval, from result dicts (success_rate, ci95)."""
+    y = [100 * p["success_rate"] for p in points]
+    err = [[100 * (p["success_rate"] - p["ci95"][0]) for p in points],
+           [100 * (p["ci95"][1] - p["success_rate"]) for p in points]]
+    ax.errorbar(x, y, yerr=err, marker="o", capsize=3, **kw)
+
+
+def save_success_plot(fig, ax, path: Path, xlabel: str, title: str,
+                      legend_loc: str | None = None) -> None:
+    """The common finish of a success (%) plot, written atomically and closed."""
+    import matplotlib.pyplot as plt
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel("success (%)")
+    ax.set_ylim(0, 100)
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(loc=legend_loc)
+    fig.tight_layout()
+    tmp = path.with_suffix(".tmp.png")
+    fig.savefig(tmp, dpi=120)
+    tmp.replace(path)
+    plt.close(fig)

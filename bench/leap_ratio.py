@@ -13,6 +13,7 @@ import argparse
 import json
 from pathlib import Path
 
+from bench.common import new_figure, save_success_plot, success_errorbar
 from envs.runner import write_json_atomic
 
 
@@ -34,15 +35,8 @@ def points(sweep: Path) -> tuple[list[dict], dict | None]:
 
 
 def plot(pts: list[dict], base: dict | None, path: Path, title: str) -> None:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    fig, ax = plt.subplots(figsize=(6, 4))
-    x = [q["leap_ratio"] for q in pts]
-    y = [100 * q["success_rate"] for q in pts]
-    err = [[100 * (q["success_rate"] - q["ci95"][0]) for q in pts],
-           [100 * (q["ci95"][1] - q["success_rate"]) for q in pts]]
-    ax.errorbar(x, y, yerr=err, marker="o", capsize=3, label="RAGDP-VE")
+    fig, ax = new_figure()
+    success_errorbar(ax, [q["leap_ratio"] for q in pts], pts, label="RAGDP-VE")
     for q in pts:
         ax.annotate(f"{q['nfe']:.0f} NFE", (q["leap_ratio"], 100 * q["success_rate"]),
                     textcoords="offset points", xytext=(4, -12), fontsize=8)
@@ -50,16 +44,7 @@ def plot(pts: list[dict], base: dict | None, path: Path, title: str) -> None:
         ax.axhspan(100 * base["ci95"][0], 100 * base["ci95"][1], alpha=0.15, color="gray")
         ax.axhline(100 * base["success_rate"], color="gray", ls="--",
                    label=f"DPM++ 40 steps (base): {100 * base['success_rate']:.0f} %")
-    ax.set_xlabel("leap ratio r")
-    ax.set_ylabel("success (%)")
-    ax.set_ylim(0, 100)
-    ax.set_title(title)
-    ax.grid(alpha=0.3)
-    ax.legend(loc="lower left")
-    fig.tight_layout()
-    tmp = path.with_suffix(".tmp.png")
-    fig.savefig(tmp, dpi=120)
-    tmp.replace(path)
+    save_success_plot(fig, ax, path, "leap ratio r", title, legend_loc="lower left")
 
 
 def main(argv: list[str] | None = None) -> None:

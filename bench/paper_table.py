@@ -72,8 +72,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("sweeps", type=Path, nargs="+", help="client.sweep output folders, one per task")
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args(argv)
-    per_task = {s.name: cells(load(s)) for s in args.sweeps}
-    bases = {s.name: {b: load(s).get(b) for b in ("ddpm-100", "edm-dpmpp-40")} for s in args.sweeps}
+    loaded = {s.name: load(s) for s in args.sweeps}
+    per_task = {t: cells(r) for t, r in loaded.items()}
+    bases = {t: {b: r.get(b) for b in ("ddpm-100", "edm-dpmpp-40")} for t, r in loaded.items()}
     lines = ["| method (base) | " + " | ".join(
         f"{sp} {t}" for sp in SPEEDUPS for t in per_task) +
         (" | " + " | ".join(f"{sp} mean recovery" for sp in SPEEDUPS) if len(per_task) > 1 else "")

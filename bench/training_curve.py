@@ -21,6 +21,7 @@ import sys
 import time
 from pathlib import Path
 
+from bench.common import new_figure, save_success_plot, success_errorbar
 from envs.base import EVAL_SEED_START
 from envs.runner import write_json_atomic
 
@@ -75,28 +76,11 @@ def collect(runs: list[Path], out_dir: Path, label: str, every: int) -> dict:
 
 
 def plot(curves: dict, path: Path, title: str) -> None:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    fig, ax = plt.subplots(figsize=(6, 4))
+    fig, ax = new_figure()
     for name, pts in curves.items():
-        if not pts:
-            continue
-        x = [p["training_time_s"] / 3600 for p in pts]
-        y = [100 * p["success_rate"] for p in pts]
-        lo = [100 * (p["success_rate"] - p["ci95"][0]) for p in pts]
-        hi = [100 * (p["ci95"][1] - p["success_rate"]) for p in pts]
-        ax.errorbar(x, y, yerr=[lo, hi], marker="o", capsize=3, label=name)
-    ax.set_xlabel("training time on this machine (h)")
-    ax.set_ylabel("success (%)")
-    ax.set_ylim(0, 100)
-    ax.set_title(title)
-    ax.grid(alpha=0.3)
-    ax.legend()
-    fig.tight_layout()
-    tmp = path.with_suffix(".tmp.png")
-    fig.savefig(tmp, dpi=120)
-    tmp.replace(path)
+        if pts:
+            success_errorbar(ax, [p["training_time_s"] / 3600 for p in pts], pts, label=name)
+    save_success_plot(fig, ax, path, "training time on this machine (h)", title)
 
 
 def main(argv: list[str] | None = None) -> None:

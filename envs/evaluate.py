@@ -67,6 +67,22 @@ def describe(bundle: str, policy: str | None) -> dict:
             "n_action_steps": m.horizons.n_action_steps, "task": m.task}
 
 
+def evaluate(task: str, bundle: str, info: dict, factory, seeds: list[int], config: dict, *,
+             workers: int, horizon: int | None = None, out: Path | None = None,
+             resume: bool = False, progress: bool = True) -> dict:
+    """Run `factory`'s act-function over `seeds` and summarise; `config` describes the run in
+    the summary. With `out`, episodes go to out.jsonl as they end and the summary to out."""
+    records = run_episodes(task, seeds, factory, n_obs_steps=info["n_obs_steps"],
+                           n_action_steps=info["n_action_steps"], workers=workers,
+                           horizon=horizon, jsonl=out.with_suffix(".jsonl") if out else None,
+                           resume=resume, progress=progress, desc=f"{task} {info['policy']}")
+    summary = {"task": task, "bundle": bundle, "policy": info["policy"], **config,
+               "seeds": [seeds[0], seeds[-1]], **summarize(records)}
+    if out:
+        write_json_atomic(out, summary)
+    return summary
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(prog="python -m envs.evaluate", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -88,18 +104,12 @@ def main(argv: list[str] | None = None) -> None:
     info = describe(args.bundle, args.policy)
     factory = functools.partial(_make_policy, args.bundle, info["policy"], args.sampler,
                                 args.num_steps, args.leap_ratio, args.base)
-    seeds = list(range(args.seed, args.seed + args.episodes))
-    jsonl = args.out.with_suffix(".jsonl") if args.out else None
-    records = run_episodes(args.task, seeds, factory, n_obs_steps=info["n_obs_steps"],
-                           n_action_steps=info["n_action_steps"], workers=args.workers,
-                           horizon=args.horizon, jsonl=jsonl, resume=args.resume,
-                           progress=not args.no_progress, desc=f"{args.task} {info['policy']}")
-    summary = {"task": args.task, "bundle": args.bundle, "policy": info["policy"],
-               "sampler": args.sampler, "num_steps": args.num_steps,
-               "leap_ratio": args.leap_ratio, "base": args.base, "seeds": [seeds[0], seeds[-1]],
-               **summarize(records)}
-    if args.out:
-        write_json_atomic(args.out, summary)
+    summary = evaluate(args.task, args.bundle, info, factory,
+                       list(range(args.seed, args.seed + args.episodes)),
+                       {"sampler": args.sampler, "num_steps": args.num_steps,
+                        "leap_ratio": args.leap_ratio, "base": args.base},
+                       workers=args.workers, horizon=args.horizon, out=args.out,
+                       resume=args.resume, progress=not args.no_progress)
     lo, hi = summary["ci95"]
     print(f"{args.task} {info['policy']} {args.sampler or 'default'}: success "
           f"{summary['successes']}/{summary['episodes']} = {summary['success_rate']:.2f} "

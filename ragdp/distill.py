@@ -69,7 +69,7 @@ class CTMObjective:
 
         x_s = self.student.jump(net, x_t, t, s, cond)
         with torch.no_grad():
-            teacher = lambda x, sig: self.teacher_model._denoise(self.teacher_net, x, sig, cond)  # noqa: E731
+            teacher = self.teacher_model.denoiser(self.teacher_net, cond)
             x_u = heun_step(teacher, x_t, t, u, self.teacher_model.cfg.sigma_min)
             x_s_target = self._jump_or_keep(self.target_net, x_u, u, s, cond)
             zero = torch.zeros_like(s)

@@ -60,6 +60,12 @@ class VEConfig:
     max_steps: int = 1000
 
 
+def _per_row(v: torch.Tensor, batch: int) -> torch.Tensor:
+    """A scalar or per-row step input as the network's (B,) vector."""
+    v = v.reshape(-1)
+    return v.expand(batch) if v.numel() == 1 else v
+
+
 def _clip(x0: torch.Tensor, enabled: bool) -> torch.Tensor:
     return x0.clamp(-1.0, 1.0) if enabled else x0
 
@@ -192,12 +198,13 @@ class VENoiseModel:
     def prior(self, noise: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:
         return noise * sigma.to(noise.dtype)
 
-    def _denoise(self, net: Net, x: torch.Tensor, sigma: torch.Tensor,
-                 cond: torch.Tensor) -> torch.Tensor:
-        """sigma broadcastable to x (per-row sigmas in training, a scalar when sampling)."""
+    def _denoise(self, net: Net, x: torch.Tensor, sigma: torch.Tensor, cond: torch.Tensor,
+                 target: torch.Tensor | None = None) -> torch.Tensor:
+        """sigma broadcastable to x (per-row sigmas in training, a scalar when sampling);
+        `target`, likewise, is the extra step input of a CTM student's network."""
         c_skip, c_out, c_in, c_noise = self.preconditioning(sigma)
-        step = c_noise.reshape(-1).expand(x.shape[0]) if c_noise.numel() == 1 else c_noise.reshape(-1)
-        return c_skip * x + c_out * net(c_in * x, step, cond)
+        extra = () if target is None else (_per_row(target, x.shape[0]),)
+        return c_skip * x + c_out * net(c_in * x, _per_row(c_noise, x.shape[0]), cond, *extra)
 
     def denoiser(self, net: Net, cond: torch.Tensor) -> Denoiser:
         clip = self.cfg.clip_sample
@@ -271,12 +278,7 @@ class CTMNoiseModel(VENoiseModel):
     def g(self, net: Net, x: torch.Tensor, t: torch.Tensor, s: torch.Tensor,
           cond: torch.Tensor) -> torch.Tensor:
         """t, s broadcastable to x (per-row in training, scalars when sampling)."""
-        c_skip, c_out, c_in, c_noise = self.preconditioning(t)
-        B = x.shape[0]
-        step = c_noise.reshape(-1).expand(B) if c_noise.numel() == 1 else c_noise.reshape(-1)
-        tgt = self.target_input(s).reshape(-1)
-        tgt = tgt.expand(B) if tgt.numel() == 1 else tgt
-        return c_skip * x + c_out * net(c_in * x, step, cond, tgt)
+        return self._denoise(net, x, t, cond, target=self.target_input(s))
 
     def jump(self, net: Net, x: torch.Tensor, t: torch.Tensor, s: torch.Tensor,
              cond: torch.Tensor) -> torch.Tensor:

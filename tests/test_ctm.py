@@ -3,8 +3,10 @@ distillation against the teacher's ODE, and a distilled tiny student served over
 
 from __future__ import annotations
 
+import dataclasses
 import subprocess
 import sys
+from pathlib import Path
 
 import httpx
 import numpy as np
@@ -18,14 +20,14 @@ from ragdp.sampling import SamplingError, make_plan
 from ragdp.solvers import heun
 from ragdp.unet import ConditionalUnet1D, preset_config
 
-ROOT = __import__("pathlib").Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def nets(seed: int = 0):
     torch.manual_seed(seed)
     cfg = preset_config("tiny", input_dim=3, cond_dim=5)
     teacher = ConditionalUnet1D(cfg).eval()
-    student = ConditionalUnet1D(cfg.__class__(**{**cfg.__dict__, "target_step": True}))
+    student = ConditionalUnet1D(dataclasses.replace(cfg, target_step=True))
     student.load_state_dict(teacher.state_dict(), strict=False)
     return teacher, student
 
@@ -65,7 +67,7 @@ def test_heun_step_matches_the_heun_solver_row_by_row():
     t = torch.tensor([5.0, 1.0, 0.3]).view(3, 1, 1)
     u = torch.tensor([3.0, 0.5, 0.0]).view(3, 1, 1)
     with torch.no_grad():
-        got = heun_step(lambda y, sig: edm._denoise(teacher, y, sig, cond), x, t, u, 0.002)
+        got = heun_step(edm.denoiser(teacher, cond), x, t, u, 0.002)
         for r in range(3):
             D = edm.denoiser(teacher, cond[r:r + 1])
             want = heun(D, x[r:r + 1], torch.tensor([t[r, 0, 0], u[r, 0, 0]])).x
