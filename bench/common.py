@@ -60,8 +60,8 @@ def new_figure(size: tuple[float, float] = (6, 4)):
 def success_errorbar(ax, x: list[float], points: list[dict], **kw) -> None:
     """Success in % with its 95 % Wilson interval, from result dicts (success_rate, ci95)."""
     y = [100 * p["success_rate"] for p in points]
-    err = [[100 * (p["success_rate"] - p["ci95"][0]) for p in points],
-           [100 * (p["ci95"][1] - p["success_rate"]) for p in points]]
+    err = [[100 * max(0.0, p["success_rate"] - p["ci95"][0]) for p in points],
+           [100 * max(0.0, p["ci95"][1] - p["success_rate"]) for p in points]]
     ax.errorbar(x, y, yerr=err, marker="o", capsize=3, **kw)
 
 

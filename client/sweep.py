@@ -153,7 +153,10 @@ def write_plots(rows: list[dict], out: Path, task: str) -> None:
                 continue
             xs = [r[x_key] for r in rs]
             ys = [r["success"] for r in rs]
-            err = [[y - r["ci_low"] for y, r in zip(ys, rs)], [r["ci_high"] - y for y, r in zip(ys, rs)]]
+            # clamped: summaries written before wilson_interval pinned its edges can hold an
+            # upper bound a rounding error below a 100 % success rate
+            err = [[max(0.0, y - r["ci_low"]) for y, r in zip(ys, rs)],
+                   [max(0.0, r["ci_high"] - y) for y, r in zip(ys, rs)]]
             ax.errorbar(xs, ys, yerr=err, marker="o", capsize=3, label=name)
         ax.set_xscale("log")
         ax.set_xlabel(label)

@@ -58,3 +58,13 @@ def test_summary_counts_errors_apart_and_wilson_matches_closed_form():
     assert s["nfe_per_call"] == 4 and s["latency_per_action_ms"] == 1.2
     lo, hi = wilson_interval(40, 50)
     assert round(lo, 4) == 0.6696 and round(hi, 4) == 0.8876
+
+
+def test_wilson_interval_always_contains_the_rate_and_is_exact_at_the_edges():
+    # At 0 and n successes the closed-form bounds are exactly 0 and 1; a 50/50 sweep row once
+    # came out with an upper bound just below 1.0 and crashed the sweep's error-bar plot.
+    for n in range(1, 201):
+        for k in range(n + 1):
+            lo, hi = wilson_interval(k, n)
+            assert 0.0 <= lo <= k / n <= hi <= 1.0, (k, n, lo, hi)
+        assert wilson_interval(n, n)[1] == 1.0 and wilson_interval(0, n)[0] == 0.0
