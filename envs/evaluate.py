@@ -19,7 +19,7 @@ from pathlib import Path
 
 from .base import EVAL_SEED_START
 from .episode import Chunk, call_seed, summarize
-from .runner import run_episodes, write_json_atomic
+from .runner import WorkerSetupError, run_episodes, write_json_atomic
 
 
 class InProcessPolicy:
@@ -104,12 +104,15 @@ def main(argv: list[str] | None = None) -> None:
     info = describe(args.bundle, args.policy)
     factory = functools.partial(_make_policy, args.bundle, info["policy"], args.sampler,
                                 args.num_steps, args.leap_ratio, args.base)
-    summary = evaluate(args.task, args.bundle, info, factory,
-                       list(range(args.seed, args.seed + args.episodes)),
-                       {"sampler": args.sampler, "num_steps": args.num_steps,
-                        "leap_ratio": args.leap_ratio, "base": args.base},
-                       workers=args.workers, horizon=args.horizon, out=args.out,
-                       resume=args.resume, progress=not args.no_progress)
+    try:
+        summary = evaluate(args.task, args.bundle, info, factory,
+                           list(range(args.seed, args.seed + args.episodes)),
+                           {"sampler": args.sampler, "num_steps": args.num_steps,
+                            "leap_ratio": args.leap_ratio, "base": args.base},
+                           workers=args.workers, horizon=args.horizon, out=args.out,
+                           resume=args.resume, progress=not args.no_progress)
+    except WorkerSetupError as e:
+        raise SystemExit(f"python -m envs.evaluate: {e}") from None
     lo, hi = summary["ci95"]
     print(f"{args.task} {info['policy']} {args.sampler or 'default'}: success "
           f"{summary['successes']}/{summary['episodes']} = {summary['success_rate']:.2f} "

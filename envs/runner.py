@@ -25,14 +25,25 @@ from .episode import ActFn, EpisodeRecord, run_episode
 _WORKER: dict[str, Any] = {}
 
 
+class WorkerSetupError(RuntimeError):
+    """A worker could not build its environment or act-function (bad task, bundle or sampling
+    settings): no episode can run, so the run stops with this message."""
+
+
 def _init_worker(task: str, make_act: Callable[[], ActFn]) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)   # the parent handles Ctrl-C
-    from .tasks import make_env
-    _WORKER["env"] = make_env(task)
-    _WORKER["act"] = make_act()
+    try:
+        from .tasks import make_env
+        _WORKER["env"] = make_env(task)
+        _WORKER["act"] = make_act()
+    except Exception as e:  # noqa: BLE001 - reported by the first episode (a raising
+        # initializer would only break the pool, hiding the message)
+        _WORKER["setup_error"] = f"{type(e).__name__}: {e}".strip()[:2000]
 
 
 def _run_one(seed: int, n_obs_steps: int, n_action_steps: int, horizon: int | None) -> dict:
+    if "setup_error" in _WORKER:
+        return {"setup_error": _WORKER["setup_error"]}
     try:
         rec = run_episode(_WORKER["env"], seed, _WORKER["act"], n_obs_steps, n_action_steps,
                           horizon)
@@ -90,7 +101,10 @@ def run_episodes(task: str, seeds: list[int], make_act: Callable[[], ActFn], *,
                                         horizon))
             finished_now, pending = wait(pending, return_when=FIRST_COMPLETED)
             for fut in finished_now:
-                rec = EpisodeRecord(**fut.result())
+                result = fut.result()
+                if "setup_error" in result:
+                    raise WorkerSetupError(result["setup_error"])
+                rec = EpisodeRecord(**result)
                 done.append(rec)
                 if sink is not None:
                     sink.write(json.dumps(rec.to_json()) + "\n")
@@ -100,7 +114,7 @@ def run_episodes(task: str, seeds: list[int], make_act: Callable[[], ActFn], *,
                 k = sum(r.success for r in done if r.error is None)
                 n = sum(r.error is None for r in done)
                 bar.set_postfix(success=f"{k}/{n}", errors=len(done) - n)
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, WorkerSetupError):
         for fut in pending:
             fut.cancel()
         raise

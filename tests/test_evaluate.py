@@ -68,3 +68,14 @@ def test_wilson_interval_always_contains_the_rate_and_is_exact_at_the_edges():
             lo, hi = wilson_interval(k, n)
             assert 0.0 <= lo <= k / n <= hi <= 1.0, (k, n, lo, hi)
         assert wilson_interval(n, n)[1] == 1.0 and wilson_interval(0, n)[0] == 0.0
+
+
+def test_evaluator_reports_bad_sampling_settings_instead_of_a_broken_pool(tiny_bundle, tmp_path):
+    out = subprocess.run([sys.executable, "-m", "envs.evaluate", "--no-progress", "--bundle",
+                          str(tiny_bundle), "--task", "square_ph", "--policy", "ddpm",
+                          "--sampler", "ragdp-vp", "--leap-ratio", "1.0", "--episodes", "3",
+                          "--workers", "1", "--out", str(tmp_path / "e.json")],
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 1
+    assert "leap_ratio must be in [0, 1), got 1.0" in out.stderr.splitlines()[-1]
+    assert "BrokenProcessPool" not in out.stderr and not (tmp_path / "e.json").exists()
