@@ -22,6 +22,7 @@ from pathlib import Path
 
 from envs.base import EVAL_SEED_START
 from envs.evaluate import InProcessPolicy, describe, evaluate
+from envs.runner import WorkerSetupError
 
 
 class ZeroChunks:
@@ -76,11 +77,14 @@ def main(argv: list[str] | None = None) -> None:
     factory = functools.partial(_make, args.chunk == "zeros", args.start_noise, args.bundle,
                                 info["policy"], args.sampler, args.num_steps, args.leap_ratio,
                                 args.base)
-    summary = evaluate(args.task, args.bundle, info, factory,
-                       list(range(args.seed, args.seed + args.episodes)),
-                       {"sampler": args.sampler, "leap_ratio": args.leap_ratio,
-                        "chunk": args.chunk, "start_noise": args.start_noise},
-                       workers=args.workers, out=args.out, resume=True, progress=False)
+    try:
+        summary = evaluate(args.task, args.bundle, info, factory,
+                           list(range(args.seed, args.seed + args.episodes)),
+                           {"sampler": args.sampler, "leap_ratio": args.leap_ratio,
+                            "chunk": args.chunk, "start_noise": args.start_noise},
+                           workers=args.workers, out=args.out, resume=True, progress=False)
+    except WorkerSetupError as e:
+        raise SystemExit(f"python -m bench.ablate_retrieval: {e}") from None
     print(f"{args.sampler} r={args.leap_ratio} chunk {args.chunk} start noise "
           f"{args.start_noise or 'sigma_max'}: {summary['successes']}/"
           f"{summary['episodes']} {summary['ci95']}", file=sys.stderr)

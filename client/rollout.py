@@ -25,7 +25,7 @@ from typing import Any
 
 from envs.base import EVAL_SEED_START
 from envs.episode import Chunk, call_seed, summarize
-from envs.runner import run_episodes, write_json_atomic
+from envs.runner import WorkerSetupError, run_episodes, write_json_atomic
 from envs.tasks import get_task, task_names
 
 from .transport import ActParams, RequestRejected, RetryPolicy, ServerUnavailable, connect
@@ -197,7 +197,7 @@ def main(argv: list[str] | None = None) -> int:
     except (ServerUnavailable, RequestRejected) as e:
         print(f"error: {args.server}: {e}", file=sys.stderr)
         return 2
-    except SystemExit as e:
+    except (SystemExit, WorkerSetupError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt as e:

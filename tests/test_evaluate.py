@@ -75,7 +75,7 @@ def test_evaluator_reports_bad_sampling_settings_instead_of_a_broken_pool(tiny_b
                           str(tiny_bundle), "--task", "square_ph", "--policy", "ddpm",
                           "--sampler", "ragdp-vp", "--leap-ratio", "1.0", "--episodes", "3",
                           "--workers", "1", "--out", str(tmp_path / "e.json")],
-                         capture_output=True, text=True, timeout=300)
+                         check=False, capture_output=True, text=True, timeout=300)
     assert out.returncode == 1
     assert "leap_ratio must be in [0, 1), got 1.0" in out.stderr.splitlines()[-1]
     assert "BrokenProcessPool" not in out.stderr and not (tmp_path / "e.json").exists()
