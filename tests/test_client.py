@@ -162,6 +162,33 @@ def test_ctrl_c_leaves_a_valid_partial_result(server, tmp_path):
     assert s["episodes"] == len(jsonl.read_text().splitlines())
 
 
+def _act_requests(http: str) -> float:
+    text = httpx.get(f"{http}/metrics", timeout=10).text
+    return sum(float(line.rsplit(" ", 1)[1]) for line in text.splitlines()
+               if line.startswith("ragdp_requests_total{"))
+
+
+def test_interrupt_of_the_client_alone_stops_running_episodes(server, tmp_path):
+    """SIGINT to the rollout process only (not its workers, as `kill -INT` or a supervisor does)
+    must not wait for the workers' episodes: here one episode would run for minutes."""
+    out = tmp_path / "i.json"
+    before = _act_requests(server.http)
+    proc = subprocess.Popen([sys.executable, "-m", "client.rollout", "--no-progress", "--task",
+                             "square_ph", "--server", server.http, "--policy", "square_ph-ddpm",
+                             "--sampler", "ddim", "--num-steps", "3", "--episodes", "2",
+                             "--num-envs", "2", "--horizon", "50000", "--out", str(out)],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=interruptible)
+    deadline = time.time() + 300
+    while time.time() < deadline and _act_requests(server.http) < before + 20:
+        time.sleep(0.5)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    s = json.loads(out.read_text())
+    assert s["complete"] is False and s["episodes"] == 0
+
+
 def test_client_package_never_imports_torch():
     code = ("import sys, client.rollout, client.transport, client.sweep, envs.runner, envs.tasks;"
             "envs.tasks.make_env('square_ph');"
