@@ -6,13 +6,15 @@
 For every method (base model) and speed-up x4 / x10 / x20 it prints success, its 95 % Wilson
 interval and the recovery rate (success / the base sampler's success) per task, the average
 over the tasks given, and the paper's average recovery rate beside it. Configurations a sweep
-did not run are shown as "-".
+did not run, or did not finish (a summary with `"complete": false`, e.g. an interrupted
+configuration), are shown as "-" and named on stderr.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 # method -> (base config, {speed-up: config name}); names are those of client.sweep's paper grid
@@ -40,8 +42,12 @@ def load(sweep: Path) -> dict[str, dict]:
         if p.name == "grid.json":
             continue
         d = json.loads(p.read_text())
-        if "success_rate" in d:
-            out[p.stem] = d
+        if "success_rate" not in d:
+            continue
+        if not d.get("complete", False):
+            print(f"{p}: not complete ({d.get('episodes', 0)} episodes), left out", file=sys.stderr)
+            continue
+        out[p.stem] = d
     return out
 
 
