@@ -117,9 +117,9 @@ def run_episodes(task: str, seeds: list[int], make_act: Callable[[], ActFn], *,
     except (KeyboardInterrupt, WorkerSetupError):
         for fut in pending:
             fut.cancel()
-        # Stop the running episodes too: when only this process got the signal (`kill -INT`,
-        # a supervisor), the interpreter's exit would otherwise wait for each worker to finish
-        # its episode, minutes on a long horizon. Their results would be dropped anyway.
+        # Stop the running episodes too: the workers ignore SIGINT (see _init_worker), so the
+        # interpreter's exit would otherwise wait for each of them to finish its episode,
+        # minutes on a long horizon. Their results would be dropped anyway.
         for proc in list((getattr(pool, "_processes", None) or {}).values()):
             proc.terminate()
         raise

@@ -142,14 +142,20 @@ def test_server_killed_mid_run_records_errors_then_resume_completes(tiny_bundle,
     assert len(rerun) == len(finished_before)        # finished seeds were not repeated
 
 
-def test_ctrl_c_leaves_a_valid_partial_result(server, tmp_path):
-    out = tmp_path / "c.json"
-    proc = subprocess.Popen([sys.executable, "-m", "client.rollout", "--no-progress", "--task",
+def _start_rollout(server, out: Path, episodes: int, num_envs: int, horizon: int):
+    """A background `client.rollout` (tiny DDIM-3 policy) that takes SIGINT."""
+    return subprocess.Popen([sys.executable, "-m", "client.rollout", "--no-progress", "--task",
                              "square_ph", "--server", server.http, "--policy", "square_ph-ddpm",
-                             "--sampler", "ddim", "--num-steps", "3", "--episodes", "500",
-                             "--num-envs", "1", "--horizon", "64", "--out", str(out)],
+                             "--sampler", "ddim", "--num-steps", "3", "--episodes", str(episodes),
+                             "--num-envs", str(num_envs), "--horizon", str(horizon),
+                             "--out", str(out)],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             preexec_fn=interruptible)
+
+
+def test_ctrl_c_leaves_a_valid_partial_result(server, tmp_path):
+    out = tmp_path / "c.json"
+    proc = _start_rollout(server, out, episodes=500, num_envs=1, horizon=64)
     jsonl = out.with_suffix(".jsonl")
     deadline = time.time() + 300
     while time.time() < deadline and not (jsonl.exists() and jsonl.read_text().count("\n") >= 1):
@@ -169,16 +175,12 @@ def _act_requests(http: str) -> float:
 
 
 def test_interrupt_of_the_client_alone_stops_running_episodes(server, tmp_path):
-    """SIGINT to the rollout process only (not its workers, as `kill -INT` or a supervisor does)
-    must not wait for the workers' episodes: here one episode would run for minutes."""
+    """SIGINT to the rollout process only (as `kill -INT` or a supervisor sends it; the workers
+    ignore SIGINT anyway) must not wait for the workers' episodes: here one would run for
+    minutes."""
     out = tmp_path / "i.json"
     before = _act_requests(server.http)
-    proc = subprocess.Popen([sys.executable, "-m", "client.rollout", "--no-progress", "--task",
-                             "square_ph", "--server", server.http, "--policy", "square_ph-ddpm",
-                             "--sampler", "ddim", "--num-steps", "3", "--episodes", "2",
-                             "--num-envs", "2", "--horizon", "50000", "--out", str(out)],
-                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            preexec_fn=interruptible)
+    proc = _start_rollout(server, out, episodes=2, num_envs=2, horizon=50000)
     deadline = time.time() + 300
     while time.time() < deadline and _act_requests(server.http) < before + 20:
         time.sleep(0.5)
