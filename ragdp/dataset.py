@@ -55,6 +55,7 @@ class TrainingData:
     train: DemoSet
     valid: DemoSet | None
     info: dict                  # dataset provenance for the bundle manifest
+    kb: KnowledgeBase | None = None   # given (training for an existing bundle), else built
 
     def prepare_obs(self, obs: np.ndarray) -> np.ndarray:
         """Raw observations -> what the normalisers and the knowledge base see."""
@@ -69,6 +70,9 @@ class TrainingData:
 
     def knowledge_base(self, demos: DemoSet | None = None, index_factory: str = "Flat",
                        search_params: str = "") -> KnowledgeBase:
+        """The given knowledge base, or one over `demos` (default: the training split)."""
+        if demos is None and self.kb is not None:
+            return self.kb
         demos = demos or self.train
         w = demos.windows(self.horizons)
         return KnowledgeBase.from_windows(self.prepare_obs(w.obs),

@@ -7,8 +7,15 @@ distil a consistency-trajectory (CTM) student from an EDM policy.
         [--teacher-policy edm] --out runs/square_ph-ctm [--steps 5000]
 
 A CTM student has the teacher's network (plus a target-step input), starts from its weights and
-its normalisers and must be trained on the teacher's dataset (the fingerprints are compared);
-see ragdp/distill.py for the objective.
+is trained for the teacher's bundle; see ragdp/distill.py for the objective.
+
+`--like BUNDLE` trains for an existing bundle: the bundle's normalisers, quaternion references
+and knowledge base replace the ones fitted on --data, so that the new policy merges into it
+(`python -m ragdp.bundle merge`), e.g. a retrained DDPM policy beside a shipped EDM one, on
+demonstrations regenerated on another machine (equal up to floating-point noise, so a refit
+would differ slightly). --data must have the bundle's observation, action and window layout,
+and the bundle's min-max normalisers must cover it to within a quarter of their range. A CTM
+student is always trained like its teacher's bundle.
 
 The Diffusion Policy recipe: windows of T_o observations and T_p actions with edge padding,
 normalisers fitted on the training split, AdamW with a cosine schedule and linear warm-up, EMA
@@ -35,15 +42,18 @@ from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Literal
 
+import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 from safetensors.torch import load_file, save_file
 from tqdm import tqdm
 
-from .bundle import save_bundle
+from .bundle import KB_DIR, manifest_quat, read_manifest, save_bundle, verify_files
 from .config import Horizons, PolicySpec, SamplerDefaults
 from .dataset import TrainingData, load_training_data
 from .distill import CTMObjective
+from .kb import KnowledgeBase
+from .normalize import Normalizer
 from .noise import CTMConfig, CTMNoiseModel, VEConfig, VENoiseModel, VPConfig, VPNoiseModel
 from .unet import ConditionalUnet1D, count_parameters, preset_config
 
@@ -76,6 +86,7 @@ class TrainConfig(BaseModel):
     kb_search_params: str = ""
     val_windows: int = Field(2048, ge=1)
     snapshots: bool = False   # keep every checkpoint's bundle in OUT/snapshots/step-N
+    like: str | None = None   # train for this bundle (its normalisers and knowledge base)
     # CTM distillation only
     teacher: str | None = None          # bundle directory holding the EDM teacher
     teacher_policy: str | None = None   # its policy name, when it holds several
@@ -86,6 +97,8 @@ class TrainConfig(BaseModel):
     def _teacher_iff_ctm(self):
         if (self.model == "ctm") != (self.teacher is not None):
             raise ValueError("--teacher is required for --model ctm and only valid with it")
+        if self.teacher is not None and self.like not in (None, self.teacher):
+            raise ValueError("a CTM student is trained like its teacher's bundle: drop --like")
         return self
 
 
@@ -120,14 +133,39 @@ def load_teacher(cfg: TrainConfig, data: TrainingData):
     if teacher.noise_model.kind != "ve":
         raise ValueError(f"the teacher must be an EDM (VE) policy; {name!r} is "
                          f"{teacher.noise_model.kind.upper()}")
-    fp = teacher.spec.provenance.get("dataset_fingerprint")
-    if fp != data.info["fingerprint"]:
-        raise ValueError(f"{cfg.data} is not the dataset teacher {name!r} was trained on "
-                         f"(fingerprint {data.info['fingerprint'][:12]} vs {str(fp)[:12]}): the "
-                         "student must see the teacher's normalisation")
     for p in teacher.net.parameters():
         p.requires_grad_(False)
     return teacher
+
+
+MINMAX_SLACK = 0.25   # how far past [-1, 1] a bundle's min-max normalisers may map --data
+
+
+def for_bundle(data: TrainingData, path: str | Path) -> TrainingData:
+    """`data` with the normalisers, quaternion references and knowledge base of the bundle at
+    `path`, checked to fit it (see the module docstring, --like)."""
+    path = Path(path)
+    m = read_manifest(path)
+    verify_files(path, m)
+    for field, ours in (("observation", data.observation), ("action_dim", data.action_dim),
+                        ("horizons", data.horizons), ("data", data.data)):
+        if getattr(m, field) != ours:
+            raise ValueError(f"{path} has {field} {getattr(m, field)}, but {data.info['path']} "
+                             f"gives {ours}: not data for that bundle")
+    kb = KnowledgeBase.load(path / KB_DIR) if m.has_kb else None
+    adopted = replace(data, obs_norm=Normalizer.from_dict(m.normalizers["obs"]),
+                      action_norm=Normalizer.from_dict(m.normalizers["action"]),
+                      embed=kb.embed if kb is not None else data.embed, quat=manifest_quat(m),
+                      kb=kb, info={**data.info, "task": m.task})
+    obs, actions = adopted.normalized_windows("train")
+    for what, mode, x in (("observations", m.data.obs_normalization, obs),
+                          ("actions", m.data.action_normalization, actions)):
+        worst = float(np.abs(x).max())
+        if mode == "minmax" and worst > 1 + MINMAX_SLACK:
+            raise ValueError(f"{data.info['path']}: its {what} reach {worst:.2f} under the "
+                             f"min-max normaliser of {path} (at most {1 + MINMAX_SLACK}): not "
+                             "data of that bundle's task")
+    return adopted
 
 
 class Trainer:
@@ -271,7 +309,7 @@ class Trainer:
 
 
 def _task_name(data: TrainingData) -> str:
-    return Path(data.info["path"]).stem
+    return data.info.get("task") or Path(data.info["path"]).stem
 
 
 def _flatten_optimizer(opt: torch.optim.Optimizer) -> tuple[dict[str, torch.Tensor], dict]:
@@ -305,6 +343,8 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True,
     data = load_training_data(cfg.data, Horizons(n_obs_steps=cfg.n_obs_steps, horizon=cfg.horizon,
                                                  n_action_steps=cfg.n_action_steps),
                               obs_keys=cfg.obs_keys)
+    if cfg.teacher or cfg.like:
+        data = for_bundle(data, cfg.teacher or cfg.like)
     trainer = Trainer(cfg, data)
     state = {}
     if resume and (out / "checkpoint" / "state.json").exists():

@@ -2,6 +2,7 @@
 
 import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -136,3 +137,46 @@ def test_float16_weights_halve_the_files_and_barely_move_the_actions(trained, sq
     rb = b.act(obs, b.plan("dpmpp", 10), [3, 4]).actions
     np.testing.assert_allclose(ra, rb, atol=2e-2)
     assert not np.array_equal(ra, rb)
+
+
+def _copy_with(src, dst, fn):
+    """A copy of a robomimic file with fn(name, array) applied to every obs and action array."""
+    import h5py
+    shutil.copy(src, dst)
+    with h5py.File(dst, "r+") as f:
+        for demo in f["data"].values():
+            for name, ds in [("actions", demo["actions"]), *demo["obs"].items()]:
+                ds[...] = fn(name, ds[...])
+    return dst
+
+
+def test_like_a_bundle_merges_into_it(trained, square_demos, tmp_path):
+    """A policy trained on regenerated demos (the same up to float noise) with --like carries
+    the bundle's normalisers and knowledge base, so it merges into it; a plain refit does not."""
+    from ragdp.bundle import merge_bundles
+    rng = np.random.default_rng(0)
+    noisy = _copy_with(square_demos, tmp_path / "square_ph.hdf5",
+                       lambda _, x: x + 1e-5 * rng.standard_normal(x.shape).astype(x.dtype))
+    base = trained["ddpm"]
+    like = train(_cfg(noisy, tmp_path / "like", "edm", like=str(base)), progress=False)
+    a, b = (json.loads((p / "bundle.json").read_text()) for p in (base, like))
+    assert b["normalizers"] == a["normalizers"]
+    assert {k: v for k, v in b["files"].items() if k.startswith("kb/")} == \
+        {k: v for k, v in a["files"].items() if k.startswith("kb/")}
+    assert b["policies"][0]["provenance"]["dataset_fingerprint"] != \
+        a["policies"][0]["provenance"]["dataset_fingerprint"]
+    merged = load_bundle(merge_bundles(tmp_path / "merged", [base, like]))
+    assert sorted(merged.policies) == ["ddpm", "edm"]
+    refit = train(_cfg(noisy, tmp_path / "refit", "edm"), progress=False)
+    with pytest.raises(BundleError, match="differs"):
+        merge_bundles(tmp_path / "refused", [base, refit])
+
+
+def test_like_refuses_data_of_another_layout_or_range(trained, square_demos, tmp_path):
+    pusht = Path(__file__).resolve().parents[1] / "models" / "pusht"
+    with pytest.raises(ValueError, match="has observation .* not data for that bundle"):
+        train(_cfg(square_demos, tmp_path / "a", "edm", like=str(pusht)), progress=False)
+    far = _copy_with(square_demos, tmp_path / "far.hdf5",
+                     lambda name, x: x * 3 if name == "object" else x)
+    with pytest.raises(ValueError, match="observations reach .* not data of that bundle's task"):
+        train(_cfg(far, tmp_path / "b", "edm", like=str(trained["ddpm"])), progress=False)
