@@ -234,9 +234,12 @@ def _load_weights(path: Path, spec: PolicySpec) -> dict[str, torch.Tensor]:
 
 
 def merge_bundles(out: str | Path, sources: list[str | Path],
-                  weights_dtype: str | None = None) -> Path:
+                  weights_dtype: str | None = None, replace: bool = False) -> Path:
     """One bundle holding the policies of several bundles that share their task, observation,
-    horizons, normalisers and knowledge base (e.g. the DDPM and EDM policies of one dataset)."""
+    horizons, normalisers and knowledge base (e.g. the DDPM and EDM policies of one dataset).
+    With `replace`, a policy of a later source replaces an earlier one of the same name (a
+    retrained policy into a shipped bundle); otherwise names must be unique. `out` may be one
+    of the sources."""
     loaded = [(Path(s), read_manifest(s)) for s in sources]
     for p, m in loaded:
         verify_files(p, m)
@@ -251,10 +254,12 @@ def merge_bundles(out: str | Path, sources: list[str | Path],
         if kb_a != kb_b:
             raise BundleError(f"cannot merge {p} into {first_path}: knowledge bases differ")
     names = [spec.name for _, m in loaded for spec in m.policies]
-    if len(set(names)) != len(names):
-        raise BundleError(f"policy names must be unique across the merged bundles: {names}")
+    if len(set(names)) != len(names) and not replace:
+        raise BundleError(f"policy names must be unique across the merged bundles: {names} "
+                          "(--replace lets a later source's policy replace an earlier one)")
+    chosen = {spec.name: (p, spec) for p, m in loaded for spec in m.policies}   # last one wins
     policies = [(spec.model_copy(update={"weights_dtype": weights_dtype or spec.weights_dtype}),
-                 _load_weights(p, spec)) for p, m in loaded for spec in m.policies]
+                 _load_weights(p, spec)) for p, spec in chosen.values()]
     kb = KnowledgeBase.load(first_path / KB_DIR) if first.has_kb else None
     return save_bundle(out, task=first.task, observation=first.observation,
                        action_dim=first.action_dim, horizons=first.horizons, data=first.data,
@@ -293,9 +298,11 @@ def main(argv: list[str] | None = None) -> None:
     merge.add_argument("sources", nargs="+")
     merge.add_argument("--weights-dtype", choices=["float32", "float16"], default=None,
                        help="store the weights in this dtype (float16 halves the size)")
+    merge.add_argument("--replace", action="store_true",
+                       help="a later source's policy replaces an earlier one of the same name")
     args = ap.parse_args(argv)
     if args.cmd == "merge":
-        print(merge_bundles(args.out, args.sources, args.weights_dtype))
+        print(merge_bundles(args.out, args.sources, args.weights_dtype, args.replace))
         return
     b = load_bundle(args.bundle)
     print(json.dumps({"task": b.manifest.task, "code_version": b.manifest.code_version,

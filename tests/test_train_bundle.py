@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from ragdp.bundle import BundleError, load_bundle
 from ragdp.dataset import load_training_data
@@ -167,6 +168,18 @@ def test_like_a_bundle_merges_into_it(trained, square_demos, tmp_path):
         a["policies"][0]["provenance"]["dataset_fingerprint"]
     merged = load_bundle(merge_bundles(tmp_path / "merged", [base, like]))
     assert sorted(merged.policies) == ["ddpm", "edm"]
+    # a retrained policy replaces its namesake in place, the other policy stays as it was
+    with pytest.raises(BundleError, match="unique"):
+        merge_bundles(tmp_path / "merged", [tmp_path / "merged", base])
+    retrained = train(_cfg(noisy, tmp_path / "ddpm2", "ddpm", like=str(base)), progress=False)
+    again = load_bundle(merge_bundles(tmp_path / "merged", [tmp_path / "merged", retrained],
+                                      replace=True))
+    weights = lambda src, name: load_bundle(src).policies[name].net.state_dict()  # noqa: E731
+    for name, src in (("ddpm", retrained), ("edm", like)):
+        want, got = weights(src, name), again.policies[name].net.state_dict()
+        assert all(torch.equal(got[k], want[k]) for k in want)
+    old = weights(base, "ddpm")
+    assert not all(torch.equal(again.policies["ddpm"].net.state_dict()[k], old[k]) for k in old)
     refit = train(_cfg(noisy, tmp_path / "refit", "edm"), progress=False)
     with pytest.raises(BundleError, match="differs"):
         merge_bundles(tmp_path / "refused", [base, refit])
