@@ -121,8 +121,8 @@ def make_noise_model(kind: str):
     return VPNoiseModel(VPConfig()) if kind == "ddpm" else VENoiseModel(VEConfig())
 
 
-def load_teacher(cfg: TrainConfig, data: TrainingData):
-    """The EDM policy a CTM student distils, checked against the training data."""
+def load_teacher(cfg: TrainConfig):
+    """The EDM policy a CTM student distils (the data was made to fit its bundle: for_bundle)."""
     from .bundle import load_bundle
     bundle = load_bundle(cfg.teacher)
     names = sorted(bundle.policies)
@@ -177,7 +177,7 @@ class Trainer:
         torch.manual_seed(cfg.seed)
         cond_dim = data.observation.dim * cfg.n_obs_steps
         if cfg.model == "ctm":
-            teacher = load_teacher(cfg, data)
+            teacher = load_teacher(cfg)
             ve = {k: v for k, v in asdict(teacher.noise_model.cfg).items()
                   if k not in ("default_sampler", "default_steps", "max_steps")}
             self.noise_model = CTMNoiseModel(CTMConfig(**ve))
