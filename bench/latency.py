@@ -8,8 +8,8 @@ runs the simulators, so they move with whatever else runs there. This measures t
 alone: `Policy.act` at batch 1 with `--threads` torch threads (the server's default is 1), on
 observation windows of the bundle's own knowledge base (its keys mapped back through the
 embedding normaliser, so retrieval does the same work as in an episode), seeds 0.. per call.
-Configurations whose policy the bundle lacks are skipped when the grid marks them optional
-(the `ctm` rows without a student), as the sweep does. Per configuration: NFE, p10 / median /
+Configurations whose policy or sampler the bundle lacks are skipped when the grid marks them
+optional (the `ctm` rows without a student), as the sweep does (the same `resolve`). Per configuration: NFE, p10 / median /
 p90 ms per call and the median per executed action (ms / T_a).
 """
 
@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from bench.common import machine, write_json
-from client.sweep import load_grid
+from client.sweep import load_grid, resolve
 from ragdp.bundle import load_bundle
 from ragdp.policy import Policy
 
@@ -71,14 +71,9 @@ def main(argv: list[str] | None = None) -> int:
     bundle = load_bundle(args.bundle)
     task = bundle.manifest.task
     rows = []
-    for c in load_grid(args.grid):
-        name = c["policy"] if c["policy"] in bundle.policies else f"{task}-{c['policy']}"
-        if name not in bundle.policies:
-            if c.get("optional"):
-                continue
-            raise SystemExit(f"configuration {c['name']!r}: {args.bundle} has no policy {name!r} "
-                             f"(it has {sorted(bundle.policies)})")
-        policy = bundle.policies[name]
+    offered = {name: {"samplers": p.samplers} for name, p in bundle.policies.items()}
+    for c in resolve(load_grid(args.grid), task, offered):
+        policy = bundle.policies[c["policy"]]
         row = time_config(policy, c, observation_windows(policy, args.calls))
         rows.append(row)
         print(f"{row['name']:<22} NFE {row['nfe']:>3}  median {row['median_ms']:8.1f} ms/call  "

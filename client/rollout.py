@@ -103,6 +103,8 @@ def format_summary(s: dict[str, Any]) -> str:
     ]
     if "mean_max_coverage" in s:
         rows.append(("mean max coverage", f"{s['mean_max_coverage']:.3f}"))
+    if s.get("milestones"):
+        rows.append(("reached", "  ".join(f"{k} {v:.2f}" for k, v in s["milestones"].items())))
     rows += [
         ("episode length", f"mean {s['length']['mean'] or 0:.1f}, min {s['length']['min']}, "
                            f"max {s['length']['max']}"),

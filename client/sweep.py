@@ -85,8 +85,8 @@ def resolve(grid: list[dict], task: str, offered: dict[str, dict]) -> list[dict]
         if not ok:
             if c.get("optional"):
                 continue
-            raise SystemExit(f"configuration {c['name']!r}: the server offers no policy "
-                             f"{name!r} with sampler {c['sampler']!r} (it serves "
+            raise SystemExit(f"configuration {c['name']!r}: no policy {name!r} with sampler "
+                             f"{c['sampler']!r} is offered (offered: "
                              f"{ {k: v['samplers'] for k, v in offered.items()} })")
         out.append({**c, "policy": name})
     return out

@@ -141,6 +141,11 @@ def summarize(records: list[EpisodeRecord]) -> dict[str, Any]:
         "actions_per_s": total_actions / policy_time_s if policy_time_s else None,
         "latency_per_action_ms": policy_time_s * 1e3 / total_actions if total_actions else None,
     }
+    milestones = [k for k in (done[0].score if done else {})
+                  if k not in ("success", "coverage", "reward")]
+    if milestones:  # share of episodes that passed each sub-task milestone
+        out["milestones"] = {k: float(np.mean([r.score.get(k, 0.0) for r in done]))
+                             for k in milestones}
     if done and "coverage" in done[0].score:
         out["mean_max_coverage"] = float(np.mean([r.score["coverage"] for r in done]))
         out["mean_score"] = float(np.mean([r.score.get("reward", r.score["coverage"])

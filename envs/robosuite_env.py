@@ -37,6 +37,28 @@ OBJECT_OBS_KEYS: dict[str, tuple[str, ...]] = {
                  *_object_pose_keys("tool"), "frame_is_assembled", "tool_on_frame"),
 }
 
+
+
+def _grasped(objects: str, index: str | None = None):
+    """Milestone: the gripper holds the env's object `objects` (or `objects[index]`)."""
+    def check(raw) -> bool:
+        obj = getattr(raw, objects)
+        if index is not None:
+            obj = obj[getattr(raw, index)]
+        return bool(raw._check_grasp(gripper=raw.robots[0].gripper, object_geoms=obj))
+    return check
+
+
+# Sub-task milestones per env, recorded as "seen during the episode" in `score()`: they say
+# where failed episodes stop (a long task's success rate alone does not).
+MILESTONES: dict[str, dict[str, Any]] = {
+    "NutAssemblySquare": {"nut_grasped": _grasped("nuts", "nut_id")},
+    "ToolHang": {"frame_grasped": _grasped("frame"),
+                 "frame_assembled": lambda raw: bool(raw._check_frame_assembled()),
+                 "tool_grasped": _grasped("tool"),
+                 "tool_on_frame": lambda raw: bool(raw._check_tool_on_frame())},
+}
+
 DEFAULT_ENV_KWARGS: dict[str, Any] = dict(
     robots="Panda",                 # default composite controller: arm OSC_POSE (delta) + gripper
     control_freq=20,
@@ -68,9 +90,14 @@ class RobosuiteTaskEnv:
         kwargs = {**DEFAULT_ENV_KWARGS, **spec.env_kwargs}
         self.raw = robosuite.make(spec.env_name, **kwargs)
         self._object_keys = OBJECT_OBS_KEYS[spec.env_name]
+        self._milestones = MILESTONES.get(spec.env_name, {})
+        self._new_episode()
+        self._check_layout(self.raw.reset())
+
+    def _new_episode(self) -> None:
         self._t = 0
         self._success_seen = False
-        self._check_layout(self.raw.reset())
+        self._seen = dict.fromkeys(self._milestones, False)
 
     # -- observations -----------------------------------------------------------------------
 
@@ -104,8 +131,7 @@ class RobosuiteTaskEnv:
         self.raw.rng.bit_generator.state = np.random.default_rng(seed).bit_generator.state
         np.random.seed(seed % 2**32)
         raw_obs = self.raw.reset()
-        self._t = 0
-        self._success_seen = False
+        self._new_episode()
         return self._convert(raw_obs)
 
     def step(self, action: np.ndarray) -> StepResult:
@@ -117,12 +143,15 @@ class RobosuiteTaskEnv:
         self._t += 1
         success = bool(self.raw._check_success())
         self._success_seen |= success
+        for name, check in self._milestones.items():
+            self._seen[name] = self._seen[name] or check(self.raw)
         done = success or self._t >= self.spec.horizon
         return StepResult(obs=self._convert(raw_obs), reward=float(reward), done=done,
                           success=success, info=dict(info, t=self._t))
 
     def score(self) -> dict[str, float]:
-        return {"success": float(self._success_seen)}
+        return {"success": float(self._success_seen),
+                **{name: float(seen) for name, seen in self._seen.items()}}
 
     def get_state(self) -> np.ndarray:
         return np.asarray(self.raw.sim.get_state().flatten(), dtype=np.float64)
@@ -138,8 +167,7 @@ class RobosuiteTaskEnv:
         self.raw.sim.set_state_from_flattened(state)
         self.raw.sim.forward()
         self._refresh_controllers()
-        self._t = 0
-        self._success_seen = False
+        self._new_episode()
         # robosuite's relative-pose observables read object poses cached by the previous
         # observation pass; one extra pass makes them describe the restored state.
         self.raw._get_observations(force_update=True)

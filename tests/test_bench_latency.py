@@ -27,6 +27,6 @@ def test_a_required_policy_the_bundle_lacks(tiny_bundle, tmp_path):
     grid = tmp_path / "grid.json"
     grid.write_text(json.dumps([{"name": "ctm-2", "policy": "ctm", "sampler": "ctm",
                                  "num_steps": 2}]))
-    with pytest.raises(SystemExit, match="has no policy 'square_ph-ctm'"):
+    with pytest.raises(SystemExit, match="no policy 'square_ph-ctm' with sampler 'ctm'"):
         latency.main(["--bundle", str(tiny_bundle), "--grid", str(grid), "--calls", "1",
                       "--out", str(tmp_path / "x.json")])

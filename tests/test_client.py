@@ -78,10 +78,12 @@ def test_rollout_over_each_transport_writes_summary_and_episodes(server, tmp_pat
     for key in ("call_latency_ms", "server_compute_ms", "server_queue_ms", "overhead_ms"):
         assert s[key]["p50"] is not None and s[key]["p99"] >= s[key]["p50"]
     assert s["call_latency_ms"]["p50"] >= s["server_compute_ms"]["p50"]
+    assert set(s["milestones"]) == {"nut_grasped"} and 0 <= s["milestones"]["nut_grasped"] <= 1
     lines = [json.loads(x) for x in out.with_suffix(".jsonl").read_text().splitlines()]
     assert sorted(r["seed"] for r in lines) == [100000, 100001, 100002]
     for r in lines:
         assert r["length"] == 24 and r["calls"] == 3 and len(r["call_ms"]) == 3
+        assert r["score"]["nut_grasped"] in (0.0, 1.0)
         assert r["call_info"][0]["retrieval"]["demo"].startswith("demo_")
 
 

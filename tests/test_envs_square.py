@@ -94,7 +94,10 @@ def test_expert_succeeds(env, seed, profile):
         obs = r.obs
         if r.success:
             break
-    assert r.success and env.score() == {"success": 1.0}
+    # the nut was held on the way (a milestone recorded in the score), and reset clears both
+    assert r.success and env.score() == {"success": 1.0, "nut_grasped": 1.0}
+    env.reset(seed)
+    assert env.score() == {"success": 0.0, "nut_grasped": 0.0}
 
 
 def test_expert_profile_errors(env):

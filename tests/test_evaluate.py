@@ -56,8 +56,17 @@ def test_summary_counts_errors_apart_and_wilson_matches_closed_form():
     s = summarize([ok, bad])
     assert (s["episodes"], s["errors"], s["successes"]) == (1, 1, 1)
     assert s["nfe_per_call"] == 4 and s["latency_per_action_ms"] == 1.2
+    assert "milestones" not in s
     lo, hi = wilson_interval(40, 50)
     assert round(lo, 4) == 0.6696 and round(hi, 4) == 0.8876
+
+
+def test_summary_gives_the_share_of_episodes_past_each_milestone():
+    def rec(seed, grasped, assembled):
+        score = {"success": 0.0, "frame_grasped": grasped, "frame_assembled": assembled}
+        return EpisodeRecord(seed, False, 700, score, 1, [5.0], [{"nfe": 4}], 1.0)
+    s = summarize([rec(1, 1.0, 1.0), rec(2, 1.0, 0.0), rec(3, 0.0, 0.0), rec(4, 1.0, 0.0)])
+    assert s["milestones"] == {"frame_grasped": 0.75, "frame_assembled": 0.25}
 
 
 def test_wilson_interval_always_contains_the_rate_and_is_exact_at_the_edges():

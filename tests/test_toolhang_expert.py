@@ -52,8 +52,9 @@ def test_expert_solves_toolhang_on_most_seeds(env):
         assert actions.shape[1] == 7 and len(actions) <= get_task("toolhang_ph").horizon
         assert np.all(np.abs(actions) <= 1.0)
         assert np.all(np.isin(actions[:, 6], (-1.0, 1.0)))  # gripper fully open or closed
-        if success:
-            assert score["success"] == 1.0
+        if success:  # every milestone was passed on the way
+            assert score == {"success": 1.0, "frame_grasped": 1.0, "frame_assembled": 1.0,
+                             "tool_grasped": 1.0, "tool_on_frame": 1.0}
             wins.append(seed)
         else:
             print(f"seed {seed}: failed in stage {expert.stage}/{expert.waypoint}")
