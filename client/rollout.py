@@ -25,7 +25,8 @@ from typing import Any
 
 from envs.base import EVAL_SEED_START
 from envs.episode import Chunk, call_seed, summarize
-from envs.runner import WorkerSetupError, run_episodes, write_json_atomic
+from envs.runner import (ResumeMismatch, WorkerSetupError, begin_run, run_episodes,
+                         write_json_atomic)
 from envs.tasks import get_task, task_names
 
 from .transport import ActParams, RequestRejected, RetryPolicy, ServerUnavailable, connect
@@ -138,9 +139,15 @@ def rollout(task: str, server: str, params: ActParams, episodes: int, seed: int,
     seeds = list(range(seed, seed + episodes))
     jsonl = out.with_suffix(".jsonl") if out else None
     header = {"task": task, "server": server, "policy": policy["name"],
+              "policy_fingerprint": policy.get("fingerprint") or None,
               "sampler": params.sampler or policy["defaults"]["sampler"],
               "num_steps": params.num_steps, "leap_ratio": params.leap_ratio, "base": params.base,
               "seeds": [seeds[0], seeds[-1]], "num_envs": num_envs}
+    if out:
+        try:
+            begin_run(out, header, resume)
+        except ResumeMismatch as e:
+            raise SystemExit(f"error: {e}") from None
     interrupted = False
     try:
         records = run_episodes(task, seeds, factory, n_obs_steps=int(policy["n_obs_steps"]),

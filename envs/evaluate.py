@@ -19,7 +19,7 @@ from pathlib import Path
 
 from .base import EVAL_SEED_START
 from .episode import Chunk, call_seed, summarize
-from .runner import WorkerSetupError, run_episodes, write_json_atomic
+from .runner import ResumeMismatch, WorkerSetupError, begin_run, run_episodes, write_json_atomic
 
 
 class InProcessPolicy:
@@ -56,15 +56,16 @@ def _make_policy(*args) -> InProcessPolicy:
 
 
 def describe(bundle: str, policy: str | None) -> dict:
-    from ragdp.bundle import read_manifest
+    from ragdp.bundle import policy_fingerprint, read_manifest
     m = read_manifest(bundle)
-    names = [p.name for p in m.policies]
-    if policy is None and len(names) == 1:
-        policy = names[0]
-    if policy not in names:
-        raise SystemExit(f"{bundle}: choose --policy from {names}")
+    specs = {p.name: p for p in m.policies}
+    if policy is None and len(specs) == 1:
+        policy = next(iter(specs))
+    if policy not in specs:
+        raise SystemExit(f"{bundle}: choose --policy from {list(specs)}")
     return {"policy": policy, "n_obs_steps": m.horizons.n_obs_steps,
-            "n_action_steps": m.horizons.n_action_steps, "task": m.task}
+            "n_action_steps": m.horizons.n_action_steps, "task": m.task,
+            "fingerprint": policy_fingerprint(m, specs[policy])}
 
 
 def evaluate(task: str, bundle: str, info: dict, factory, seeds: list[int], config: dict, *,
@@ -72,12 +73,23 @@ def evaluate(task: str, bundle: str, info: dict, factory, seeds: list[int], conf
              resume: bool = False, progress: bool = True) -> dict:
     """Run `factory`'s act-function over `seeds` and summarise; `config` describes the run in
     the summary. With `out`, episodes go to out.jsonl as they end and the summary to out."""
-    records = run_episodes(task, seeds, factory, n_obs_steps=info["n_obs_steps"],
-                           n_action_steps=info["n_action_steps"], workers=workers,
-                           horizon=horizon, jsonl=out.with_suffix(".jsonl") if out else None,
-                           resume=resume, progress=progress, desc=f"{task} {info['policy']}")
-    summary = {"task": task, "bundle": bundle, "policy": info["policy"], **config,
-               "seeds": [seeds[0], seeds[-1]], **summarize(records)}
+    header = {"task": task, "bundle": bundle, "policy": info["policy"],
+              "policy_fingerprint": info.get("fingerprint"), **config,
+              "seeds": [seeds[0], seeds[-1]]}
+    existed = out is not None and out.exists()
+    if out:
+        begin_run(out, header, resume)
+    try:
+        records = run_episodes(task, seeds, factory, n_obs_steps=info["n_obs_steps"],
+                               n_action_steps=info["n_action_steps"], workers=workers,
+                               horizon=horizon, jsonl=out.with_suffix(".jsonl") if out else None,
+                               resume=resume, progress=progress,
+                               desc=f"{task} {info['policy']}")
+    except WorkerSetupError:   # bad settings: no episode ran, leave no summary behind
+        if out and not existed:
+            out.unlink(missing_ok=True)
+        raise
+    summary = {**header, **summarize(records)}
     if out:
         write_json_atomic(out, summary)
     return summary
@@ -111,7 +123,7 @@ def main(argv: list[str] | None = None) -> None:
                             "leap_ratio": args.leap_ratio, "base": args.base},
                            workers=args.workers, horizon=args.horizon, out=args.out,
                            resume=args.resume, progress=not args.no_progress)
-    except WorkerSetupError as e:
+    except (WorkerSetupError, ResumeMismatch) as e:
         raise SystemExit(f"python -m envs.evaluate: {e}") from None
     lo, hi = summary["ci95"]
     print(f"{args.task} {info['policy']} {args.sampler or 'default'}: success "

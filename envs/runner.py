@@ -132,6 +132,33 @@ def run_episodes(task: str, seeds: list[int], make_act: Callable[[], ActFn], *,
     return sorted(done, key=lambda r: order.get(r.seed, -1))
 
 
+class ResumeMismatch(ValueError):
+    """Recorded episodes came from another policy than the one about to continue them."""
+
+
+def begin_run(out: Path, header: dict, resume: bool) -> None:
+    """Before a run's episodes: refuse to resume episodes that another policy produced (the
+    `policy_fingerprint` in out's summary), then write out's summary at once, so that even a
+    killed run's episodes say which policy made them. Summaries from before fingerprints
+    existed carry none and are resumed as they are."""
+    from .episode import summarize
+    jsonl = out.with_suffix(".jsonl")
+    if resume and out.exists():
+        try:
+            prev = json.loads(out.read_text())
+        except (OSError, json.JSONDecodeError):
+            prev = {}
+        old, new = prev.get("policy_fingerprint"), header.get("policy_fingerprint")
+        if old and new and old != new:
+            raise ResumeMismatch(
+                f"{out} holds episodes of policy {prev.get('policy')!r} with fingerprint "
+                f"{old[:12]}..., the policy now served has {new[:12]}... (other weights, "
+                f"knowledge base or normalisers): resume against the bundle that made them, or "
+                f"write to another --out")
+    records = read_records(jsonl) if resume else []
+    write_json_atomic(out, {**header, "complete": False, **summarize(records)})
+
+
 def write_json_atomic(path: Path, payload: dict) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")

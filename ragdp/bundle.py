@@ -15,6 +15,7 @@ bundle is assembled in a temporary sibling directory and renamed into place.
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import os
 import shutil
@@ -217,11 +218,26 @@ def load_bundle(path: str | Path, device: str | torch.device = "cpu",
                               f"{spec.name!r}: {str(e).splitlines()[0]}") from None
         built[spec.name] = Policy(spec, manifest.observation, manifest.horizons,
                                   manifest.action_dim, obs_norm, action_norm, net, kb,
-                                  manifest.task, device, quat)
+                                  manifest.task, device, quat,
+                                  fingerprint=policy_fingerprint(manifest, spec))
     if policies is not None and set(policies) - set(built):
         raise BundleError(f"{path}: no policy named {sorted(set(policies) - set(built))}; "
                           f"it has {[p.name for p in manifest.policies]}")
     return Bundle(path, manifest, built, kb)
+
+
+def policy_fingerprint(manifest: Manifest, spec: PolicySpec) -> str:
+    """sha256 over what decides a policy's actions for a request: its weights file, network and
+    noise settings, the knowledge base files, normalisers, observation layout and horizons (not
+    its name, defaults or provenance). Results recorded with one fingerprint are comparable
+    (and resumable) only with the same fingerprint."""
+    kb = {k: v for k, v in sorted(manifest.files.items()) if k.startswith(f"{KB_DIR}/")}
+    ident = {"weights": manifest.files.get(spec.weights), "network": spec.network,
+             "noise": spec.noise, "knowledge_base": kb, "normalizers": manifest.normalizers,
+             "observation": manifest.observation.model_dump(mode="json"),
+             "horizons": manifest.horizons.model_dump(mode="json"),
+             "action_dim": manifest.action_dim}
+    return hashlib.sha256(json.dumps(ident, sort_keys=True).encode()).hexdigest()
 
 
 def manifest_quat(manifest: Manifest) -> QuaternionCanonicalizer | None:

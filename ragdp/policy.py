@@ -43,8 +43,9 @@ class Policy:
                  action_dim: int, obs_norm: Normalizer, action_norm: Normalizer,
                  net: ConditionalUnet1D, kb: KnowledgeBase | None, task: str,
                  device: torch.device | str = "cpu",
-                 quat: QuaternionCanonicalizer | None = None):
+                 quat: QuaternionCanonicalizer | None = None, fingerprint: str = ""):
         self.spec, self.observation, self.horizons = spec, observation, horizons
+        self.fingerprint = fingerprint  # ragdp.bundle.policy_fingerprint, "" when not loaded from one
         self.action_dim, self.task = action_dim, task
         self.obs_norm, self.action_norm, self.quat = obs_norm, action_norm, quat
         self.device = torch.device(device)
@@ -74,6 +75,7 @@ class Policy:
             "defaults": {"sampler": d.sampler, "num_steps": d.num_steps,
                          "leap_ratio": d.leap_ratio},
             "knowledge_base_entries": len(self.kb) if self.kb is not None else 0,
+            "fingerprint": self.fingerprint,
         }
 
     # -- requests -----------------------------------------------------------------------------

@@ -77,7 +77,8 @@ def policy_info(d: dict) -> pb.PolicyInfo:
         action_dim=d["action_dim"], n_obs_steps=d["n_obs_steps"], horizon=d["horizon"],
         n_action_steps=d["n_action_steps"], samplers=d["samplers"], max_steps=d["max_steps"],
         defaults=pb.SamplerDefaults(**d["defaults"]),
-        knowledge_base_entries=d["knowledge_base_entries"], bundle=d["bundle"])
+        knowledge_base_entries=d["knowledge_base_entries"], bundle=d["bundle"],
+        fingerprint=d["fingerprint"])
 
 
 def inherit(first: ActInput, inp: ActInput, index: int) -> ActInput:

@@ -89,6 +89,9 @@ class PolicyInfo(BaseModel):
     max_steps: int
     defaults: SamplerDefaults
     knowledge_base_entries: int
+    fingerprint: str = Field(description="sha256 over the weights, knowledge base, normalisers "
+                             "and settings that decide the actions; equal fingerprints, same "
+                             "actions for the same request and seed.")
 
 
 class PolicyList(BaseModel):

@@ -97,6 +97,25 @@ def test_rollout_is_reproducible_for_the_same_seeds(server, tmp_path):
     assert run("a", 1) == run("b", 2)
 
 
+def test_resume_refuses_episodes_of_another_policy(server, tmp_path):
+    out = tmp_path / "f.json"
+    args = ["--task", "square_ph", "--server", server.http, "--policy", "square_ph-edm",
+            "--sampler", "dpmpp", "--num-steps", 2, "--episodes", 2, "--num-envs", 1,
+            "--horizon", 8, "--out", out]
+    rollout(*args)
+    s = json.loads(out.read_text())
+    assert len(s["policy_fingerprint"]) == 64
+    episodes = out.with_suffix(".jsonl").read_text()
+    # as if another bundle (other weights) had made these episodes
+    out.write_text(json.dumps({**s, "policy_fingerprint": "f" * 64}))
+    r = rollout(*args, "--resume", check=False)
+    assert r.returncode == 2 and "fingerprint ffffffffffff" in r.stderr
+    assert out.with_suffix(".jsonl").read_text() == episodes      # nothing lost
+    out.write_text(json.dumps(s))                                  # the same policy: resumes
+    rollout(*args, "--episodes", 3, "--resume")
+    assert json.loads(out.read_text())["episodes"] == 3
+
+
 def test_bad_request_fails_fast_with_a_message(server, tmp_path):
     r = rollout("--task", "square_ph", "--server", server.http, "--policy", "square_ph-ddpm",
                 "--sampler", "heun", "--episodes", 1, "--out", tmp_path / "x.json", check=False)

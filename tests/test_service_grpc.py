@@ -43,6 +43,7 @@ def test_list_policies(grpc_stub):
         ("ve", 23, 7, 2, 16, 8)
     assert list(p.observation_keys) == KEYS and dict(p.observation_dims)["object"] == 14
     assert "ragdp-ve" in p.samplers and p.defaults.sampler
+    assert len(p.fingerprint) == 64 and p.fingerprint != by_name[DDPM].fingerprint
 
 
 def test_act_flat_and_keyed_match_http(server, grpc_stub, wins):

@@ -38,6 +38,7 @@ def test_policies_listing(client):
     assert edm["observation_keys"] == KEYS and edm["obs_dim"] == 23 and edm["action_dim"] == 7
     assert set(edm["samplers"]) == {"euler", "heun", "dpmpp", "ragdp-vp", "ragdp-ve"}
     assert set(by_name[DDPM]["samplers"]) == {"ddpm", "ddim", "dpmpp", "ragdp-vp"}
+    assert len(edm["fingerprint"]) == 64 and edm["fingerprint"] != by_name[DDPM]["fingerprint"]
 
 
 @pytest.mark.parametrize("policy,sampler", [

@@ -138,6 +138,24 @@ def test_float16_weights_halve_the_files_and_barely_move_the_actions(trained, sq
     rb = b.act(obs, b.plan("dpmpp", 10), [3, 4]).actions
     np.testing.assert_allclose(ra, rb, atol=2e-2)
     assert not np.array_equal(ra, rb)
+    # other weights, other fingerprint; the same files loaded again, the same one
+    assert len(a.fingerprint) == 64 and a.fingerprint != b.fingerprint
+    assert load_bundle(trained["edm"]).policies["edm"].fingerprint == a.fingerprint
+
+
+def test_fingerprint_covers_the_normalisers_and_knowledge_base_not_the_name(trained):
+    from ragdp.bundle import policy_fingerprint, read_manifest
+    m = read_manifest(trained["edm"])
+    spec = m.policies[0]
+    fp = policy_fingerprint(m, spec)
+    renamed = spec.model_copy(update={"name": "other", "provenance": {"note": "x"}})
+    assert policy_fingerprint(m, renamed) == fp
+    obs = {**m.normalizers["obs"], "scale": [2 * v for v in m.normalizers["obs"]["scale"]]}
+    moved = m.model_copy(update={"normalizers": {**m.normalizers, "obs": obs}})
+    assert policy_fingerprint(moved, spec) != fp
+    kb_file = next(k for k in m.files if k.startswith("kb/"))
+    other_kb = m.model_copy(update={"files": {**m.files, kb_file: "0" * 64}})
+    assert policy_fingerprint(other_kb, spec) != fp
 
 
 def _copy_with(src, dst, fn):

@@ -114,7 +114,7 @@ class SamplerDefaults(_message.Message):
     def __init__(self, sampler: _Optional[str] = ..., num_steps: _Optional[int] = ..., leap_ratio: _Optional[float] = ...) -> None: ...
 
 class PolicyInfo(_message.Message):
-    __slots__ = ("name", "task", "model", "observation_keys", "observation_dims", "obs_dim", "action_dim", "n_obs_steps", "horizon", "n_action_steps", "samplers", "max_steps", "defaults", "knowledge_base_entries", "bundle")
+    __slots__ = ("name", "task", "model", "observation_keys", "observation_dims", "obs_dim", "action_dim", "n_obs_steps", "horizon", "n_action_steps", "samplers", "max_steps", "defaults", "knowledge_base_entries", "bundle", "fingerprint")
     class ObservationDimsEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -137,6 +137,7 @@ class PolicyInfo(_message.Message):
     DEFAULTS_FIELD_NUMBER: _ClassVar[int]
     KNOWLEDGE_BASE_ENTRIES_FIELD_NUMBER: _ClassVar[int]
     BUNDLE_FIELD_NUMBER: _ClassVar[int]
+    FINGERPRINT_FIELD_NUMBER: _ClassVar[int]
     name: str
     task: str
     model: str
@@ -152,7 +153,8 @@ class PolicyInfo(_message.Message):
     defaults: SamplerDefaults
     knowledge_base_entries: int
     bundle: str
-    def __init__(self, name: _Optional[str] = ..., task: _Optional[str] = ..., model: _Optional[str] = ..., observation_keys: _Optional[_Iterable[str]] = ..., observation_dims: _Optional[_Mapping[str, int]] = ..., obs_dim: _Optional[int] = ..., action_dim: _Optional[int] = ..., n_obs_steps: _Optional[int] = ..., horizon: _Optional[int] = ..., n_action_steps: _Optional[int] = ..., samplers: _Optional[_Iterable[str]] = ..., max_steps: _Optional[int] = ..., defaults: _Optional[_Union[SamplerDefaults, _Mapping]] = ..., knowledge_base_entries: _Optional[int] = ..., bundle: _Optional[str] = ...) -> None: ...
+    fingerprint: str
+    def __init__(self, name: _Optional[str] = ..., task: _Optional[str] = ..., model: _Optional[str] = ..., observation_keys: _Optional[_Iterable[str]] = ..., observation_dims: _Optional[_Mapping[str, int]] = ..., obs_dim: _Optional[int] = ..., action_dim: _Optional[int] = ..., n_obs_steps: _Optional[int] = ..., horizon: _Optional[int] = ..., n_action_steps: _Optional[int] = ..., samplers: _Optional[_Iterable[str]] = ..., max_steps: _Optional[int] = ..., defaults: _Optional[_Union[SamplerDefaults, _Mapping]] = ..., knowledge_base_entries: _Optional[int] = ..., bundle: _Optional[str] = ..., fingerprint: _Optional[str] = ...) -> None: ...
 
 class ListPoliciesResponse(_message.Message):
     __slots__ = ("policies",)
