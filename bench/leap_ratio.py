@@ -21,7 +21,7 @@ def points(sweep: Path) -> tuple[list[dict], dict | None]:
     pts, base = [], None
     for p in sorted(sweep.glob("*.json")):
         d = json.loads(p.read_text()) if p.name != "grid.json" else {}
-        if "success_rate" not in d:
+        if "success_rate" not in d or d.get("complete") is False:
             continue
         if d.get("sampler") == "ragdp-ve":
             pts.append({"config": p.stem, "leap_ratio": d["leap_ratio"], "nfe": d["nfe_per_call"],

@@ -43,6 +43,15 @@ def point_path(out_dir: Path, run: Path, step: int, label: str) -> Path:
     return out_dir / f"{run.name}-step-{step}-{label}.json"
 
 
+def finished(path: Path) -> bool:
+    """A point's summary exists and says all its episodes ran (a killed evaluation leaves one
+    with "complete": false, resumed on the next pass)."""
+    try:
+        return bool(json.loads(path.read_text()).get("complete"))
+    except (OSError, json.JSONDecodeError):
+        return False
+
+
 def evaluate(snapshot: Path, path: Path, args) -> None:
     cmd = [sys.executable, "-m", "envs.evaluate", "--bundle", str(snapshot), "--task", args.task,
            "--sampler", args.sampler, "--episodes", str(args.episodes),
@@ -62,7 +71,7 @@ def collect(runs: list[Path], out_dir: Path, label: str, every: int) -> dict:
         points = []
         for step, snap in snapshots(run, every):
             path = point_path(out_dir, run, step, label)
-            if not path.exists():
+            if not finished(path):
                 continue
             r = json.loads(path.read_text())
             prov = json.loads((snap / "bundle.json").read_text())["policies"][0]["provenance"]
@@ -106,7 +115,7 @@ def main(argv: list[str] | None = None) -> None:
     args.results.mkdir(parents=True, exist_ok=True)
     while True:
         pending = [(run, step, snap) for run in args.run for step, snap in snapshots(run, args.every)
-                   if not point_path(args.results, run, step, label).exists()]
+                   if not finished(point_path(args.results, run, step, label))]
         for run, step, snap in pending:
             evaluate(snap, point_path(args.results, run, step, label), args)
         curves = collect(args.run, args.results, label, args.every)

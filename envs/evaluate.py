@@ -89,7 +89,8 @@ def evaluate(task: str, bundle: str, info: dict, factory, seeds: list[int], conf
         if out and not existed:
             out.unlink(missing_ok=True)
         raise
-    summary = {**header, **summarize(records)}
+    complete = len(records) == len(seeds) and all(r.error is None for r in records)
+    summary = {**header, "complete": complete, **summarize(records)}
     if out:
         write_json_atomic(out, summary)
     return summary

@@ -17,6 +17,12 @@ def _evaluate(*args):
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+def _evaluate_fails(*args):
+    return subprocess.run([sys.executable, "-m", "envs.evaluate", "--no-progress",
+                           *map(str, args)], check=False, capture_output=True, text=True,
+                          timeout=600)
+
+
 def test_executing_retrieved_chunks_on_demo_seeds_succeeds(tiny_bundle, square_demos, tmp_path):
     with h5py.File(square_demos) as f:
         seeds = sorted(int(f[f"data/{n.decode()}"].attrs["seed"]) for n in f["mask/train"][:])
@@ -43,11 +49,18 @@ def test_evaluator_writes_summary_and_episode_lines_and_resumes(tiny_bundle, tmp
     assert sorted(r["seed"] for r in lines) == [100000, 100001]
     assert all(r["length"] == 16 and r["calls"] == 2 for r in lines)   # T_a = 8
     assert s["episodes"] == 2 and s["errors"] == 0 and s["nfe_per_call"] == 3
-    assert json.loads(out.read_text())["episodes"] == 2
+    assert json.loads(out.read_text())["episodes"] == 2 and s["complete"]
+    from ragdp.bundle import load_bundle
+    assert s["policy_fingerprint"] == load_bundle(tiny_bundle).policies["edm"].fingerprint
     s = _evaluate(*args, "--episodes", 3, "--resume")
     lines = [json.loads(x) for x in out.with_suffix(".jsonl").read_text().splitlines()]
     assert sorted(r["seed"] for r in lines) == [100000, 100001, 100002]   # only one new
     assert s["episodes"] == 3
+    # episodes of another policy (the DDPM one) are not continued with this one
+    other = _evaluate_fails(*[("ddpm" if a == "edm" else a) for a in args], "--episodes", 4,
+                            "--resume")
+    assert other.returncode == 1 and "fingerprint" in other.stderr.splitlines()[-1]
+    assert len(out.with_suffix(".jsonl").read_text().splitlines()) == 3
 
 
 def test_summary_counts_errors_apart_and_wilson_matches_closed_form():
