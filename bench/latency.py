@@ -8,6 +8,8 @@ runs the simulators, so they move with whatever else runs there. This measures t
 alone: `Policy.act` at batch 1 with `--threads` torch threads (the server's default is 1), on
 observation windows of the bundle's own knowledge base (its keys mapped back through the
 embedding normaliser, so retrieval does the same work as in an episode), seeds 0.. per call.
+The configurations are timed in rounds, one call of each per round, so that a slow spell of a
+shared machine falls on all of them alike.
 Configurations whose policy or sampler the bundle lacks are skipped when the grid marks them
 optional (the `ctm` rows without a student), as the sweep does (the same `resolve`). Per configuration: NFE, p10 / median /
 p90 ms per call and the median per executed action (ms / T_a).
@@ -39,21 +41,30 @@ def observation_windows(policy: Policy, n: int) -> np.ndarray:
     return np.asarray(kb.embed.unnormalize(keys), dtype=np.float32)
 
 
-def time_config(policy: Policy, config: dict, obs: np.ndarray, warmup: int = 2) -> dict:
-    plan = policy.plan(config["sampler"], config.get("num_steps"), config.get("leap_ratio"),
-                       config.get("base"))
-    times, nfe = [], None
-    for i in range(-warmup, len(obs)):
-        t = time.perf_counter()
-        r = policy.act(obs[i % len(obs)][None], plan, [max(i, 0)])
-        if i >= 0:
-            times.append((time.perf_counter() - t) * 1e3)
-        nfe = r.nfe
-    p10, p50, p90 = np.percentile(times, [10, 50, 90])
-    return {"name": config["name"], "policy": policy.name, "sampler": plan.sampler,
-            "num_steps": plan.num_steps, "leap_ratio": plan.leap_ratio, "nfe": nfe,
-            "calls": len(times), "p10_ms": p10, "median_ms": p50, "p90_ms": p90,
-            "median_ms_per_action": p50 / policy.horizons.n_action_steps}
+def time_configs(policies: list[Policy], configs: list[dict], obs: list[np.ndarray],
+                 calls: int, warmup: int = 2) -> list[dict]:
+    """Time every configuration in rounds (one call of each per round, `warmup` rounds not
+    counted), so that a slow spell of a shared machine lands on all of them alike."""
+    plans = [p.plan(c["sampler"], c.get("num_steps"), c.get("leap_ratio"), c.get("base"))
+             for p, c in zip(policies, configs)]
+    times: list[list[float]] = [[] for _ in configs]
+    nfe: list[int | None] = [None] * len(configs)
+    for i in range(-warmup, calls):
+        for k, (policy, plan) in enumerate(zip(policies, plans)):
+            window = obs[k][max(i, 0) % len(obs[k])][None]
+            t = time.perf_counter()
+            r = policy.act(window, plan, [max(i, 0)])
+            if i >= 0:
+                times[k].append((time.perf_counter() - t) * 1e3)
+            nfe[k] = r.nfe
+    rows = []
+    for c, policy, plan, ts, n in zip(configs, policies, plans, times, nfe):
+        p10, p50, p90 = np.percentile(ts, [10, 50, 90])
+        rows.append({"name": c["name"], "policy": policy.name, "sampler": plan.sampler,
+                     "num_steps": plan.num_steps, "leap_ratio": plan.leap_ratio, "nfe": n,
+                     "calls": len(ts), "p10_ms": p10, "median_ms": p50, "p90_ms": p90,
+                     "median_ms_per_action": p50 / policy.horizons.n_action_steps})
+    return rows
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -70,12 +81,12 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(args.threads)
     bundle = load_bundle(args.bundle)
     task = bundle.manifest.task
-    rows = []
     offered = {name: {"samplers": p.samplers} for name, p in bundle.policies.items()}
-    for c in resolve(load_grid(args.grid), task, offered):
-        policy = bundle.policies[c["policy"]]
-        row = time_config(policy, c, observation_windows(policy, args.calls))
-        rows.append(row)
+    configs = resolve(load_grid(args.grid), task, offered)
+    policies = [bundle.policies[c["policy"]] for c in configs]
+    rows = time_configs(policies, configs, [observation_windows(p, args.calls) for p in policies],
+                        args.calls)
+    for row in rows:
         print(f"{row['name']:<22} NFE {row['nfe']:>3}  median {row['median_ms']:8.1f} ms/call  "
               f"{row['median_ms_per_action']:6.2f} ms/action", file=sys.stderr)
     out = args.out or Path("bench/results") / f"latency-{task}.json"
