@@ -147,7 +147,7 @@ def rollout(task: str, server: str, params: ActParams, episodes: int, seed: int,
         try:
             begin_run(out, header, resume)
         except ResumeMismatch as e:
-            raise SystemExit(f"error: {e}") from None
+            raise SystemExit(str(e)) from None
     interrupted = False
     try:
         records = run_episodes(task, seeds, factory, n_obs_steps=int(policy["n_obs_steps"]),

@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import Any
 
 from envs.base import EVAL_SEED_START
+from envs.runner import ResumeMismatch, check_same_policy
 from envs.tasks import task_names
 
 from .rollout import rollout
@@ -198,12 +199,10 @@ def main(argv: list[str] | None = None) -> int:
         path = out / f"{c['name']}.json"
         if path.exists():
             prev = json.loads(path.read_text())
-            fp, now = prev.get("policy_fingerprint"), offered[c["policy"]].get("fingerprint")
-            if fp and now and fp != now:
-                raise SystemExit(f"{path} was measured on policy {c['policy']!r} with "
-                                 f"fingerprint {fp[:12]}..., the server's has {now[:12]}... "
-                                 f"(other weights, knowledge base or normalisers): serve the "
-                                 f"bundle that made it, or sweep into another --out")
+            try:
+                check_same_policy(path, prev, offered[c["policy"]].get("fingerprint"))
+            except ResumeMismatch as e:
+                raise SystemExit(str(e)) from None
             if prev.get("complete") and prev["episodes"] == args.episodes:
                 results[c["name"]] = prev
                 print(f"[{i}/{len(configs)}] {c['name']}: done earlier", file=sys.stderr)

@@ -136,11 +136,22 @@ class ResumeMismatch(ValueError):
     """Recorded episodes came from another policy than the one about to continue them."""
 
 
+def check_same_policy(path: Path, prev: dict, fingerprint: str | None) -> None:
+    """Raise ResumeMismatch when the summary `prev` (read from `path`) was recorded with another
+    policy fingerprint than `fingerprint`; summaries from before fingerprints existed pass."""
+    old = prev.get("policy_fingerprint")
+    if old and fingerprint and old != fingerprint:
+        raise ResumeMismatch(
+            f"{path} holds episodes of policy {prev.get('policy')!r} with fingerprint "
+            f"{old[:12]}..., the policy now served has {fingerprint[:12]}... (other weights, "
+            f"knowledge base or normalisers): resume against the bundle that made them, or "
+            f"write to another --out")
+
+
 def begin_run(out: Path, header: dict, resume: bool) -> None:
-    """Before a run's episodes: refuse to resume episodes that another policy produced (the
-    `policy_fingerprint` in out's summary), then write out's summary at once, so that even a
-    killed run's episodes say which policy made them. Summaries from before fingerprints
-    existed carry none and are resumed as they are."""
+    """Before a run's episodes: refuse to resume episodes that another policy produced
+    (`check_same_policy`), then write out's summary at once, so that even a killed run's
+    episodes say which policy made them."""
     from .episode import summarize
     jsonl = out.with_suffix(".jsonl")
     if resume and out.exists():
@@ -148,13 +159,7 @@ def begin_run(out: Path, header: dict, resume: bool) -> None:
             prev = json.loads(out.read_text())
         except (OSError, json.JSONDecodeError):
             prev = {}
-        old, new = prev.get("policy_fingerprint"), header.get("policy_fingerprint")
-        if old and new and old != new:
-            raise ResumeMismatch(
-                f"{out} holds episodes of policy {prev.get('policy')!r} with fingerprint "
-                f"{old[:12]}..., the policy now served has {new[:12]}... (other weights, "
-                f"knowledge base or normalisers): resume against the bundle that made them, or "
-                f"write to another --out")
+        check_same_policy(out, prev, header.get("policy_fingerprint"))
     records = read_records(jsonl) if resume else []
     write_json_atomic(out, {**header, "complete": False, **summarize(records)})
 

@@ -241,3 +241,11 @@ def test_sweep_runs_a_custom_grid_resumes_and_writes_table_and_plots(server, tmp
     again = subprocess.run(list(map(str, args)), cwd=ROOT, check=True, capture_output=True,
                            text=True, timeout=600)
     assert again.stderr.count("done earlier") == 3
+    # a finished row recorded with another policy fingerprint is neither reused nor redone
+    fast = out / "fast.json"
+    recorded = json.loads(fast.read_text())
+    fast.write_text(json.dumps({**recorded, "policy_fingerprint": "e" * 64}))
+    other = subprocess.run(list(map(str, args)), cwd=ROOT, capture_output=True, text=True,
+                           timeout=600)
+    assert other.returncode != 0 and "fingerprint eeeeeeeeeeee" in other.stderr
+    assert json.loads(fast.read_text())["episodes"] == 2
