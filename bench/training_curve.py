@@ -43,13 +43,14 @@ def point_path(out_dir: Path, run: Path, step: int, label: str) -> Path:
     return out_dir / f"{run.name}-step-{step}-{label}.json"
 
 
-def finished(path: Path) -> bool:
-    """A point's summary exists and says all its episodes ran (a killed evaluation leaves one
-    with "complete": false, resumed on the next pass)."""
+def finished(path: Path) -> dict | None:
+    """A point's summary when it exists and says all its episodes ran (a killed evaluation
+    leaves one with "complete": false, resumed on the next pass), else None."""
     try:
-        return bool(json.loads(path.read_text()).get("complete"))
+        r = json.loads(path.read_text())
     except (OSError, json.JSONDecodeError):
-        return False
+        return None
+    return r if r.get("complete") else None
 
 
 def evaluate(snapshot: Path, path: Path, args) -> None:
@@ -71,9 +72,9 @@ def collect(runs: list[Path], out_dir: Path, label: str, every: int) -> dict:
         points = []
         for step, snap in snapshots(run, every):
             path = point_path(out_dir, run, step, label)
-            if not finished(path):
+            r = finished(path)
+            if r is None:
                 continue
-            r = json.loads(path.read_text())
             prov = json.loads((snap / "bundle.json").read_text())["policies"][0]["provenance"]
             points.append({"step": step, "training_time_s": prov.get("training_time_s"),
                            "final_loss": prov.get("final_loss"),

@@ -24,9 +24,15 @@ from pathlib import Path
 from typing import Any
 
 from envs.base import EVAL_SEED_START
-from envs.episode import Chunk, call_seed, summarize
-from envs.runner import (ResumeMismatch, WorkerSetupError, begin_run, run_episodes,
-                         write_json_atomic)
+from envs.episode import Chunk, call_seed
+from envs.runner import (
+    ResumeMismatch,
+    WorkerSetupError,
+    begin_run,
+    run_episodes,
+    run_summary,
+    write_json_atomic,
+)
 from envs.tasks import get_task, task_names
 
 from .transport import ActParams, RequestRejected, RetryPolicy, ServerUnavailable, connect
@@ -162,8 +168,7 @@ def rollout(task: str, server: str, params: ActParams, episodes: int, seed: int,
     for key in ("num_steps", "leap_ratio", "sampler"):
         if header[key] is None and key in used:
             header[key] = used[key]
-    summary = {**header, "complete": not interrupted and len(records) == episodes
-               and all(r.error is None for r in records), **summarize(records)}
+    summary = run_summary(header, records, episodes, interrupted)
     if out:
         write_json_atomic(out, summary)
     if interrupted:

@@ -18,8 +18,15 @@ import sys
 from pathlib import Path
 
 from .base import EVAL_SEED_START
-from .episode import Chunk, call_seed, summarize
-from .runner import ResumeMismatch, WorkerSetupError, begin_run, run_episodes, write_json_atomic
+from .episode import Chunk, call_seed
+from .runner import (
+    ResumeMismatch,
+    WorkerSetupError,
+    begin_run,
+    run_episodes,
+    run_summary,
+    write_json_atomic,
+)
 
 
 class InProcessPolicy:
@@ -89,8 +96,7 @@ def evaluate(task: str, bundle: str, info: dict, factory, seeds: list[int], conf
         if out and not existed:
             out.unlink(missing_ok=True)
         raise
-    complete = len(records) == len(seeds) and all(r.error is None for r in records)
-    summary = {**header, "complete": complete, **summarize(records)}
+    summary = run_summary(header, records, len(seeds))
     if out:
         write_json_atomic(out, summary)
     return summary

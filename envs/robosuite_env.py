@@ -38,7 +38,6 @@ OBJECT_OBS_KEYS: dict[str, tuple[str, ...]] = {
 }
 
 
-
 def _grasped(objects: str, index: str | None = None):
     """Milestone: the gripper holds the env's object `objects` (or `objects[index]`)."""
     def check(raw) -> bool:

@@ -20,7 +20,7 @@ from typing import Any, Callable
 
 from tqdm import tqdm
 
-from .episode import ActFn, EpisodeRecord, run_episode
+from .episode import ActFn, EpisodeRecord, run_episode, summarize
 
 _WORKER: dict[str, Any] = {}
 
@@ -152,7 +152,6 @@ def begin_run(out: Path, header: dict, resume: bool) -> None:
     """Before a run's episodes: refuse to resume episodes that another policy produced
     (`check_same_policy`), then write out's summary at once, so that even a killed run's
     episodes say which policy made them."""
-    from .episode import summarize
     jsonl = out.with_suffix(".jsonl")
     if resume and out.exists():
         try:
@@ -162,6 +161,14 @@ def begin_run(out: Path, header: dict, resume: bool) -> None:
         check_same_policy(out, prev, header.get("policy_fingerprint"))
     records = read_records(jsonl) if resume else []
     write_json_atomic(out, {**header, "complete": False, **summarize(records)})
+
+
+def run_summary(header: dict, records: list[EpisodeRecord], n_seeds: int,
+                interrupted: bool = False) -> dict:
+    """A run's summary: `header`, whether every seed finished without error, the statistics."""
+    complete = (not interrupted and len(records) == n_seeds
+                and all(r.error is None for r in records))
+    return {**header, "complete": complete, **summarize(records)}
 
 
 def write_json_atomic(path: Path, payload: dict) -> None:
