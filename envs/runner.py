@@ -3,8 +3,8 @@ each worker) and `client.rollout` (policy behind the network).
 
 Each worker builds its environment and its act-function once (from a picklable factory) and
 runs `envs.episode.run_episode` per seed. Finished episodes are appended to a JSON-lines file
-as they end, so an interrupted run keeps them, and `resume` skips the seeds already finished there (errored ones run again). An
-episode whose act-function keeps failing is recorded with `error` set, never as a success.
+as they end (`RecordSink`), so an interrupted run keeps them, and `resume` skips the seeds
+already finished there (errored ones run again). An episode whose act-function keeps failing is recorded with `error` set, never as a success.
 """
 
 from __future__ import annotations
@@ -71,6 +71,52 @@ def read_records(path: Path) -> list[EpisodeRecord]:
     return list(by_seed.values())
 
 
+class RecordSink:
+    """Appends episode records to a JSON-lines file, each one fsynced as it ends.
+
+    The file is opened per record and its (inode, size) checked against what this run last
+    wrote: when something replaced or truncated it under the run (an editor, a `git checkout`
+    or `git stash` of a results folder), it is rewritten atomically with the records held in
+    memory merged over what is there now, so no finished episode is lost to a stale handle."""
+
+    def __init__(self, path: Path, records: list[EpisodeRecord]):
+        self.path = path
+        self.records = {r.seed: r for r in records}
+        self._written: tuple[int, int] | None = self._stat()
+
+    def _stat(self) -> tuple[int, int] | None:
+        try:
+            st = os.stat(self.path)
+        except FileNotFoundError:
+            return None
+        return st.st_ino, st.st_size
+
+    def add(self, rec: EpisodeRecord) -> None:
+        self.records[rec.seed] = rec
+        if self._stat() != self._written:
+            self.sync()
+            return
+        with open(self.path, "a") as f:
+            f.write(json.dumps(rec.to_json()) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+        self._written = self._stat()
+
+    def sync(self) -> None:
+        """Make the file hold every record of this run: rewrite it if it changed under us."""
+        if self._stat() == self._written and self._written is not None:
+            return
+        merged = {r.seed: r for r in read_records(self.path)} | self.records
+        tmp = self.path.with_name(self.path.name + ".tmp")
+        with open(tmp, "w") as f:
+            for r in merged.values():
+                f.write(json.dumps(r.to_json()) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, self.path)
+        self._written = self._stat()
+
+
 def run_episodes(task: str, seeds: list[int], make_act: Callable[[], ActFn], *,
                  n_obs_steps: int, n_action_steps: int, workers: int = 1,
                  horizon: int | None = None, jsonl: Path | None = None, resume: bool = False,
@@ -88,7 +134,7 @@ def run_episodes(task: str, seeds: list[int], make_act: Callable[[], ActFn], *,
     todo = [s for s in seeds if s not in finished]
     bar = tqdm(total=len(seeds), initial=len(finished), desc=desc, disable=not progress,
                dynamic_ncols=True)
-    sink = open(jsonl, "a") if jsonl is not None else None
+    sink = RecordSink(jsonl, done) if jsonl is not None else None
     ctx = mp.get_context("spawn")
     pool = ProcessPoolExecutor(max_workers=max(1, min(workers, len(todo) or 1)), mp_context=ctx,
                                initializer=_init_worker, initargs=(task, make_act))
@@ -107,9 +153,7 @@ def run_episodes(task: str, seeds: list[int], make_act: Callable[[], ActFn], *,
                 rec = EpisodeRecord(**result)
                 done.append(rec)
                 if sink is not None:
-                    sink.write(json.dumps(rec.to_json()) + "\n")
-                    sink.flush()
-                    os.fsync(sink.fileno())
+                    sink.add(rec)
                 bar.update(1)
                 k = sum(r.success for r in done if r.error is None)
                 n = sum(r.error is None for r in done)
@@ -126,8 +170,8 @@ def run_episodes(task: str, seeds: list[int], make_act: Callable[[], ActFn], *,
     finally:
         pool.shutdown(wait=False, cancel_futures=True)
         bar.close()
-        if sink is not None:
-            sink.close()
+        if sink is not None and sink.records:
+            sink.sync()
     order = {s: i for i, s in enumerate(seeds)}
     return sorted(done, key=lambda r: order.get(r.seed, -1))
 

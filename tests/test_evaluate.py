@@ -9,6 +9,7 @@ import sys
 import h5py
 
 from envs.episode import EpisodeRecord, summarize, wilson_interval
+from envs.runner import RecordSink, read_records
 
 
 def _evaluate(*args):
@@ -61,6 +62,43 @@ def test_evaluator_writes_summary_and_episode_lines_and_resumes(tiny_bundle, tmp
                             "--resume")
     assert other.returncode == 1 and "fingerprint" in other.stderr.splitlines()[-1]
     assert len(out.with_suffix(".jsonl").read_text().splitlines()) == 3
+
+
+def _rec(seed, success=True):
+    return EpisodeRecord(seed=seed, success=success, length=10, score={"success": float(success)},
+                         calls=1, call_ms=[1.0], call_info=[{}], wall_s=0.1)
+
+
+def test_record_sink_keeps_every_episode_when_the_file_is_replaced_under_the_run(tmp_path):
+    path = tmp_path / "row.jsonl"
+    sink = RecordSink(path, [])
+    sink.add(_rec(1))
+    stale = path.read_text()                      # what a checkout would put back
+    sink.add(_rec(2))
+    tmp = tmp_path / "other"
+    tmp.write_text(stale)
+    tmp.replace(path)                             # new inode, one record
+    sink.add(_rec(3, success=False))
+    assert sorted(r.seed for r in read_records(path)) == [1, 2, 3]
+    path.write_text("")                           # truncated in place, same inode
+    sink.add(_rec(4))
+    assert sorted(r.seed for r in read_records(path)) == [1, 2, 3, 4]
+    path.unlink()                                 # removed after the last episode
+    sink.sync()
+    assert {r.seed: r.success for r in read_records(path)} == {1: True, 2: True, 3: False,
+                                                                4: True}
+
+
+def test_record_sink_appends_and_keeps_what_another_writer_added(tmp_path):
+    path = tmp_path / "row.jsonl"
+    sink = RecordSink(path, [])
+    sink.add(_rec(1))
+    lines = path.read_text().splitlines()
+    assert len(lines) == 1 and json.loads(lines[0])["seed"] == 1
+    with open(path, "a") as f:                    # an unrelated record appended by someone else
+        f.write(json.dumps(_rec(9).to_json()) + "\n")
+    sink.add(_rec(2))
+    assert sorted(r.seed for r in read_records(path)) == [1, 2, 9]
 
 
 def test_summary_counts_errors_apart_and_wilson_matches_closed_form():
