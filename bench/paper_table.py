@@ -3,9 +3,11 @@
     python -m bench.paper_table docs/sweeps/square_ph [docs/sweeps/square_mh ...] \
         [--out bench/results/paper_table.json]
 
-For every method (base model) and speed-up x4 / x10 / x20 it prints success, its 95 % Wilson
-interval and the recovery rate (success / the base sampler's success) per task, the average
-over the tasks given, and the paper's average recovery rate beside it. Configurations a sweep
+It prints two tables: for every method (base model) and speed-up x4 / x10 / x20 the recovery
+rate (success / the base sampler's success) averaged over the tasks given, beside the paper's
+average; then, per task, the recovery with the success and its 95 % Wilson interval. A task
+whose base succeeded in no episode has no recovery rate; the average then says over how many
+tasks it was taken. Configurations a sweep
 did not run, or did not finish (a summary with `"complete": false`, e.g. an interrupted
 configuration), are shown as "-" and named on stderr.
 """
@@ -72,6 +74,22 @@ def pct(v: float | None) -> str:
     return "-" if v is None else f"{100 * v:.0f}%"
 
 
+def mean_recovery(per_task: dict[str, dict], method: str, sp: str) -> tuple[float | None, int, int]:
+    """(mean recovery over the tasks where it is defined, how many those are, how many tasks);
+    None when a task lacks the cell (not run) or no task has a base success to divide by."""
+    cs = [per_task[t][method].get(sp) for t in per_task]
+    if any(c is None for c in cs):
+        return None, 0, len(cs)
+    recs = [c["recovery"] for c in cs if c["recovery"] is not None]
+    return (sum(recs) / len(recs) if recs else None), len(recs), len(cs)
+
+
+def cell_text(c: dict | None) -> str:
+    if c is None:
+        return "-"
+    return f"{pct(c['recovery'])} ({pct(c['success'])} [{pct(c['ci95'][0])}, {pct(c['ci95'][1])}])"
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(prog="python -m bench.paper_table", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -81,27 +99,25 @@ def main(argv: list[str] | None = None) -> None:
     loaded = {s.name: load(s) for s in args.sweeps}
     per_task = {t: cells(r) for t, r in loaded.items()}
     bases = {t: {b: r.get(b) for b in ("ddpm-100", "edm-dpmpp-40")} for t, r in loaded.items()}
-    lines = ["| method (base) | " + " | ".join(
-        f"{sp} {t}" for sp in SPEEDUPS for t in per_task) +
-        (" | " + " | ".join(f"{sp} mean recovery" for sp in SPEEDUPS) if len(per_task) > 1 else "")
-        + " | " + " | ".join(f"{sp} paper" for sp in SPEEDUPS) + " |"]
-    ncols = len(SPEEDUPS) * len(per_task) + (len(SPEEDUPS) if len(per_task) > 1 else 0) + len(SPEEDUPS)
-    lines.append("|---" * (ncols + 1) + "|")
+    means: dict[str, dict[str, dict]] = {}
+    lines = ["| method (base) | " + " | ".join(f"{sp} mean recovery | {sp} paper" for sp in SPEEDUPS)
+             + " |", "|---" * (1 + 2 * len(SPEEDUPS)) + "|"]
     for method in METHODS:
         row = [method]
-        for sp in SPEEDUPS:
-            for t in per_task:
-                c = per_task[t][method].get(sp)
-                row.append("-" if c is None else
-                           f"{pct(c['recovery'])} ({pct(c['success'])} [{pct(c['ci95'][0])}, "
-                           f"{pct(c['ci95'][1])}])")
-        if len(per_task) > 1:
-            for sp in SPEEDUPS:
-                recs = [per_task[t][method][sp]["recovery"] for t in per_task
-                        if sp in per_task[t][method] and per_task[t][method][sp]["recovery"] is not None]
-                row.append(pct(sum(recs) / len(recs)) if len(recs) == len(per_task) else "-")
-        row += [pct(v) for v in PAPER[method]]
+        means[method] = {}
+        for sp, paper in zip(SPEEDUPS, PAPER[method]):
+            m, k, n = mean_recovery(per_task, method, sp)
+            means[method][sp] = {"recovery": m, "tasks": k, "of": n}
+            row += [pct(m) + (f" ({k} of {n} tasks)" if m is not None and k < n else ""),
+                    pct(paper)]
         lines.append("| " + " | ".join(row) + " |")
+    lines += ["", "| task | method (base) | " + " | ".join(SPEEDUPS) + " |",
+              "|---" * (2 + len(SPEEDUPS)) + "|"]
+    for t in per_task:
+        for method in METHODS:
+            lines.append(f"| {t} | {method} | "
+                         + " | ".join(cell_text(per_task[t][method].get(sp)) for sp in SPEEDUPS)
+                         + " |")
     for t, b in bases.items():
         for name, r in b.items():
             if r:
@@ -111,7 +127,8 @@ def main(argv: list[str] | None = None) -> None:
     print(text)
     if args.out:
         from envs.runner import write_json_atomic
-        write_json_atomic(args.out, {"tasks": per_task, "bases": bases, "paper": PAPER})
+        write_json_atomic(args.out, {"tasks": per_task, "mean": means, "bases": bases,
+                                     "paper": PAPER})
 
 
 if __name__ == "__main__":

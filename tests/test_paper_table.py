@@ -34,3 +34,22 @@ def test_recovery_and_incomplete_configs(tmp_path, capsys):
     assert "edm-dpmpp-2.json: not complete (20 episodes)" in captured.err
     ve_row = next(line for line in captured.out.splitlines() if line.startswith("| RAGDP-VE"))
     assert "| 88% |" in ve_row          # mean recovery over the two tasks: (75 % + 100 %) / 2
+
+
+def test_a_base_without_success_leaves_its_task_out_of_the_mean_and_says_so(tmp_path, capsys):
+    a, b = tmp_path / "task_a", tmp_path / "task_b"
+    for d in (a, b):
+        d.mkdir()
+    _summary(a / "ddpm-100.json", 20)
+    _summary(a / "ddpm-dpmpp-5.json", 10)
+    _summary(b / "ddpm-100.json", 0)
+    _summary(b / "ddpm-dpmpp-5.json", 3)
+    out = tmp_path / "table.json"
+    paper_table.main([str(a), str(b), "--out", str(out)])
+    table = json.loads(out.read_text())
+    assert table["tasks"]["task_b"]["DPM++ (DDPM-100)"]["x20"]["recovery"] is None
+    assert table["mean"]["DPM++ (DDPM-100)"]["x20"] == {"recovery": 0.5, "tasks": 1, "of": 2}
+    assert table["mean"]["DPM++ (DDPM-100)"]["x10"]["recovery"] is None       # not run
+    row = next(line for line in capsys.readouterr().out.splitlines()
+               if line.startswith("| DPM++ (DDPM-100)"))
+    assert "| 50% (1 of 2 tasks) |" in row
