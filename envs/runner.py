@@ -4,7 +4,8 @@ each worker) and `client.rollout` (policy behind the network).
 Each worker builds its environment and its act-function once (from a picklable factory) and
 runs `envs.episode.run_episode` per seed. Finished episodes are appended to a JSON-lines file
 as they end (`RecordSink`), so an interrupted run keeps them, and `resume` skips the seeds
-already finished there (errored ones run again). An episode whose act-function keeps failing is recorded with `error` set, never as a success.
+already finished there (errored ones run again). An episode whose act-function keeps failing
+is recorded with `error` set, never as a success.
 """
 
 from __future__ import annotations
@@ -109,8 +110,7 @@ class RecordSink:
         merged = {r.seed: r for r in read_records(self.path)} | self.records
         tmp = self.path.with_name(self.path.name + ".tmp")
         with open(tmp, "w") as f:
-            for r in merged.values():
-                f.write(json.dumps(r.to_json()) + "\n")
+            f.writelines(json.dumps(r.to_json()) + "\n" for r in merged.values())
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, self.path)
