@@ -108,12 +108,8 @@ class RecordSink:
         if self._stat() == self._written and self._written is not None:
             return
         merged = {r.seed: r for r in read_records(self.path)} | self.records
-        tmp = self.path.with_name(self.path.name + ".tmp")
-        with open(tmp, "w") as f:
-            f.writelines(json.dumps(r.to_json()) + "\n" for r in merged.values())
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, self.path)
+        write_text_atomic(self.path, "".join(json.dumps(r.to_json()) + "\n"
+                                             for r in merged.values()))
         self._written = self._stat()
 
 
@@ -215,8 +211,17 @@ def run_summary(header: dict, records: list[EpisodeRecord], n_seeds: int,
     return {**header, "complete": complete, **summarize(records)}
 
 
-def write_json_atomic(path: Path, payload: dict) -> None:
+def write_text_atomic(path: Path, text: str) -> None:
+    """Write `text` to a temporary file beside `path`, fsync it, and rename it over `path`: a
+    reader (or a crash) sees the old file or the new one, never half of one."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(payload, indent=1))
+    with open(tmp, "w") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
     os.replace(tmp, path)
+
+
+def write_json_atomic(path: Path, payload: dict) -> None:
+    write_text_atomic(path, json.dumps(payload, indent=1))
