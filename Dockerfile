@@ -76,11 +76,19 @@ RUN (cp /tmp/ca/*.crt /usr/local/share/ca-certificates/ 2>/dev/null || true) \
  && useradd --system --uid 10001 --home-dir /app --shell /usr/sbin/nologin ragdp
 ENV PATH=/opt/venv/bin:$PATH PYTHONUNBUFFERED=1 MUJOCO_GL=disable
 WORKDIR /app
+# robosuite without its keyboard-teleoperation dependency (pynput -> evdev: no wheel, and no
+# compiler or kernel headers here): its other dependencies by name, then robosuite --no-deps
 COPY pyproject.toml README.md ./
+COPY docker/requirements.py docker/requirements.py
+RUN pip install $(python3 docker/requirements.py client --without robosuite) \
+      numba scipy Pillow termcolor opencv-python \
+ && pip install --no-deps $(python3 docker/requirements.py client --only robosuite)
 COPY ragdp/ ragdp/
 COPY envs/ envs/
 COPY client/ client/
 COPY proto/ proto/
-RUN pip install ".[client]"
+COPY ragdp_client/ ragdp_client/
+RUN pip install --no-deps . \
+ && python -c "import client.rollout, envs.tasks; envs.tasks.make_env('square_ph')"
 USER ragdp
 CMD ["python", "-m", "client.rollout", "--help"]

@@ -32,12 +32,16 @@ services:
       context: .
       target: client
     image: ragdp-client:latest
+    # the product's rollout command as written: the server's default policy and request
     command: ["python", "-m", "client.rollout", "--task", "square_ph", "--episodes", "10",
-              "--out", "/app/results/rollout.json"]
+              "--num-envs", "2", "--out", "/app/results/rollout.json", "--no-progress"]
     environment:
       RAGDP_SERVER: http://server:8000
       RAGDP_API_KEY: ${RAGDP_API_KEY:-}
       MUJOCO_GL: disable
+    # root only so that it can write into ./results, which Docker creates root-owned on the
+    # host; the container runs the simulators and the HTTP client, nothing else
+    user: "0"
     volumes:
       - ./results:/app/results
     depends_on:

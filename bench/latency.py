@@ -11,7 +11,7 @@ embedding normaliser, so retrieval does the same work as in an episode), seeds 0
 The configurations are timed in rounds, one call of each per round, so that a slow spell of a
 shared machine falls on all of them alike.
 Configurations whose policy or sampler the bundle lacks are skipped when the grid marks them
-optional (the `ctm` rows without a student), as the sweep does (the same `resolve`). Per configuration: NFE, p10 / median /
+optional (the `ctm` rows without a student), as the sweep does (the same `resolve_grid`). Per configuration: NFE, p10 / median /
 p90 ms per call and the median per executed action (ms / T_a).
 """
 
@@ -21,12 +21,13 @@ import argparse
 import sys
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import torch
 
 from bench.common import machine, write_json
-from client.sweep import load_grid, resolve
+from client.sweep import load_grid, resolve_grid
 from ragdp.bundle import load_bundle
 from ragdp.policy import Policy
 
@@ -81,8 +82,8 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(args.threads)
     bundle = load_bundle(args.bundle)
     task = bundle.manifest.task
-    offered = {name: {"samplers": p.samplers} for name, p in bundle.policies.items()}
-    configs = resolve(load_grid(args.grid), task, offered)
+    offered = {name: SimpleNamespace(samplers=p.samplers) for name, p in bundle.policies.items()}
+    configs = resolve_grid(load_grid(args.grid), task, offered)
     policies = [bundle.policies[c["policy"]] for c in configs]
     rows = time_configs(policies, configs, [observation_windows(p, args.calls) for p in policies],
                         args.calls)

@@ -4,19 +4,23 @@
         [--policy NAME] [--sampler ragdp-ve] [--leap-ratio 0.75] [--num-steps 40] [--base dpmpp]
         [--episodes 50] [--seed 100000] [--num-envs 4] [--out results/NAME.json] [--resume]
 
-Environments run in parallel worker processes (one client connection each), so concurrent
-requests reach the server and its batching. Every finished episode is appended to
-OUT.jsonl as it ends; --resume continues an interrupted run without repeating finished seeds;
-Ctrl-C leaves a valid partial result. An episode whose calls keep failing after the retries is
-recorded as an error, counted apart, never as a success.
+With only --task, the server's default policy for the task runs its default request (listed
+by GET /v1/policies); with --sampler alone, the task's policy that offers it. Environments run
+in parallel worker processes (one client connection each), so concurrent requests reach the
+server and its batching. Every finished episode is appended to OUT.jsonl as it ends; --resume
+continues an interrupted run without repeating finished seeds (and refuses episodes recorded
+with another policy or configuration); Ctrl-C leaves a valid partial result. A call that
+keeps failing transiently for the whole retry budget (--retry-budget seconds, long enough to
+outlast a server restart) ends its episode as an error, counted apart, never as a success.
 
 Exit status: 0 all episodes finished; 1 some ended in errors (--resume retries them);
-2 a configuration the server would reject; 130 interrupted.
+2 a configuration the server would reject, or no server; 130 interrupted.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import functools
 import os
 import sys
@@ -25,76 +29,96 @@ from typing import Any
 
 from envs.base import EVAL_SEED_START
 from envs.episode import Chunk, call_seed
-from envs.runner import (
-    ResumeMismatch,
-    WorkerSetupError,
-    begin_run,
-    run_episodes,
-    run_summary,
-    write_json_atomic,
-)
+from envs.runner import begin_run, read_records, run_episodes, run_summary, write_json_atomic
 from envs.tasks import get_task, task_names
+from proto.contract import ActRequest, PolicyInfo
+from proto.wire import to_json
+from ragdp.errors import ConfigError, EpisodesFailed, cli
+from ragdp_client import PolicyChoiceError, RemoteError, RetryPolicy, connect, select_policy
 
-from .transport import ActParams, RequestRejected, RetryPolicy, ServerUnavailable, connect
+
+@dataclasses.dataclass(frozen=True)
+class Request:
+    """The sampling settings of every call of a run (None: the policy's default)."""
+    policy: str | None = None
+    sampler: str | None = None
+    num_steps: int | None = None
+    leap_ratio: float | None = None
+    base: str | None = None
 
 
-class RemotePolicy:
-    """An act-function that asks the server; per-call seeds derive from the episode seed."""
+class RemoteAct:
+    """An act-function over the network; per-call seeds derive from the episode seed."""
 
-    def __init__(self, server: str, api_key: str | None, timeout_s: float, retries: int,
-                 params: ActParams):
-        self.client = connect(server, api_key, timeout_s, RetryPolicy(attempts=retries + 1))
-        self.params = params
+    def __init__(self, server: str, api_key: str | None, timeout_s: float, budget_s: float,
+                 request: Request):
+        self.transport = connect(server, api_key, timeout_s, RetryPolicy(budget_s=budget_s))
+        self.request = request
         self.episode_seed, self.calls = 0, 0
 
     def begin_episode(self, seed: int) -> None:
         self.episode_seed, self.calls = seed, 0
 
     def __call__(self, obs) -> Chunk:
-        reply = self.client.act(obs, self.params, call_seed(self.episode_seed, self.calls))
+        r = self.transport.act(ActRequest(observation=obs,
+                                          seed=call_seed(self.episode_seed, self.calls),
+                                          **dataclasses.asdict(self.request)))
         self.calls += 1
-        return Chunk(reply.actions, reply.info)
+        info = {k: v for k, v in to_json(r).items() if k not in ("actions", "chunk", "policy")}
+        return Chunk(r.actions, info)
 
 
-def _make_remote(*args) -> RemotePolicy:
-    return RemotePolicy(*args)
+def _make_remote(*args) -> RemoteAct:
+    return RemoteAct(*args)
 
 
-def choose_policy(policies: list[dict], task: str, name: str | None) -> dict:
-    if name is not None:
-        for p in policies:
-            if p["name"] == name:
-                return p
-        raise SystemExit(f"the server has no policy {name!r}; it serves "
-                         f"{[p['name'] for p in policies]}")
-    matching = [p for p in policies if p["task"] == task] or policies
-    if len(matching) != 1:
-        raise SystemExit(f"the server serves {[p['name'] for p in matching]} for {task!r}: "
-                         f"choose one with --policy")
-    return matching[0]
+def choose_policy(policies: list[PolicyInfo], task: str, request: Request) -> PolicyInfo:
+    """The policy `request` means for `task`; a ConfigError whose message lists the choices
+    with a command to copy."""
+    try:
+        return select_policy(policies, task, request.policy, request.sampler)
+    except PolicyChoiceError as e:
+        flag = f" --sampler {request.sampler}" if request.sampler else ""
+        cmds = "\n".join(f"  python -m client.rollout --task {task} --policy {n}{flag}"
+                         for n in e.choices)
+        raise ConfigError(f"{e}\nchoose one:\n{cmds}") from None
 
 
-def check_compatible(policy: dict, task: str) -> None:
+def check_compatible(policy: PolicyInfo, task: str) -> None:
     spec = get_task(task)
-    keys, dims = list(policy["observation_keys"]), dict(policy["observation_dims"])
+    keys, dims = list(policy.observation_keys), dict(policy.observation_dims)
     if keys != list(spec.obs_keys) or any(int(dims[k]) != spec.obs_dims[k] for k in keys):
-        raise SystemExit(f"policy {policy['name']!r} observes {keys} {dims}, but task {task!r} "
-                         f"provides {list(spec.obs_keys)} {spec.obs_dims}")
-    if int(policy["action_dim"]) != spec.action_dim:
-        raise SystemExit(f"policy {policy['name']!r} outputs {policy['action_dim']}-d actions; "
-                         f"task {task!r} takes {spec.action_dim}")
+        raise ConfigError(f"policy {policy.name!r} observes {keys} {dims}, but task {task!r} "
+                          f"provides {list(spec.obs_keys)} {spec.obs_dims}")
+    if policy.action_dim != spec.action_dim:
+        raise ConfigError(f"policy {policy.name!r} outputs {policy.action_dim}-d actions; "
+                          f"task {task!r} takes {spec.action_dim}")
 
 
-def check_request(policy: dict, params: ActParams) -> None:
-    """Catch what the server would reject for every call before any episode starts."""
-    name = policy["name"]
-    if params.sampler is not None and params.sampler not in policy["samplers"]:
-        raise SystemExit(f"sampler {params.sampler!r} is not offered by {name}: it serves "
-                         f"{policy['samplers']}")
-    if params.num_steps is not None and not 1 <= params.num_steps <= int(policy["max_steps"]):
-        raise SystemExit(f"--num-steps must be in [1, {policy['max_steps']}] for {name}")
-    if params.leap_ratio is not None and not 0 <= params.leap_ratio < 1:
-        raise SystemExit("--leap-ratio must be in [0, 1)")
+def resolve(policy: PolicyInfo, request: Request) -> Request:
+    """Every setting made explicit from the listing (what the server would run), so that a
+    run's summary records its configuration and a resume can compare it; a ConfigError for
+    what the server would reject on every call."""
+    name = policy.name
+    sampler = request.sampler or policy.defaults.sampler
+    if sampler not in policy.samplers:
+        raise ConfigError(f"sampler {sampler!r} is not offered by {name}: it serves "
+                          f"{policy.samplers}")
+    d = policy.sampler_defaults[sampler] if request.sampler else policy.defaults
+    num_steps = d.num_steps if request.num_steps is None else request.num_steps
+    if not 1 <= num_steps <= policy.max_steps:
+        raise ConfigError(f"--num-steps must be in [1, {policy.max_steps}] for {name}")
+    ragdp = sampler.startswith("ragdp")
+    leap = request.leap_ratio
+    if leap is not None and not (0 <= leap < 1):
+        raise ConfigError("--leap-ratio must be in [0, 1)")
+    if leap not in (None, 0, 0.0) and not ragdp:
+        raise ConfigError(f"--leap-ratio applies to ragdp samplers only, not {sampler!r}")
+    if request.base is not None and not ragdp and request.base != sampler:
+        raise ConfigError("--base applies to ragdp samplers only")
+    return Request(policy=name, sampler=sampler, num_steps=num_steps,
+                   leap_ratio=(d.leap_ratio if leap is None else leap) if ragdp else 0.0,
+                   base=(request.base or d.base) if ragdp else sampler)
 
 
 def format_summary(s: dict[str, Any]) -> str:
@@ -104,7 +128,7 @@ def format_summary(s: dict[str, Any]) -> str:
     rate = "-" if s["success_rate"] is None else f"{s['success_rate']:.3f}"
     rows = [
         ("policy / sampler", f"{s['policy']} / {s['sampler']} steps={s['num_steps']} "
-                             f"r={s['leap_ratio']}"),
+                             f"r={s['leap_ratio']} base={s.get('base')}"),
         ("episodes (errors)", f"{s['episodes']} ({s['errors']})"),
         ("success", f"{s['successes']}/{s['episodes']} = {rate}  95% CI [{lo:.3f}, {hi:.3f}]"),
     ]
@@ -127,47 +151,52 @@ def format_summary(s: dict[str, Any]) -> str:
     return "\n".join(f"{k:<{width}}  {v}" for k, v in rows)
 
 
-def rollout(task: str, server: str, params: ActParams, episodes: int, seed: int, num_envs: int,
-            out: Path | None, resume: bool = False, api_key: str | None = None,
-            timeout_s: float = 30.0, retries: int = 3, horizon: int | None = None,
-            progress: bool = True) -> dict[str, Any]:
-    """Run a rollout and return (and write) its summary."""
-    probe = connect(server, api_key, timeout_s, RetryPolicy(attempts=retries + 1))
+def server_policies(server: str, api_key: str | None = None, timeout_s: float = 30.0,
+                    budget_s: float = 20.0) -> list[PolicyInfo]:
+    """What the server serves; a ConfigError when it cannot be asked."""
+    probe = connect(server, api_key, timeout_s, RetryPolicy(budget_s=budget_s))
     try:
-        policy = choose_policy(probe.policies(), task, params.policy)
+        return probe.policies()
+    except RemoteError as e:
+        raise ConfigError(f"{server}: {e}") from None
     finally:
         probe.close()
+
+
+def plan_run(task: str, server: str, request: Request, api_key: str | None = None,
+             timeout_s: float = 30.0, budget_s: float = 20.0) -> tuple[PolicyInfo, Request]:
+    """Ask the server what it serves; the policy and the fully resolved request of a run."""
+    policy = choose_policy(server_policies(server, api_key, timeout_s, budget_s), task, request)
     check_compatible(policy, task)
-    check_request(policy, params)
-    params = ActParams(policy=policy["name"], sampler=params.sampler, num_steps=params.num_steps,
-                       leap_ratio=params.leap_ratio, base=params.base)
-    factory = functools.partial(_make_remote, server, api_key, timeout_s, retries, params)
+    return policy, resolve(policy, request)
+
+
+def rollout(task: str, server: str, request: Request, episodes: int, seed: int, num_envs: int,
+            out: Path | None, resume: bool = False, api_key: str | None = None,
+            timeout_s: float = 30.0, budget_s: float = 20.0, horizon: int | None = None,
+            progress: bool = True) -> dict[str, Any]:
+    """Run a rollout and return (and write) its summary. KeyboardInterrupt carries the partial
+    summary in its args."""
+    policy, request = plan_run(task, server, request, api_key, timeout_s, budget_s)
+    factory = functools.partial(_make_remote, server, api_key, timeout_s, budget_s, request)
     seeds = list(range(seed, seed + episodes))
     jsonl = out.with_suffix(".jsonl") if out else None
-    header = {"task": task, "server": server, "policy": policy["name"],
-              "policy_fingerprint": policy.get("fingerprint") or None,
-              "sampler": params.sampler or policy["defaults"]["sampler"],
-              "num_steps": params.num_steps, "leap_ratio": params.leap_ratio, "base": params.base,
+    header = {"task": task, "server": server, "policy": policy.name,
+              "policy_fingerprint": policy.fingerprint or None,
+              **{k: v for k, v in dataclasses.asdict(request).items() if k != "policy"},
+              "horizon": horizon or get_task(task).horizon,
               "seeds": [seeds[0], seeds[-1]], "num_envs": num_envs}
     if out:
-        try:
-            begin_run(out, header, resume)
-        except ResumeMismatch as e:
-            raise SystemExit(str(e)) from None
+        begin_run(out, header, resume)
     interrupted = False
     try:
-        records = run_episodes(task, seeds, factory, n_obs_steps=int(policy["n_obs_steps"]),
-                               n_action_steps=int(policy["n_action_steps"]), workers=num_envs,
+        records = run_episodes(task, seeds, factory, n_obs_steps=policy.n_obs_steps,
+                               n_action_steps=policy.n_action_steps, workers=num_envs,
                                horizon=horizon, jsonl=jsonl, resume=resume, progress=progress,
-                               desc=f"{task} {policy['name']} {header['sampler']}")
+                               desc=f"{task} {policy.name} {request.sampler}")
     except KeyboardInterrupt:
         interrupted = True
-        from envs.runner import read_records
         records = read_records(jsonl) if jsonl else []
-    used = next((i for r in records for i in r.call_info if "num_steps" in i), {})
-    for key in ("num_steps", "leap_ratio", "sampler"):
-        if header[key] is None and key in used:
-            header[key] = used[key]
     summary = run_summary(header, records, episodes, interrupted)
     if out:
         write_json_atomic(out, summary)
@@ -176,11 +205,20 @@ def rollout(task: str, server: str, params: ActParams, episodes: int, seed: int,
     return summary
 
 
+def add_server_args(ap: argparse.ArgumentParser, timeout: float = 30.0) -> None:
+    ap.add_argument("--server", default=os.environ.get("RAGDP_SERVER", "http://127.0.0.1:8000"))
+    ap.add_argument("--timeout", type=float, default=timeout, help="per-call timeout, seconds")
+    ap.add_argument("--retry-budget", type=float, default=20.0,
+                    help="seconds to keep retrying transient failures of a call (default 20)")
+    ap.add_argument("--api-key", default=os.environ.get("RAGDP_API_KEY"))
+
+
+@cli("python -m client.rollout")
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m client.rollout", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--task", required=True, choices=task_names())
-    ap.add_argument("--server", default=os.environ.get("RAGDP_SERVER", "http://127.0.0.1:8000"))
+    add_server_args(ap)
     ap.add_argument("--policy", default=None)
     ap.add_argument("--sampler", default=None)
     ap.add_argument("--leap-ratio", type=float, default=None)
@@ -192,40 +230,30 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--horizon", type=int, default=None, help="override the task's horizon")
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--resume", action="store_true")
-    ap.add_argument("--timeout", type=float, default=30.0, help="per-call timeout, seconds")
-    ap.add_argument("--retries", type=int, default=3)
-    ap.add_argument("--api-key", default=os.environ.get("RAGDP_API_KEY"))
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
-    params = ActParams(policy=args.policy, sampler=args.sampler, num_steps=args.num_steps,
-                       leap_ratio=args.leap_ratio, base=args.base)
+    request = Request(policy=args.policy, sampler=args.sampler, num_steps=args.num_steps,
+                      leap_ratio=args.leap_ratio, base=args.base)
     out = args.out
     if out is None:
         tag = "-".join(str(x) for x in (args.task, args.policy or "default", args.sampler or "default",
                                         args.num_steps or "", args.leap_ratio or "") if x != "")
         out = Path("results") / f"{tag}.json"
     try:
-        s = rollout(args.task, args.server, params, args.episodes, args.seed, args.num_envs, out,
-                    args.resume, args.api_key, args.timeout, args.retries, args.horizon,
-                    not args.no_progress)
-    except (ServerUnavailable, RequestRejected) as e:
-        print(f"error: {args.server}: {e}", file=sys.stderr)
-        return 2
-    except (SystemExit, WorkerSetupError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        s = rollout(args.task, args.server, request, args.episodes, args.seed, args.num_envs,
+                    out, args.resume, args.api_key, args.timeout, args.retry_budget,
+                    args.horizon, not args.no_progress)
     except KeyboardInterrupt as e:
         s = e.args[0] if e.args and isinstance(e.args[0], dict) else None
         if s:
             print(format_summary(s), file=sys.stderr)
         print(f"interrupted: partial result in {out} (resume with --resume)", file=sys.stderr)
-        return 130
+        raise
     print(format_summary(s), file=sys.stderr)
     print(f"results: {out} and {out.with_suffix('.jsonl')}", file=sys.stderr)
     if s["errors"]:
-        print(f"{s['errors']} episode(s) ended in errors: rerun with --resume to retry them",
-              file=sys.stderr)
-        return 1
+        raise EpisodesFailed(f"{s['errors']} episode(s) ended in errors: rerun with --resume "
+                             f"to retry them")
     return 0
 
 

@@ -24,17 +24,18 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import os
 import sys
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
 from envs.base import EVAL_SEED_START
-from envs.runner import ResumeMismatch, check_same_policy
-from envs.tasks import task_names
+from envs.runner import check_same_run
+from envs.tasks import get_task, task_names
+from proto.contract import PolicyInfo
+from ragdp.errors import ConfigError, EpisodesFailed, cli
 
-from .rollout import rollout
-from .transport import ActParams, RetryPolicy, connect
+from .rollout import Request, add_server_args, plan_run, rollout, server_policies
 
 
 def paper_grid() -> list[dict[str, Any]]:
@@ -59,9 +60,24 @@ def paper_grid() -> list[dict[str, Any]]:
     return g
 
 
+def demo_grid() -> list[dict[str, Any]]:
+    """ragdp's headline on one screen: the EDM policy's 40-step base, RAGDP-VE at 5 network
+    evaluations, and DPM-Solver++ at the same 5 evaluations."""
+    return [
+        {"name": "base-dpmpp-40", "policy": "edm", "sampler": "dpmpp", "num_steps": 40},
+        {"name": "ragdp-ve-0.875", "policy": "edm", "sampler": "ragdp-ve", "num_steps": 40,
+         "leap_ratio": 0.875, "reference": "base-dpmpp-40"},
+        {"name": "dpmpp-5", "policy": "edm", "sampler": "dpmpp", "num_steps": 5,
+         "reference": "base-dpmpp-40"},
+    ]
+
+
+GRIDS = {"paper": paper_grid, "demo": demo_grid}
+
+
 def load_grid(spec: str) -> list[dict[str, Any]]:
-    if spec == "paper":
-        return paper_grid()
+    if spec in GRIDS:
+        return GRIDS[spec]()
     text = Path(spec).read_text()
     if spec.endswith((".yaml", ".yml")):
         import yaml
@@ -70,25 +86,25 @@ def load_grid(spec: str) -> list[dict[str, Any]]:
         grid = json.loads(text)
     if not isinstance(grid, list) or not all(isinstance(c, dict) and "name" in c and "policy" in c
                                              and "sampler" in c for c in grid):
-        raise SystemExit(f"{spec}: a grid is a list of {{name, policy, sampler, ...}} entries")
+        raise ConfigError(f"{spec}: a grid is a list of {{name, policy, sampler, ...}} entries")
     names = [c["name"] for c in grid]
     if len(set(names)) != len(names):
-        raise SystemExit(f"{spec}: configuration names must be unique")
+        raise ConfigError(f"{spec}: configuration names must be unique")
     return grid
 
 
-def resolve(grid: list[dict], task: str, offered: dict[str, dict]) -> list[dict]:
+def resolve_grid(grid: list[dict], task: str, offered: dict[str, PolicyInfo]) -> list[dict]:
     """Full policy names; drop optional configs whose policy or sampler is not served."""
     out = []
     for c in grid:
         name = c["policy"] if c["policy"] in offered else f"{task}-{c['policy']}"
-        ok = name in offered and c["sampler"] in offered[name]["samplers"]
+        ok = name in offered and c["sampler"] in offered[name].samplers
         if not ok:
             if c.get("optional"):
                 continue
-            raise SystemExit(f"configuration {c['name']!r}: no policy {name!r} with sampler "
-                             f"{c['sampler']!r} is offered (offered: "
-                             f"{ {k: v['samplers'] for k, v in offered.items()} })")
+            raise ConfigError(f"configuration {c['name']!r}: no policy {name!r} with sampler "
+                              f"{c['sampler']!r} is offered (offered: "
+                              f"{ {k: v.samplers for k, v in offered.items()} })")
         out.append({**c, "policy": name})
     return out
 
@@ -171,59 +187,74 @@ def write_plots(rows: list[dict], out: Path, task: str) -> None:
         plt.close(fig)
 
 
+def run_grid(task: str, configs: list[dict], out: Path, *, server: str, episodes: int,
+             seed: int, num_envs: int, horizon: int | None = None, api_key: str | None = None,
+             timeout_s: float = 60.0, budget_s: float = 20.0,
+             progress: bool = True) -> list[dict[str, Any]]:
+    """Run every configuration (reusing finished rows of the same configuration), then write
+    the table and the plots into `out`; returns the rows."""
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "grid.json").write_text(json.dumps(configs, indent=1))
+    results: dict[str, dict] = {}
+    for i, c in enumerate(configs, 1):
+        path = out / f"{c['name']}.json"
+        request = Request(policy=c["policy"], sampler=c["sampler"], num_steps=c.get("num_steps"),
+                          leap_ratio=c.get("leap_ratio"), base=c.get("base"))
+        if path.exists():
+            prev = json.loads(path.read_text())
+            policy, resolved = plan_run(task, server, request, api_key, timeout_s, budget_s)
+            header = {"task": task, "policy": policy.name,
+                      "policy_fingerprint": policy.fingerprint or None,
+                      **{k: v for k, v in asdict(resolved).items() if k != "policy"},
+                      "horizon": horizon or get_task(task).horizon, "seeds": [seed]}
+            check_same_run(path, prev, header)
+            if prev.get("complete") and prev["episodes"] == episodes:
+                results[c["name"]] = prev
+                print(f"[{i}/{len(configs)}] {c['name']}: done earlier", file=sys.stderr)
+                continue
+        print(f"[{i}/{len(configs)}] {c['name']}", file=sys.stderr)
+        try:
+            results[c["name"]] = rollout(task, server, request, episodes, seed, num_envs, path,
+                                         resume=True, api_key=api_key, timeout_s=timeout_s,
+                                         budget_s=budget_s, horizon=horizon, progress=progress)
+        except KeyboardInterrupt:
+            print(f"interrupted in {c['name']}: rerun the same command to resume",
+                  file=sys.stderr)
+            raise
+    rows = table_rows(configs, results)
+    write_table(rows, out)
+    write_plots(rows, out, task)
+    return rows
+
+
+@cli("python -m client.sweep")
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m client.sweep", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--task", required=True, choices=task_names())
-    ap.add_argument("--grid", default="paper", help='"paper" or a YAML/JSON grid file')
-    ap.add_argument("--server", default=os.environ.get("RAGDP_SERVER", "http://127.0.0.1:8000"))
+    ap.add_argument("--grid", default="paper", help='"paper", "demo" or a YAML/JSON grid file')
+    add_server_args(ap, timeout=60.0)
     ap.add_argument("--episodes", type=int, default=50)
     ap.add_argument("--seed", type=int, default=EVAL_SEED_START)
     ap.add_argument("--num-envs", type=int, default=4)
     ap.add_argument("--horizon", type=int, default=None)
     ap.add_argument("--out", type=Path, default=None)
-    ap.add_argument("--timeout", type=float, default=60.0)
-    ap.add_argument("--retries", type=int, default=3)
-    ap.add_argument("--api-key", default=os.environ.get("RAGDP_API_KEY"))
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
     out = args.out or Path("results") / "sweeps" / f"{args.task}-{Path(args.grid).stem}"
-    out.mkdir(parents=True, exist_ok=True)
-    probe = connect(args.server, args.api_key, args.timeout, RetryPolicy(attempts=args.retries + 1))
-    offered = {p["name"]: p for p in probe.policies()}
-    probe.close()
-    configs = resolve(load_grid(args.grid), args.task, offered)
-    (out / "grid.json").write_text(json.dumps(configs, indent=1))
-    results: dict[str, dict] = {}
-    for i, c in enumerate(configs, 1):
-        path = out / f"{c['name']}.json"
-        if path.exists():
-            prev = json.loads(path.read_text())
-            try:
-                check_same_policy(path, prev, offered[c["policy"]].get("fingerprint"))
-            except ResumeMismatch as e:
-                raise SystemExit(str(e)) from None
-            if prev.get("complete") and prev["episodes"] == args.episodes:
-                results[c["name"]] = prev
-                print(f"[{i}/{len(configs)}] {c['name']}: done earlier", file=sys.stderr)
-                continue
-        params = ActParams(policy=c["policy"], sampler=c["sampler"], num_steps=c.get("num_steps"),
-                           leap_ratio=c.get("leap_ratio"), base=c.get("base"))
-        print(f"[{i}/{len(configs)}] {c['name']}", file=sys.stderr)
-        try:
-            results[c["name"]] = rollout(args.task, args.server, params, args.episodes, args.seed,
-                                         args.num_envs, path, resume=True, api_key=args.api_key,
-                                         timeout_s=args.timeout, retries=args.retries,
-                                         horizon=args.horizon, progress=not args.no_progress)
-        except KeyboardInterrupt:
-            print(f"interrupted in {c['name']}: rerun the same command to resume", file=sys.stderr)
-            return 130
-    rows = table_rows(configs, results)
-    write_table(rows, out)
-    write_plots(rows, out, args.task)
+    offered = {p.name: p for p in server_policies(args.server, args.api_key, args.timeout,
+                                                   args.retry_budget)}
+    configs = resolve_grid(load_grid(args.grid), args.task, offered)
+    rows = run_grid(args.task, configs, out, server=args.server, episodes=args.episodes,
+                    seed=args.seed, num_envs=args.num_envs, horizon=args.horizon,
+                    api_key=args.api_key, timeout_s=args.timeout, budget_s=args.retry_budget,
+                    progress=not args.no_progress)
     print((out / "table.md").read_text())
     print(f"sweep results in {out}", file=sys.stderr)
-    return 0 if all(r["errors"] == 0 for r in rows) else 1
+    if any(r["errors"] for r in rows):
+        raise EpisodesFailed("some episodes ended in errors: rerun the same command to retry "
+                             "them")
+    return 0
 
 
 if __name__ == "__main__":

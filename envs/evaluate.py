@@ -17,10 +17,11 @@ import json
 import sys
 from pathlib import Path
 
+from ragdp.errors import ConfigError, EpisodesFailed, cli
+
 from .base import EVAL_SEED_START
 from .episode import Chunk, call_seed
 from .runner import (
-    ResumeMismatch,
     WorkerSetupError,
     begin_run,
     run_episodes,
@@ -39,11 +40,10 @@ class InProcessPolicy:
 
         from ragdp.bundle import load_bundle
         torch.set_num_threads(threads)
-        b = load_bundle(bundle)
+        b = load_bundle(bundle, policies=[policy] if policy else None)
+        policy = policy or b.manifest.default
         if policy is None:
-            if len(b.policies) != 1:
-                raise ValueError(f"{bundle} holds {sorted(b.policies)}: choose one with --policy")
-            policy = next(iter(b.policies))
+            raise ConfigError(f"{bundle} holds {sorted(b.policies)}: choose one with --policy")
         self.policy = b.policies[policy]
         self.plan = self.policy.plan(sampler, num_steps, leap_ratio, base)
         self.episode_seed, self.calls = 0, 0
@@ -54,8 +54,10 @@ class InProcessPolicy:
     def __call__(self, obs):
         r = self.policy.act(obs[None], self.plan, [call_seed(self.episode_seed, self.calls)])
         self.calls += 1
-        return Chunk(r.actions[0], {"nfe": r.nfe, "retrieve_ms": r.retrieve_ms,
-                                    "denoise_ms": r.denoise_ms})
+        if r.errors:
+            raise RuntimeError(r.errors[0])
+        return Chunk(r.actions[0], {"nfe": r.nfe, "start": r.starts[0],
+                                    "retrieve_ms": r.retrieve_ms, "denoise_ms": r.denoise_ms})
 
 
 def _make_policy(*args) -> InProcessPolicy:
@@ -63,16 +65,19 @@ def _make_policy(*args) -> InProcessPolicy:
 
 
 def describe(bundle: str, policy: str | None) -> dict:
-    from ragdp.bundle import policy_fingerprint, read_manifest
-    m = read_manifest(bundle)
-    specs = {p.name: p for p in m.policies}
-    if policy is None and len(specs) == 1:
-        policy = next(iter(specs))
+    """The policy's layout and fingerprint from the bundle's checked manifest, without torch
+    (the workers load the bundle itself)."""
+    from ragdp.digest import fingerprint, read_raw_manifest
+    m = read_raw_manifest(bundle)
+    specs = {p["name"]: p for p in m.get("policies", [])}
+    if policy is None:
+        policy = m.get("default_policy") or (next(iter(specs)) if len(specs) == 1 else None)
     if policy not in specs:
-        raise SystemExit(f"{bundle}: choose --policy from {list(specs)}")
-    return {"policy": policy, "n_obs_steps": m.horizons.n_obs_steps,
-            "n_action_steps": m.horizons.n_action_steps, "task": m.task,
-            "fingerprint": policy_fingerprint(m, specs[policy])}
+        raise ConfigError(f"{bundle}: choose --policy from {list(specs)}")
+    h = m["horizons"]
+    return {"policy": policy, "n_obs_steps": h["n_obs_steps"],
+            "n_action_steps": h["n_action_steps"], "task": m["task"],
+            "fingerprint": fingerprint(m, specs[policy])}
 
 
 def evaluate(task: str, bundle: str, info: dict, factory, seeds: list[int], config: dict, *,
@@ -81,7 +86,7 @@ def evaluate(task: str, bundle: str, info: dict, factory, seeds: list[int], conf
     """Run `factory`'s act-function over `seeds` and summarise; `config` describes the run in
     the summary. With `out`, episodes go to out.jsonl as they end and the summary to out."""
     header = {"task": task, "bundle": bundle, "policy": info["policy"],
-              "policy_fingerprint": info.get("fingerprint"), **config,
+              "policy_fingerprint": info.get("fingerprint"), **config, "horizon": horizon,
               "seeds": [seeds[0], seeds[-1]]}
     existed = out is not None and out.exists()
     if out:
@@ -102,7 +107,8 @@ def evaluate(task: str, bundle: str, info: dict, factory, seeds: list[int], conf
     return summary
 
 
-def main(argv: list[str] | None = None) -> None:
+@cli("python -m envs.evaluate")
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m envs.evaluate", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--bundle", required=True)
@@ -123,22 +129,25 @@ def main(argv: list[str] | None = None) -> None:
     info = describe(args.bundle, args.policy)
     factory = functools.partial(_make_policy, args.bundle, info["policy"], args.sampler,
                                 args.num_steps, args.leap_ratio, args.base)
-    try:
-        summary = evaluate(args.task, args.bundle, info, factory,
-                           list(range(args.seed, args.seed + args.episodes)),
-                           {"sampler": args.sampler, "num_steps": args.num_steps,
-                            "leap_ratio": args.leap_ratio, "base": args.base},
-                           workers=args.workers, horizon=args.horizon, out=args.out,
-                           resume=args.resume, progress=not args.no_progress)
-    except (WorkerSetupError, ResumeMismatch) as e:
-        raise SystemExit(f"python -m envs.evaluate: {e}") from None
+    summary = evaluate(args.task, args.bundle, info, factory,
+                       list(range(args.seed, args.seed + args.episodes)),
+                       {"sampler": args.sampler, "num_steps": args.num_steps,
+                        "leap_ratio": args.leap_ratio, "base": args.base},
+                       workers=args.workers, horizon=args.horizon, out=args.out,
+                       resume=args.resume, progress=not args.no_progress)
     lo, hi = summary["ci95"]
+    rate, ms = summary["success_rate"], summary["latency_per_action_ms"]
     print(f"{args.task} {info['policy']} {args.sampler or 'default'}: success "
-          f"{summary['successes']}/{summary['episodes']} = {summary['success_rate']:.2f} "
-          f"[{lo:.2f}, {hi:.2f}], errors {summary['errors']}, "
-          f"{summary['latency_per_action_ms']:.1f} ms/action", file=sys.stderr)
+          f"{summary['successes']}/{summary['episodes']} = "
+          f"{'-' if rate is None else f'{rate:.2f}'} [{lo:.2f}, {hi:.2f}], errors "
+          f"{summary['errors']}, {'-' if ms is None else f'{ms:.1f}'} ms/action",
+          file=sys.stderr)
     print(json.dumps(summary))
+    if summary["errors"]:
+        raise EpisodesFailed(f"{summary['errors']} episode(s) ended in errors: rerun with "
+                             f"--resume to retry them")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

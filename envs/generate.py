@@ -32,6 +32,7 @@ import numpy as np
 
 from envs.base import EVAL_SEED_START, TaskSpec
 from envs.tasks import PROFILES, get_task, make_env, make_expert, task_names
+from ragdp.errors import ConfigError, cli
 
 DEFAULT_DEMOS = {"square_mh": 300}
 DEFAULT_DEMOS_OTHER = 200
@@ -127,8 +128,8 @@ class Journal:
         if cfg_path.exists():
             old = json.loads(cfg_path.read_text())
             if old != config:
-                raise SystemExit(f"{self.dir} holds an unfinished run with different settings "
-                                 f"({old}); rerun with those, or pass --fresh to discard it")
+                raise ConfigError(f"{self.dir} holds an unfinished run with different settings "
+                                  f"({old}); rerun with those, or pass --fresh to discard it")
         else:
             cfg_path.write_text(json.dumps(config, indent=1))
         self.done: dict[tuple[int, int], dict[str, Any]] = {}
@@ -342,6 +343,7 @@ def _summary(spec: TaskSpec, streams: list[Stream], journal: Journal, lengths: l
     }
 
 
+@cli("python -m envs.generate")
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m envs.generate", description=__doc__.split("\n")[0])
     p.add_argument("--task", required=True, choices=task_names())
@@ -367,7 +369,7 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"\ninterrupted; finished attempts are kept in {args.out}.parts/ - rerun the same "
               "command to resume", file=sys.stderr)
-        return 130
+        raise
     print(f"{s['task']}: kept {s['demos']} demos from {s['attempts']} attempts "
           f"({s['failures']} failed, success {100 * s['success_rate']:.1f}%), length mean "
           f"{s['length_mean']:.0f} min {s['length_min']} max {s['length_max']}, "
@@ -379,4 +381,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    sys.exit(main())

@@ -20,6 +20,7 @@ import numpy as np
 
 from envs.base import TaskEnv
 from envs.tasks import TASKS, get_task, make_env
+from ragdp.errors import ConfigError, cli
 from ragdp.robomimic import RobomimicDataset, open_dataset
 
 
@@ -82,6 +83,7 @@ def replay_dataset(path: str | os.PathLike[str], demos: int | None = None,
     return results
 
 
+@cli("python -m envs.replay")
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m envs.replay", description=__doc__.split("\n")[0])
     p.add_argument("--data", type=Path, required=True)
@@ -98,7 +100,9 @@ def main(argv: list[str] | None = None) -> int:
           f"({100 * ok / max(1, len(results)):.1f}%)")
     if args.json:
         args.json.write_text(json.dumps([asdict(r) for r in results], indent=1))
-    return 0 if results else 1
+    if not results:
+        raise ConfigError(f"{args.data}: no demos to replay")
+    return 0
 
 
 if __name__ == "__main__":

@@ -15,18 +15,21 @@ import multiprocessing as mp
 import os
 import signal
 import traceback
+from collections.abc import Callable
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from tqdm import tqdm
+
+from ragdp.errors import ConfigError
 
 from .episode import ActFn, EpisodeRecord, run_episode, summarize
 
 _WORKER: dict[str, Any] = {}
 
 
-class WorkerSetupError(RuntimeError):
+class WorkerSetupError(ConfigError):
     """A worker could not build its environment or act-function (bad task, bundle or sampling
     settings): no episode can run, so the run stops with this message."""
 
@@ -172,33 +175,49 @@ def run_episodes(task: str, seeds: list[int], make_act: Callable[[], ActFn], *,
     return sorted(done, key=lambda r: order.get(r.seed, -1))
 
 
-class ResumeMismatch(ValueError):
-    """Recorded episodes came from another policy than the one about to continue them."""
+class ResumeMismatch(ConfigError):
+    """Recorded episodes came from another policy or configuration than the run about to
+    continue (or reuse) them."""
 
 
-def check_same_policy(path: Path, prev: dict, fingerprint: str | None) -> None:
-    """Raise ResumeMismatch when the summary `prev` (read from `path`) was recorded with another
-    policy fingerprint than `fingerprint`; summaries from before fingerprints existed pass."""
-    old = prev.get("policy_fingerprint")
-    if old and fingerprint and old != fingerprint:
+# What makes two runs' episodes the same experiment; a summary's header records them all.
+RUN_KEYS = ("task", "policy", "sampler", "num_steps", "leap_ratio", "base", "horizon")
+
+
+def check_same_run(path: Path, prev: dict, header: dict) -> None:
+    """Raise ResumeMismatch when the summary `prev` (read from `path`) was recorded with
+    another policy fingerprint or configuration (RUN_KEYS, the first seed) than `header`.
+    A value an older summary did not record (missing or null) is not compared."""
+    old, new = prev.get("policy_fingerprint"), header.get("policy_fingerprint")
+    if old and new and old != new:
         raise ResumeMismatch(
             f"{path} holds episodes of policy {prev.get('policy')!r} with fingerprint "
-            f"{old[:12]}..., the policy now served has {fingerprint[:12]}... (other weights, "
+            f"{old[:12]}..., the policy now served has {new[:12]}... (other weights, "
             f"knowledge base or normalisers): resume against the bundle that made them, or "
             f"write to another --out")
+    diffs = [f"{k} {prev[k]!r} -> {header.get(k)!r}" for k in RUN_KEYS
+             if prev.get(k) is not None and prev.get(k) != header.get(k)]
+    first_old = (prev.get("seeds") or [None])[0]
+    first_new = (header.get("seeds") or [None])[0]
+    if first_old is not None and first_old != first_new:
+        diffs.append(f"first seed {first_old} -> {first_new}")
+    if diffs:
+        raise ResumeMismatch(f"{path} holds episodes of another configuration ("
+                             f"{'; '.join(diffs)}): rerun with the recorded settings, or write "
+                             f"to another --out")
 
 
 def begin_run(out: Path, header: dict, resume: bool) -> None:
-    """Before a run's episodes: refuse to resume episodes that another policy produced
-    (`check_same_policy`), then write out's summary at once, so that even a killed run's
-    episodes say which policy made them."""
+    """Before a run's episodes: refuse to resume episodes that another policy or
+    configuration produced (`check_same_run`), then write out's summary at once, so that even
+    a killed run's episodes say which policy made them."""
     jsonl = out.with_suffix(".jsonl")
     if resume and out.exists():
         try:
             prev = json.loads(out.read_text())
         except (OSError, json.JSONDecodeError):
             prev = {}
-        check_same_policy(out, prev, header.get("policy_fingerprint"))
+        check_same_run(out, prev, header)
     records = read_records(jsonl) if resume else []
     write_json_atomic(out, {**header, "complete": False, **summarize(records)})
 

@@ -15,23 +15,34 @@ bundle is assembled in a temporary sibling directory and renamed into place.
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import json
 import os
 import shutil
 import subprocess
 import tempfile
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator, Literal
+from typing import Literal
 
 import torch
-from pydantic import Field, ValidationError
+from pydantic import Field, ValidationError, model_validator
 from safetensors.torch import load_file, save_file
 
 from . import __version__
 from .config import DataSpec, Frozen, Horizons, ObservationSpec, PolicySpec
-from .kb import KnowledgeBase, sha256_file
+from .digest import (
+    KB_DIR,
+    MANIFEST,
+    DigestError,
+    fingerprint,
+    read_raw_manifest,
+    seal,
+    sha256_file,
+    write_manifest,
+)
+from .errors import ConfigError, cli
+from .kb import KnowledgeBase
 from .normalize import Normalizer
 from .policy import Policy
 from .quat import QuaternionCanonicalizer
@@ -39,11 +50,9 @@ from .unet import ConditionalUnet1D
 
 FORMAT = "ragdp.bundle"
 VERSION = 1
-MANIFEST = "bundle.json"
-KB_DIR = "kb"
 
 
-class BundleError(ValueError):
+class BundleError(ConfigError):
     """A bundle that cannot be loaded; the message says which file and why."""
 
 
@@ -62,6 +71,22 @@ class Manifest(Frozen):
     kb_sources: list[dict] = Field(default_factory=list)
     code_version: str = ""
     files: dict[str, str] = Field(default_factory=dict)
+    # The policy a client that names none gets; None: the only policy, when there is one.
+    default_policy: str | None = None
+
+    @model_validator(mode="after")
+    def _default_is_a_policy(self):
+        names = [p.name for p in self.policies]
+        if self.default_policy is not None and self.default_policy not in names:
+            raise ValueError(f"default_policy {self.default_policy!r} is not one of {names}")
+        return self
+
+    @property
+    def default(self) -> str | None:
+        """The bundle's default policy."""
+        if self.default_policy is not None:
+            return self.default_policy
+        return self.policies[0].name if len(self.policies) == 1 else None
 
 
 @dataclass
@@ -86,7 +111,7 @@ def save_bundle(path: str | Path, *, task: str, observation: ObservationSpec, ac
                 action_norm: Normalizer, policies: list[tuple[PolicySpec, dict]],
                 kb: KnowledgeBase | None, quat: QuaternionCanonicalizer | None = None,
                 dataset: dict | None = None,
-                kb_sources: list[dict] | None = None) -> Path:
+                kb_sources: list[dict] | None = None, default_policy: str | None = None) -> Path:
     """Write a bundle atomically. `policies`: (spec, EMA state dict) pairs."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -111,8 +136,9 @@ def save_bundle(path: str | Path, *, task: str, observation: ObservationSpec, ac
             kb_sources=kb_sources if kb_sources is not None else
             ([{"path": dataset.get("path"), "sha256": dataset.get("sha256"),
                "filter": dataset.get("train_filter"), "mode": "training data"}]
-             if dataset and kb is not None else []))
-        (tmp / MANIFEST).write_text(manifest.model_dump_json(indent=1))
+             if dataset and kb is not None else []),
+            default_policy=default_policy)
+        write_manifest(tmp, manifest.model_dump_json(indent=1))
     return path
 
 
@@ -151,16 +177,15 @@ def _replace_dir(new: Path, dest: Path) -> None:
 
 
 def read_manifest(path: str | Path) -> Manifest:
+    """The validated manifest, after checking it against its digest file."""
     path = Path(path)
     mpath = path / MANIFEST
-    if not mpath.is_file():
-        raise BundleError(f"{path} is not a policy bundle: {MANIFEST} is missing")
     try:
-        raw = json.loads(mpath.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise BundleError(f"{mpath}: not valid JSON ({e})") from None
-    if not isinstance(raw, dict) or raw.get("format") != FORMAT:
-        raise BundleError(f"{mpath}: not a ragdp bundle (format {raw.get('format') if isinstance(raw, dict) else None!r}, "
+        raw = read_raw_manifest(path)
+    except (FileNotFoundError, DigestError) as e:
+        raise BundleError(str(e)) from None
+    if raw.get("format") != FORMAT:
+        raise BundleError(f"{mpath}: not a ragdp bundle (format {raw.get('format')!r}, "
                           f"expected {FORMAT!r})")
     version = raw.get("version")
     if not isinstance(version, int) or version > VERSION:
@@ -231,13 +256,7 @@ def policy_fingerprint(manifest: Manifest, spec: PolicySpec) -> str:
     noise settings, the knowledge base files, normalisers, observation layout and horizons (not
     its name, defaults or provenance). Results recorded with one fingerprint are comparable
     (and resumable) only with the same fingerprint."""
-    kb = {k: v for k, v in sorted(manifest.files.items()) if k.startswith(f"{KB_DIR}/")}
-    ident = {"weights": manifest.files.get(spec.weights), "network": spec.network,
-             "noise": spec.noise, "knowledge_base": kb, "normalizers": manifest.normalizers,
-             "observation": manifest.observation.model_dump(mode="json"),
-             "horizons": manifest.horizons.model_dump(mode="json"),
-             "action_dim": manifest.action_dim}
-    return hashlib.sha256(json.dumps(ident, sort_keys=True).encode()).hexdigest()
+    return fingerprint(manifest.model_dump(mode="json"), spec.model_dump(mode="json"))
 
 
 def manifest_quat(manifest: Manifest) -> QuaternionCanonicalizer | None:
@@ -282,7 +301,9 @@ def merge_bundles(out: str | Path, sources: list[str | Path],
                        obs_norm=Normalizer.from_dict(first.normalizers["obs"]),
                        action_norm=Normalizer.from_dict(first.normalizers["action"]),
                        policies=policies, kb=kb, quat=manifest_quat(first), dataset=first.dataset,
-                       kb_sources=first.kb_sources)
+                       kb_sources=first.kb_sources,
+                       default_policy=next((m.default_policy for _, m in loaded
+                                            if m.default_policy in chosen), None))
 
 
 def replace_knowledge_base(path: str | Path, kb: KnowledgeBase, source: dict) -> Path:
@@ -298,14 +319,44 @@ def replace_knowledge_base(path: str | Path, kb: KnowledgeBase, source: dict) ->
             files[f"{KB_DIR}/{name}"] = digest
         sources = (m.kb_sources if source.get("mode") == "extend" else []) + [source]
         new = m.model_copy(update={"files": files, "has_kb": True, "kb_sources": sources})
-        (tmp / MANIFEST).write_text(new.model_dump_json(indent=1))
+        write_manifest(tmp, new.model_dump_json(indent=1))
     return path
 
 
+def set_defaults(path: str | Path, policy: str, sampler: str | None = None,
+                 num_steps: int | None = None, leap_ratio: float | None = None,
+                 make_default: bool = False) -> Manifest:
+    """Change a policy's default request (and, with `make_default`, make it the bundle's
+    default policy) in place; weights and fingerprints are untouched."""
+    path = Path(path)
+    m = read_manifest(path)
+    specs = {p.name: p for p in m.policies}
+    if policy not in specs:
+        raise BundleError(f"{path}: no policy {policy!r}; it has {list(specs)}")
+    d = specs[policy].defaults.model_dump()
+    d.update({k: v for k, v in (("sampler", sampler), ("num_steps", num_steps),
+                                ("leap_ratio", leap_ratio)) if v is not None})
+    try:
+        spec = PolicySpec.model_validate({**specs[policy].model_dump(), "defaults": d})
+        new = Manifest.model_validate({
+            **m.model_dump(), "policies": [spec if p.name == policy else p for p in m.policies],
+            "default_policy": policy if make_default else m.default_policy})
+        spec.noise_model()
+        from .sampling import SamplingError, make_plan
+        make_plan(spec.noise_model(), spec.defaults.sampler, spec.defaults.num_steps,
+                  spec.defaults.leap_ratio if spec.defaults.sampler.startswith("ragdp") else None)
+    except (ValidationError, SamplingError) as e:
+        raise BundleError(f"{path}: invalid defaults for {policy!r}: {e}") from None
+    write_manifest(path, new.model_dump_json(indent=1))
+    return new
+
+
+@cli("python -m ragdp.bundle")
 def main(argv: list[str] | None = None) -> None:
     import argparse
     ap = argparse.ArgumentParser(prog="python -m ragdp.bundle",
-                                 description="Inspect, verify and merge policy bundles.")
+                                 description="Inspect, verify, merge and configure policy "
+                                             "bundles.")
     sub = ap.add_subparsers(dest="cmd", required=True)
     show = sub.add_parser("show", help="verify a bundle and print what it holds")
     show.add_argument("bundle")
@@ -316,15 +367,38 @@ def main(argv: list[str] | None = None) -> None:
                        help="store the weights in this dtype (float16 halves the size)")
     merge.add_argument("--replace", action="store_true",
                        help="a later source's policy replaces an earlier one of the same name")
+    dflt = sub.add_parser("defaults", help="set a policy's default request (and make it the "
+                                           "bundle's default policy)")
+    dflt.add_argument("bundle")
+    dflt.add_argument("--policy", required=True)
+    dflt.add_argument("--sampler")
+    dflt.add_argument("--num-steps", type=int)
+    dflt.add_argument("--leap-ratio", type=float)
+    dflt.add_argument("--make-default", action="store_true",
+                      help="also make it the policy a request without `policy` gets")
+    sl = sub.add_parser("seal", help="accept bundle.json as it is now (after an intended "
+                                     "edit): record its digest")
+    sl.add_argument("bundle")
     args = ap.parse_args(argv)
     if args.cmd == "merge":
         print(merge_bundles(args.out, args.sources, args.weights_dtype, args.replace))
         return
+    if args.cmd == "defaults":
+        m = set_defaults(args.bundle, args.policy, args.sampler, args.num_steps,
+                         args.leap_ratio, args.make_default)
+        print(json.dumps({"default_policy": m.default_policy, "defaults": {
+            p.name: p.defaults.model_dump() for p in m.policies}}, indent=1))
+        return
+    if args.cmd == "seal":
+        print(seal(args.bundle))
+        return
     b = load_bundle(args.bundle)
     print(json.dumps({"task": b.manifest.task, "code_version": b.manifest.code_version,
+                      "default_policy": b.manifest.default,
                       "knowledge_base_entries": len(b.kb) if b.kb else 0,
                       "policies": [p.describe() for p in b.policies.values()]}, indent=1))
 
 
 if __name__ == "__main__":
-    main()
+    import sys
+    sys.exit(main())

@@ -1,4 +1,5 @@
-"""Noise models: VP (DDPM, epsilon prediction) and VE (EDM, preconditioned sample prediction).
+"""Noise models: VP (DDPM, epsilon or sample prediction) and VE (EDM, preconditioned sample
+prediction).
 
 Both expose the same surface, so samplers, RAGDP and training never branch on the model kind:
 
@@ -14,8 +15,9 @@ For a VP model sigma = sqrt((1 - abar) / abar) and the VP sample is x / sqrt(1 +
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
-from typing import Callable, Literal
+from typing import Literal
 
 import torch
 
@@ -37,13 +39,28 @@ def squaredcos_cap_v2_betas(num_steps: int, max_beta: float = 0.999) -> torch.Te
 @dataclass(frozen=True)
 class VPConfig:
     num_train_steps: int = 100
-    beta_schedule: Literal["squaredcos_cap_v2", "linear"] = "squaredcos_cap_v2"
-    beta_start: float = 1e-4           # linear schedule only
-    beta_end: float = 0.02             # linear schedule only
-    clip_sample: bool = True           # clip the x0 estimate to [-1, 1]
+    beta_schedule: Literal["squaredcos_cap_v2", "linear", "scaled_linear"] = "squaredcos_cap_v2"
+    beta_start: float = 1e-4           # linear schedules only
+    beta_end: float = 0.02             # linear schedules only
+    clip_sample: bool = True           # clip the x0 estimate to [-clip_sample_range, +range]
     timestep_spacing: Literal["trailing", "leading", "linspace"] = "trailing"
     default_sampler: str = "ddpm"
     default_steps: int = 100
+    # Options of imported policies (ragdp.convert); at their defaults they are left out of the
+    # saved dict, so bundles written before they existed read and fingerprint as before.
+    prediction_type: Literal["epsilon", "sample"] = "epsilon"   # what the network predicts
+    clip_sample_range: float = 1.0
+
+    def __post_init__(self):
+        if self.prediction_type not in ("epsilon", "sample"):
+            raise ValueError(f"unknown prediction_type {self.prediction_type!r} "
+                             "(expected 'epsilon' or 'sample')")
+        if not self.clip_sample_range > 0:
+            raise ValueError(f"clip_sample_range must be positive, got {self.clip_sample_range}")
+
+
+# VPConfig fields added after bundles were first written: omitted from to_dict at their default.
+_VP_OPTIONAL = {"prediction_type": "epsilon", "clip_sample_range": 1.0}
 
 
 @dataclass(frozen=True)
@@ -66,12 +83,13 @@ def _per_row(v: torch.Tensor, batch: int) -> torch.Tensor:
     return v.expand(batch) if v.numel() == 1 else v
 
 
-def _clip(x0: torch.Tensor, enabled: bool) -> torch.Tensor:
-    return x0.clamp(-1.0, 1.0) if enabled else x0
+def _clip(x0: torch.Tensor, enabled: bool, limit: float = 1.0) -> torch.Tensor:
+    return x0.clamp(-limit, limit) if enabled else x0
 
 
 class VPNoiseModel:
-    """DDPM: discrete timesteps t = 0..T-1, the network predicts the added noise."""
+    """DDPM: discrete timesteps t = 0..T-1, the network predicts the added noise (epsilon) or,
+    with prediction_type "sample", the clean sample x0 itself."""
 
     kind = "vp"
 
@@ -82,6 +100,9 @@ class VPNoiseModel:
             betas = squaredcos_cap_v2_betas(T)
         elif cfg.beta_schedule == "linear":
             betas = torch.linspace(cfg.beta_start, cfg.beta_end, T, dtype=torch.float64)
+        elif cfg.beta_schedule == "scaled_linear":
+            betas = torch.linspace(cfg.beta_start**0.5, cfg.beta_end**0.5, T,
+                                   dtype=torch.float64) ** 2
         else:
             raise ValueError(f"unknown beta schedule {cfg.beta_schedule!r}")
         self.betas = betas
@@ -133,13 +154,14 @@ class VPNoiseModel:
         return noise * torch.sqrt(1 + sigma**2).to(noise.dtype)
 
     def denoiser(self, net: Net, cond: torch.Tensor) -> Denoiser:
-        clip = self.cfg.clip_sample
+        clip, limit = self.cfg.clip_sample, self.cfg.clip_sample_range
+        predicts_sample = self.cfg.prediction_type == "sample"
 
         def denoise(x: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:
             t = self.sigma_to_t(sigma).to(x.dtype).expand(x.shape[0])
             sigma = sigma.to(x.dtype)
-            eps = net(x / torch.sqrt(1 + sigma**2), t, cond)
-            return _clip(x - sigma * eps, clip)
+            out = net(x / torch.sqrt(1 + sigma**2), t, cond)
+            return _clip(out if predicts_sample else x - sigma * out, clip, limit)
 
         return denoise
 
@@ -154,10 +176,13 @@ class VPNoiseModel:
                           dtype=x0.dtype).to(x0.device)
         abar = self.alphas_cumprod.to(x0.device)[t].to(x0.dtype).view(B, *([1] * (x0.ndim - 1)))
         xt = abar.sqrt() * x0 + (1 - abar).sqrt() * eps
-        return torch.mean((net(xt, t.to(x0.dtype), cond) - eps) ** 2)
+        target = x0 if self.cfg.prediction_type == "sample" else eps
+        return torch.mean((net(xt, t.to(x0.dtype), cond) - target) ** 2)
 
     def to_dict(self) -> dict:
-        return {"kind": self.kind, **asdict(self.cfg)}
+        d = {k: v for k, v in asdict(self.cfg).items()
+             if not (k in _VP_OPTIONAL and v == _VP_OPTIONAL[k])}
+        return {"kind": self.kind, **d}
 
 
 class VENoiseModel:
@@ -181,6 +206,9 @@ class VENoiseModel:
         if not 1 <= n <= self.cfg.max_steps:
             raise ValueError(f"num_steps must be in [1, {self.cfg.max_steps}] for this EDM "
                              f"model, got {n}")
+        return self._karras(n)
+
+    def _karras(self, n: int) -> torch.Tensor:
         c = self.cfg
         ramp = torch.linspace(0, 1, n, dtype=torch.float64) if n > 1 else torch.zeros(1, dtype=torch.float64)
         inv_rho = 1.0 / c.rho
@@ -242,7 +270,7 @@ class CTMJumper:
     probability-flow ODE's solution at sigma s from x at sigma t; calling it as a denoiser
     D(x, sigma) is the jump to 0."""
 
-    def __init__(self, model: "CTMNoiseModel", net: Net, cond: torch.Tensor):
+    def __init__(self, model: CTMNoiseModel, net: Net, cond: torch.Tensor):
         self.model, self.net, self.cond = model, net, cond
 
     def jump(self, x: torch.Tensor, t: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
@@ -269,7 +297,7 @@ class CTMNoiseModel(VENoiseModel):
         if not 1 <= n <= self.cfg.max_steps:
             raise ValueError(f"num_steps must be in [1, {self.cfg.max_steps}] for this CTM "
                              f"model, got {n}")
-        return torch.cat([super().schedule(n + 1)[:-2], torch.zeros(1, dtype=torch.float64)])
+        return torch.cat([self._karras(n + 1)[:-2], torch.zeros(1, dtype=torch.float64)])
 
     def target_input(self, s: torch.Tensor) -> torch.Tensor:
         """The network's input for the target sigma (sigma_min stands in for 0)."""

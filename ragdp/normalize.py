@@ -24,7 +24,7 @@ class Normalizer:
     scale: np.ndarray   # (d,)
 
     @classmethod
-    def fit(cls, data: np.ndarray, mode: str, eps: float = 1e-4) -> "Normalizer":
+    def fit(cls, data: np.ndarray, mode: str, eps: float = 1e-4) -> Normalizer:
         if mode not in MODES:
             raise ValueError(f"unknown normaliser mode {mode!r}; choose one of {MODES}")
         data = np.asarray(data, dtype=np.float64).reshape(-1, np.shape(data)[-1])
@@ -64,7 +64,7 @@ class Normalizer:
         return {"mode": self.mode, "offset": self.offset.tolist(), "scale": self.scale.tolist()}
 
     @classmethod
-    def from_dict(cls, d: dict) -> "Normalizer":
+    def from_dict(cls, d: dict) -> Normalizer:
         offset = np.asarray(d["offset"], dtype=np.float32)
         scale = np.asarray(d["scale"], dtype=np.float32)
         if d.get("mode") not in MODES or offset.shape != scale.shape or offset.ndim != 1:

@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 from .config import Horizons, ObservationSpec, PolicySpec
+from .errors import ConfigError
 from .kb import KnowledgeBase
 from .noise import NoiseModel
 from .normalize import Normalizer
@@ -24,8 +25,14 @@ from .sampling import RowNoise, SamplingError, SamplingPlan, make_plan, run_plan
 from .unet import ConditionalUnet1D
 
 
-class ObservationError(ValueError):
+class ObservationError(ConfigError):
     """An observation that does not fit the policy; the message says what and where."""
+
+
+OBS_CLIP = 1e3
+"""Normalised observations are clipped to [-OBS_CLIP, OBS_CLIP] before the network: training
+data lies in [-1, 1] (min-max) or a few standard deviations, and a finite but huge input must
+not overflow the network into NaN actions."""
 
 
 @dataclass
@@ -35,7 +42,9 @@ class ActResult:
     nfe: int
     retrieve_ms: float
     denoise_ms: float
-    retrieval: dict | None         # per-row lists: distance, demo, step (None if not used)
+    retrieval: list[dict | None] | None   # per row {distance, demo, step}; None: not retrieving
+    starts: list[str]              # per row: "prior", "retrieved" or "retrieved-only"
+    errors: dict[int, str]         # rows that have no answer, with the reason
 
 
 class Policy:
@@ -63,17 +72,17 @@ class Policy:
         return names if self.kb is not None else [n for n in names if not n.startswith("ragdp")]
 
     def describe(self) -> dict:
-        d = self.spec.defaults
+        """What the policy is and what it offers (the listing's per-policy fields)."""
         return {
-            "name": self.name, "task": self.task, "model": self.noise_model.kind,
+            "policy": self.name, "task": self.task, "model": self.noise_model.kind,
             "observation_keys": list(self.observation.keys),
             "observation_dims": dict(self.observation.dims),
             "obs_dim": self.observation.dim, "action_dim": self.action_dim,
             "n_obs_steps": self.horizons.n_obs_steps, "horizon": self.horizons.horizon,
             "n_action_steps": self.horizons.n_action_steps,
             "samplers": self.samplers, "max_steps": self.noise_model.max_steps,
-            "defaults": {"sampler": d.sampler, "num_steps": d.num_steps,
-                         "leap_ratio": d.leap_ratio},
+            "defaults": plan_summary(self.plan()),
+            "sampler_defaults": {s: plan_summary(self.plan(s)) for s in self.samplers},
             "knowledge_base_entries": len(self.kb) if self.kb is not None else 0,
             "fingerprint": self.fingerprint,
         }
@@ -120,21 +129,39 @@ class Policy:
         if len(seeds) != B:
             raise ValueError(f"{len(seeds)} seeds for {B} observations")
         t0 = time.perf_counter()
-        retrieved, retrieval = None, None
+        retrieved, retrieval, found = None, None, None
+        starts, errors = [plan.start] * B, {}
         if plan.needs_retrieval:
             r = self.kb.retrieve(obs, k=1)
+            found = r.found[:, 0]
             retrieved = torch.as_tensor(r.chunks[:, 0], device=self.device)
-            retrieval = {"distance": r.distances[:, 0].tolist(),
-                         "demo": [self.kb.demo_names[i] for i in r.demo[:, 0]],
-                         "step": r.step[:, 0].tolist()}
+            retrieval = [{"distance": float(r.distances[i, 0]),
+                          "demo": self.kb.demo_names[r.demo[i, 0]], "step": int(r.step[i, 0])}
+                         if found[i] else None for i in range(B)]
+            for i in np.flatnonzero(~found):
+                # an approximate index that finds no neighbour: a plain start from noise on the
+                # same schedule, or no answer when the plan would return the chunk itself
+                if plan.start == "retrieved-only":
+                    errors[int(i)] = ("the knowledge base found no neighbour for this "
+                                      "observation, and this leap ratio returns the retrieved "
+                                      "chunk itself; use a smaller leap_ratio")
+                starts[i] = "prior"
         t1 = time.perf_counter()
-        cond = torch.as_tensor(self.obs_norm.normalize(obs).reshape(B, -1), device=self.device)
+        with np.errstate(over="ignore", invalid="ignore"):
+            cond = np.clip(self.obs_norm.normalize(obs), -OBS_CLIP, OBS_CLIP)
+        cond = torch.as_tensor(cond.reshape(B, -1), device=self.device)
         shape = (self.horizons.horizon, self.action_dim)
         noise = RowNoise(seeds, shape, device=self.device)
         out = run_plan(plan, self.noise_model, self.noise_model.denoiser(self.net, cond), noise,
-                       retrieved)
+                       retrieved, None if found is None else torch.as_tensor(found))
         chunks = self.action_norm.unnormalize(out.x.float().cpu().numpy())
         t2 = time.perf_counter()
         return ActResult(actions=chunks[:, self.horizons.window.action_slice], chunks=chunks,
                          nfe=out.nfe, retrieve_ms=(t1 - t0) * 1e3, denoise_ms=(t2 - t1) * 1e3,
-                         retrieval=retrieval)
+                         retrieval=retrieval, starts=starts, errors=errors)
+
+
+def plan_summary(plan: SamplingPlan) -> dict:
+    """A resolved request as the listing shows it (contract SamplerDefaults)."""
+    return {"sampler": plan.sampler, "num_steps": plan.num_steps, "leap_ratio": plan.leap_ratio,
+            "base": plan.base, "nfe": plan.expected_nfe}

@@ -30,7 +30,7 @@ class QuaternionCanonicalizer:
     refs: np.ndarray                # (K, 4) unit reference per quaternion
 
     @classmethod
-    def fit(cls, obs: np.ndarray, offsets: list[int]) -> "QuaternionCanonicalizer":
+    def fit(cls, obs: np.ndarray, offsets: list[int]) -> QuaternionCanonicalizer:
         obs = np.asarray(obs, dtype=np.float64).reshape(-1, obs.shape[-1])
         refs = []
         for o in offsets:
@@ -46,7 +46,7 @@ class QuaternionCanonicalizer:
 
     @classmethod
     def for_layout(cls, env_name: str, spec: ObservationSpec, obs: np.ndarray
-                   ) -> "QuaternionCanonicalizer | None":
+                   ) -> QuaternionCanonicalizer | None:
         places = KNOWN_QUATERNIONS.get(env_name)
         if not places:
             return None
@@ -67,7 +67,7 @@ class QuaternionCanonicalizer:
         return {"offsets": list(self.offsets), "refs": self.refs.tolist()}
 
     @classmethod
-    def from_dict(cls, d: dict) -> "QuaternionCanonicalizer":
+    def from_dict(cls, d: dict) -> QuaternionCanonicalizer:
         refs = np.asarray(d["refs"], dtype=np.float32).reshape(-1, 4)
         if len(refs) != len(d["offsets"]):
             raise ValueError("malformed quaternion canonicaliser: offsets and refs differ")

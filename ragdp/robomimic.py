@@ -32,10 +32,12 @@ from typing import Any
 import h5py
 import numpy as np
 
+from .errors import ConfigError
+
 _DEMO_RE = re.compile(r"^demo_(\d+)$")
 
 
-class RobomimicFormatError(ValueError):
+class RobomimicFormatError(ConfigError):
     """A file does not follow robomimic's layout, or a request does not fit the file."""
 
 

@@ -19,11 +19,13 @@ every row carries its own seed and, for RAGDP, its own retrieved chunk.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Literal, Sequence
+from typing import Literal
 
 import torch
 
+from .errors import ConfigError
 from .noise import NoiseModel
 from .solvers import SOLVERS, Callback, Denoiser, SolverResult
 
@@ -51,7 +53,7 @@ SAMPLER_NAMES = (*BASE_SAMPLERS, *RAGDP_SAMPLERS)
 _EPS = 1e-9  # so that (1 - 0.9) * 100 counts as 10 steps, not 9
 
 
-class SamplingError(ValueError):
+class SamplingError(ConfigError):
     """A sampling request that is not valid for this model; the message says why."""
 
 
@@ -160,10 +162,11 @@ class RowNoise:
 
 
 def run_plan(plan: SamplingPlan, model: NoiseModel, denoiser: Denoiser, noise: RowNoise,
-             retrieved: torch.Tensor | None = None,
+             retrieved: torch.Tensor | None = None, found: torch.Tensor | None = None,
              callback: Callback | None = None) -> SolverResult:
     """Run `plan` for a batch. `retrieved` (B, T_p, A) is required when the plan starts from
-    retrieval; rows of `noise` give the per-row randomness."""
+    retrieval; rows where the boolean `found` (B,) is False had no neighbour and start from
+    the prior on the same sigmas. Rows of `noise` give the per-row randomness."""
     if plan.needs_retrieval and retrieved is None:
         raise SamplingError(f"sampler {plan.sampler!r} needs a retrieved chunk per row")
     if plan.start == "retrieved-only":
@@ -174,5 +177,8 @@ def run_plan(plan: SamplingPlan, model: NoiseModel, denoiser: Denoiser, noise: R
         x = model.prior(eps, sigmas[0])
     else:
         x = retrieved.to(eps.dtype) + plan.start_sigma * eps
+        if found is not None and not bool(found.all()):
+            missing = ~found.to(x.device)
+            x[missing] = model.prior(eps[missing], sigmas[0])
     solve = SOLVERS[BASE_SAMPLERS[plan.base].solver]
     return solve(denoiser, x, sigmas.to(eps.dtype).to(eps.device), noise, callback)

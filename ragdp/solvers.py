@@ -13,8 +13,9 @@ sigmas of the model's discrete timesteps (see tests/test_samplers_vs_diffusers.p
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable, Protocol
+from typing import Protocol
 
 import torch
 

@@ -44,7 +44,7 @@ from typing import Literal
 
 import numpy as np
 import torch
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 from safetensors.torch import load_file, save_file
 from tqdm import tqdm
 
@@ -52,9 +52,10 @@ from .bundle import KB_DIR, manifest_quat, read_manifest, save_bundle, verify_fi
 from .config import Horizons, PolicySpec, SamplerDefaults
 from .dataset import TrainingData, load_training_data
 from .distill import CTMObjective
+from .errors import ConfigError, cli
 from .kb import KnowledgeBase
-from .normalize import Normalizer
 from .noise import CTMConfig, CTMNoiseModel, VEConfig, VENoiseModel, VPConfig, VPNoiseModel
+from .normalize import Normalizer
 from .unet import ConditionalUnet1D, count_parameters, preset_config
 
 
@@ -406,12 +407,32 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True,
 RESUME_OVERRIDES = ("steps", "snapshots", "threads", "ckpt_every", "val_every", "log_every")
 
 
+def resume_config(saved: dict, given: dict) -> TrainConfig:
+    """The config a resumed run continues with: the saved one, with the RESUME_OVERRIDES
+    among `given` applied; any other given flag that differs from the saved value is refused
+    (it would silently be ignored, or silently change the experiment)."""
+    changed = {k: (saved.get(k), v) for k, v in given.items()
+               if k not in RESUME_OVERRIDES and _norm(saved.get(k)) != _norm(v)}
+    if changed:
+        lines = ", ".join(f"--{k.replace('_', '-')} {new!r} (the run has {old!r})"
+                          for k, (old, new) in changed.items())
+        raise ConfigError(f"--resume continues the run's recorded settings; these flags "
+                          f"differ: {lines}. Only {', '.join(RESUME_OVERRIDES)} may change on "
+                          f"a resume; start a new --out for other settings")
+    return TrainConfig(**{**saved, **{k: v for k, v in given.items() if k in RESUME_OVERRIDES}})
+
+
+def _norm(v):
+    return list(v) if isinstance(v, tuple) else v
+
+
+@cli("python -m ragdp.train")
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(prog="python -m ragdp.train", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", required=True)
     ap.add_argument("--model", choices=["ddpm", "edm", "ctm"], required=True)
-    ap.add_argument("--preset", default="cpu")
+    ap.add_argument("--preset", default=None, help="network size preset (default cpu)")
     ap.add_argument("--out", required=True)
     ap.add_argument("--resume", action="store_true",
                     help="continue from OUT/checkpoint (its config wins, except the flags in "
@@ -436,11 +457,13 @@ def main(argv: list[str] | None = None) -> None:
     given = {k: v for k, v in vars(args).items()
              if v is not None and k in TrainConfig.model_fields}
     out = Path(args.out)
-    if args.resume and (out / "config.json").exists():
-        saved = json.loads((out / "config.json").read_text())
-        cfg = TrainConfig(**{**saved, **{k: v for k, v in given.items() if k in RESUME_OVERRIDES}})
-    else:
-        cfg = TrainConfig(**given)
+    try:
+        if args.resume and (out / "config.json").exists():
+            cfg = resume_config(json.loads((out / "config.json").read_text()), given)
+        else:
+            cfg = TrainConfig(**given)
+    except ValidationError as e:
+        raise ConfigError(f"invalid training settings: {e}") from None
     print(f"training {cfg.model} ({cfg.preset}) on {cfg.data} -> {cfg.out}", file=sys.stderr)
     bundle = train(cfg, resume=args.resume, progress=not args.no_progress,
                    stop_at_step=args.stop_at_step, time_limit_s=args.time_limit)
@@ -448,4 +471,4 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

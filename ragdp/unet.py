@@ -34,14 +34,20 @@ class UNetConfig:
     # embedding is added to the step embedding through a zero-initialised last layer, so a
     # student built from a teacher starts as exactly the teacher.
     target_step: bool = False
+    # Groups of the final conv block's GroupNorm; None: n_groups. Chi et al.'s and LeRobot's
+    # networks build that block with GroupNorm(8) whatever n_groups is (ragdp.convert sets 8).
+    # Left out of to_dict while None, so bundles written before it existed read as before.
+    final_n_groups: int | None = None
 
     def to_dict(self) -> dict:
         d = asdict(self)
         d["down_dims"] = list(self.down_dims)
+        if d["final_n_groups"] is None:
+            del d["final_n_groups"]
         return d
 
     @classmethod
-    def from_dict(cls, d: dict) -> "UNetConfig":
+    def from_dict(cls, d: dict) -> UNetConfig:
         d = dict(d)
         d["down_dims"] = tuple(d["down_dims"])
         return cls(**d)
@@ -102,8 +108,12 @@ class FiLMResidualBlock(nn.Module):
         self.skip = nn.Conv1d(c_in, c_out, 1) if c_in != c_out else nn.Identity()
 
     def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        return self.forward_film(x, self.film(cond))
+
+    def forward_film(self, x: torch.Tensor, film: torch.Tensor) -> torch.Tensor:
+        """The block with its FiLM term `film` = self.film(cond), (B, film width), given."""
         h = self.conv1(x)
-        film = self.film(cond).unsqueeze(-1)
+        film = film.unsqueeze(-1)
         if self.predict_scale:
             scale, bias = film.chunk(2, dim=1)
             h = scale * h + bias
@@ -147,7 +157,9 @@ class ConditionalUnet1D(nn.Module):
                 block(2 * c_out, c_in), block(c_in, c_in),
                 nn.ConvTranspose1d(c_in, c_in, 4, stride=2, padding=1)]))
         start = cfg.down_dims[0]
-        self.final = nn.Sequential(ConvBlock(start, start, k, g), nn.Conv1d(start, cfg.input_dim, 1))
+        final_g = g if cfg.final_n_groups is None else cfg.final_n_groups
+        self.final = nn.Sequential(ConvBlock(start, start, k, final_g),
+                                   nn.Conv1d(start, cfg.input_dim, 1))
 
     def forward(self, sample: torch.Tensor, step: torch.Tensor, cond: torch.Tensor,
                 target: torch.Tensor | None = None) -> torch.Tensor:
@@ -176,6 +188,29 @@ class ConditionalUnet1D(nn.Module):
         for res1, res2, upsample in self.up:
             x = torch.cat([x, skips.pop()], dim=1)
             x = upsample(res2(res1(x, c), c))
+        return self.final(x).transpose(1, 2)
+
+    def film_blocks(self) -> list[FiLMResidualBlock]:
+        """The FiLM residual blocks in the order `forward` evaluates them."""
+        blocks = [b for res1, res2, _ in self.down for b in (res1, res2)] + list(self.mid)
+        return blocks + [b for res1, res2, _ in self.up for b in (res1, res2)]
+
+    def forward_with_film(self, sample: torch.Tensor, films: list[torch.Tensor]) -> torch.Tensor:
+        """`forward` with every block's FiLM term given: films[i] = film_blocks()[i].film(c),
+        c = cat(step embedding, cond), so the terms can be computed apart (ragdp.runtime
+        computes the condition's share once per call). Same operations as `forward`."""
+        films = iter(films)
+        x = sample.transpose(1, 2)
+        skips = []
+        for res1, res2, downsample in self.down:
+            x = res2.forward_film(res1.forward_film(x, next(films)), next(films))
+            skips.append(x)
+            x = downsample(x)
+        for res in self.mid:
+            x = res.forward_film(x, next(films))
+        for res1, res2, upsample in self.up:
+            x = torch.cat([x, skips.pop()], dim=1)
+            x = upsample(res2.forward_film(res1.forward_film(x, next(films)), next(films)))
         return self.final(x).transpose(1, 2)
 
 

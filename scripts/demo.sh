@@ -1,8 +1,10 @@
 #!/usr/bin/env bash
 # The main job on the shipped default bundle: install, start the policy server on
-# models/square_ph, roll the policy out in the simulator over the network, print the result.
+# models/square_ph, and roll the EDM policy out in robosuite over HTTP under the 40-step base
+# sampler, RAGDP-VE at 5 network evaluations and DPM-Solver++ at 5, on the same seeds; prints
+# one table (success with its 95 % interval, NFE, p50 latency). A few minutes on 2 cores.
 #
-#   bash scripts/demo.sh [rollout args...]      e.g. --sampler ragdp-ve --leap-ratio 0.75 --episodes 20
+#   bash scripts/demo.sh [client.demo flags]   e.g. --episodes 4, or --sampler ragdp-ve --leap-ratio 0.75
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh "serve,client"
@@ -18,7 +20,4 @@ for _ in $(seq 1 120); do
   kill -0 $server 2>/dev/null || { echo "server failed to start" >&2; exit 1; }
   sleep 1
 done
-args=("$@")
-[ ${#args[@]} -gt 0 ] || args=(--policy square_ph-edm --episodes 10 --num-envs 2)
-.venv/bin/python -m client.rollout --task square_ph --server "http://127.0.0.1:$port_http" \
-  --out results/demo.json "${args[@]}"
+.venv/bin/python -m client.demo --task square_ph --server "http://127.0.0.1:$port_http" "$@"

@@ -4,4 +4,5 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh dev
 export MUJOCO_GL=disable
+.venv/bin/ruff check .
 exec .venv/bin/python -m pytest -q "$@"

@@ -7,7 +7,7 @@ import logging
 import signal
 import sys
 
-from ragdp.bundle import BundleError
+from ragdp.errors import cli
 
 from .config import Settings, load_settings
 from .registry import check_bundles
@@ -38,17 +38,17 @@ async def serve(settings: Settings) -> int:
     return code
 
 
-def main(argv: list[str] | None = None) -> None:
+@cli("python -m service")
+def main(argv: list[str] | None = None) -> int:
+    """Exit status: 0 stopped by SIGTERM/SIGINT after answering every request; 1 a bundle
+    failed to load; 2 bad settings or a missing bundle."""
     settings = load_settings(argv)
     logging.basicConfig(level=settings.log_level.upper(),
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    try:
-        check_bundles(settings.bundle_refs)
-    except BundleError as e:
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(2)
-    sys.exit(asyncio.run(serve(settings)))
+    check_bundles(settings.bundle_refs)
+    return asyncio.run(serve(settings))
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())
+

@@ -44,6 +44,13 @@ class Settings(BaseModel):
     workers: int = Field(1, ge=1, le=64)             # inference threads
     torch_threads: int = Field(1, ge=1, le=256)      # torch intra-op threads (1 is fastest for small nets)
     max_body_bytes: int = Field(1 << 20, ge=1024)    # HTTP body and gRPC message limit
+    max_nfe: int = Field(200, ge=1)                  # network evaluations one request may cost
+    # HTTP connection limits: a client that sends nothing, or headers or a body too slowly,
+    # is disconnected (slowloris); an idle kept-alive connection is closed
+    header_timeout_s: float = Field(10.0, gt=0)
+    body_timeout_s: float = Field(10.0, gt=0)
+    keep_alive_s: float = Field(5.0, gt=0)
+    max_connections: int = Field(1024, ge=1)
     device: str = "cpu"
     log_level: str = "info"
     shutdown_grace_s: float = Field(5.0, ge=0)
@@ -93,6 +100,8 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--workers", type=int, help="inference threads (default 1)")
     ap.add_argument("--torch-threads", type=int, help="torch intra-op threads (default 1)")
     ap.add_argument("--max-body-bytes", type=int, help="request size limit (default 1 MiB)")
+    ap.add_argument("--max-nfe", type=int,
+                    help="network evaluations one request may cost (default 200)")
     ap.add_argument("--device", help="torch device (default cpu)")
     ap.add_argument("--log-level", help="debug, info, warning, error (default info)")
     # no --api-key flag on purpose: a key on the command line shows in `ps`; use RAGDP_API_KEY

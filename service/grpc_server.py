@@ -5,130 +5,94 @@ from __future__ import annotations
 
 import dataclasses
 import hmac
-import math
+import logging
 from collections.abc import AsyncIterator, Awaitable, Callable
 
 import grpc
-import numpy as np
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
+from proto.contract import ERROR_CODE_KEY, REQUEST_ID_KEY, SEED_LIMIT, ActRequest, PolicyList
 from proto.ragdp.v1 import policy_pb2 as pb
 from proto.ragdp.v1 import policy_pb2_grpc as pb_grpc
+from proto.wire import WireError, from_message, to_message
 
-from .errors import ServiceError, invalid
-from .requests import ActInput
-from .service import ActOutput, PolicyService
+from .errors import Code, ServiceError
+from .service import PolicyService, new_request_id
+
+log = logging.getLogger("service.grpc")
 
 SERVICE_NAME = pb.DESCRIPTOR.services_by_name["PolicyService"].full_name
 OPEN_SERVICES = (health.SERVICE_NAME,)
 
 
-# -- wire <-> ActInput / ActOutput ------------------------------------------------------------
-def tensor_to_array(t: pb.Tensor, what: str) -> np.ndarray:
-    shape = tuple(int(s) for s in t.shape)
-    if any(s < 0 for s in shape):
-        raise invalid(f"{what}: negative dimension in shape {list(shape)}")
-    if math.prod(shape) != len(t.data):
-        raise invalid(f"{what}: shape {list(shape)} needs {math.prod(shape)} values, "
-                      f"got {len(t.data)}")
-    return np.asarray(t.data, dtype=np.float32).reshape(shape)
-
-
-def array_to_tensor(a: np.ndarray) -> pb.Tensor:
-    a = np.ascontiguousarray(a, dtype=np.float32)
-    return pb.Tensor(shape=list(a.shape), data=a.ravel().tolist())
-
-
-def decode(req: pb.ActRequest, timeout_s: float | None) -> ActInput:
-    form = req.WhichOneof("observation")
-    if form == "flat":
-        obs = tensor_to_array(req.flat, "observation.flat")
-    elif form == "keyed":
-        obs = {k: tensor_to_array(v, f"observation.keyed[{k!r}]")
-               for k, v in req.keyed.keys.items()}
-    else:
-        raise invalid("observation: required (set `flat` or `keyed`)")
-    opt = lambda name: getattr(req, name) if req.HasField(name) else None
-    return ActInput(observation=obs, policy=req.policy or None, sampler=opt("sampler"),
-                    num_steps=opt("num_steps"), leap_ratio=opt("leap_ratio"), base=opt("base"),
-                    seed=opt("seed"), return_chunk=req.return_chunk, timeout_s=timeout_s)
-
-
-def encode(out: ActOutput) -> pb.ActResponse:
-    t = out.timing_ms
-    msg = pb.ActResponse(
-        policy=out.policy, actions=array_to_tensor(out.actions), nfe=out.nfe, seed=out.seed,
-        sampler=out.sampler, base=out.base, num_steps=out.num_steps, leap_ratio=out.leap_ratio,
-        timing=pb.Timing(queue_ms=t["queue"], retrieve_ms=t["retrieve"],
-                         denoise_ms=t["denoise"], total_ms=t["total"]),
-        batch_size=out.batch_size)
-    if out.chunk is not None:
-        msg.chunk.CopyFrom(array_to_tensor(out.chunk))
-    if out.retrieval is not None:
-        msg.retrieval.CopyFrom(pb.Retrieval(**out.retrieval))
-    return msg
-
-
-def policy_info(d: dict) -> pb.PolicyInfo:
-    return pb.PolicyInfo(
-        name=d["name"], task=d["task"], model=d["model"], observation_keys=d["observation_keys"],
-        observation_dims=d["observation_dims"], obs_dim=d["obs_dim"],
-        action_dim=d["action_dim"], n_obs_steps=d["n_obs_steps"], horizon=d["horizon"],
-        n_action_steps=d["n_action_steps"], samplers=d["samplers"], max_steps=d["max_steps"],
-        defaults=pb.SamplerDefaults(**d["defaults"]),
-        knowledge_base_entries=d["knowledge_base_entries"], bundle=d["bundle"],
-        fingerprint=d["fingerprint"])
-
-
-def inherit(first: ActInput, inp: ActInput, index: int) -> ActInput:
+def inherit(first: ActRequest, req: ActRequest, index: int) -> ActRequest:
     """A StreamAct request's unset fields from the session's first request."""
     fields = {f: getattr(first, f) for f in ("policy", "sampler", "num_steps", "leap_ratio",
-                                             "base") if getattr(inp, f) is None}
-    if inp.seed is None and first.seed is not None:
-        fields["seed"] = (first.seed + index) % (1 << 64)
-    return dataclasses.replace(inp, **fields)
+                                             "base") if getattr(req, f) is None}
+    if req.seed is None and first.seed is not None:
+        fields["seed"] = (first.seed + index) % SEED_LIMIT
+    return dataclasses.replace(req, **fields)
+
+
+def _metadata_id(context) -> str:
+    md = {k.lower(): v for k, v in (context.invocation_metadata() or ())}
+    given = md.get(REQUEST_ID_KEY)
+    return given if isinstance(given, str) and 0 < len(given) <= 64 else new_request_id()
 
 
 # -- the service ------------------------------------------------------------------------------
 class PolicyServicer(pb_grpc.PolicyServiceServicer):
+    """Every failure leaves as a gRPC status from the contract's Code table, with trailing
+    metadata ragdp-code and x-request-id; nothing leaves as UNKNOWN."""
+
     def __init__(self, service: PolicyService):
         self.service = service
 
-    async def _act(self, inp: ActInput, context: grpc.aio.ServicerContext) -> ActOutput:
-        try:
-            return await self.service.act(inp, "grpc")
-        except ServiceError as e:
-            await context.abort(grpc.StatusCode[e.code.grpc_name], e.message)
-            raise  # unreachable: abort raises
+    async def _abort(self, context, code: Code, message: str, rid: str) -> None:
+        context.set_trailing_metadata(((ERROR_CODE_KEY, code.label), (REQUEST_ID_KEY, rid)))
+        await context.abort(grpc.StatusCode[code.grpc_name], message)
 
-    async def _decode(self, req: pb.ActRequest, context) -> ActInput:
+    async def _act(self, msg: pb.ActRequest, context, first: ActRequest | None = None,
+                   index: int = 0) -> tuple[ActRequest, pb.ActResponse]:
+        rid = _metadata_id(context)
+        req = None
         try:
-            return decode(req, context.time_remaining())
+            try:
+                req = from_message(msg, ActRequest)
+            except WireError as e:
+                self.service.refused("grpc", Code.INVALID_ARGUMENT)
+                raise ServiceError(Code.INVALID_ARGUMENT, str(e)) from None
+            if first is not None:
+                req = inherit(first, req, index)
+            out = await self.service.act(req, "grpc", rid, context.time_remaining())
+            return req, to_message(out)
         except ServiceError as e:
-            self.service.metrics.request("unknown", "invalid", "grpc", e.code.label)
-            await context.abort(grpc.StatusCode[e.code.grpc_name], e.message)
+            await self._abort(context, e.code, e.message, rid)
+        except grpc.aio.AbortError:
             raise
+        except Exception as e:  # noqa: BLE001 - a bug: INTERNAL, logged, never UNKNOWN
+            log.exception("request %s: unhandled %s", rid, type(e).__name__)
+            self.service.refused("grpc", Code.INTERNAL, req)
+            await self._abort(context, Code.INTERNAL, f"internal error ({type(e).__name__}); "
+                              f"request {rid} is in the server log", rid)
+        raise AssertionError("unreachable: abort raises")
 
     async def Act(self, request: pb.ActRequest, context) -> pb.ActResponse:
-        return encode(await self._act(await self._decode(request, context), context))
+        return (await self._act(request, context))[1]
 
     async def StreamAct(self, request_iterator: AsyncIterator[pb.ActRequest],
                         context) -> AsyncIterator[pb.ActResponse]:
-        first: ActInput | None = None
+        first: ActRequest | None = None
         index = 0
-        async for req in request_iterator:
-            inp = await self._decode(req, context)
-            if first is None:
-                first = inp
-            else:
-                inp = inherit(first, inp, index)
-            yield encode(await self._act(inp, context))
+        async for msg in request_iterator:
+            req, reply = await self._act(msg, context, first, index)
+            first = first or req
+            yield reply
             index += 1
 
     async def ListPolicies(self, request, context) -> pb.ListPoliciesResponse:
-        return pb.ListPoliciesResponse(policies=[policy_info(d) for d in
-                                                 self.service.policies()])
+        return to_message(PolicyList(self.service.policies()))
 
 
 class ApiKeyInterceptor(grpc.aio.ServerInterceptor):

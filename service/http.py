@@ -1,34 +1,55 @@
-"""The HTTP transport (FastAPI): /act, /v1/policies, /healthz, /readyz, /metrics."""
+"""The HTTP transport (FastAPI): /act, /v1/policies, /healthz, /readyz, /metrics.
+
+Bodies follow the contract (proto/contract.py) through strict models built from it
+(service/schemas.py). /act parses its body with pydantic-core's JSON parser and answers with
+orjson, skipping FastAPI's generic body handling; every error, including the ones raised
+before routing (size, key, timeouts, unknown paths) or by a bug, is `{"detail", "code",
+"request_id"}` JSON with the contract's status, and is counted in the metrics.
+"""
 
 from __future__ import annotations
 
+import asyncio
 import hmac
-import json
+import logging
 import math
+import re
 
-from fastapi import FastAPI, Header, Request
-from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse, Response
+import orjson
+from fastapi import FastAPI, Request
+from fastapi.responses import JSONResponse, PlainTextResponse, Response
+from pydantic import ValidationError
+from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from proto import contract as c
 from ragdp import __version__
 
 from .errors import Code, ServiceError
-from .schemas import ActRequestBody, ActResponseBody, ErrorBody, PolicyList
-from .service import ActOutput, PolicyService
+from .schemas import ActRequestModel, ActResponseModel, ErrorModel, PolicyListModel
+from .service import PolicyService, new_request_id
+
+log = logging.getLogger("service.http")
 
 OPEN_PATHS = frozenset({"/healthz", "/readyz"})
-ERRORS = {s: {"model": ErrorBody} for s in (401, 413, 422, 503, 504)}
+ERROR_STATUSES = sorted({code.http_status for code in Code})
+REQUEST_ID = "ragdp.request_id"          # where the middleware puts the id in the ASGI scope
+_ID_OK = re.compile(r"^[A-Za-z0-9._:-]{1,64}$")
+_STATUS_CODE = {413: Code.PAYLOAD_TOO_LARGE, 404: Code.NOT_FOUND, 405: Code.METHOD_NOT_ALLOWED}
 
 
-def _error(status: int, code: str, detail: str, headers: dict | None = None) -> JSONResponse:
-    return JSONResponse({"detail": detail, "code": code}, status, headers=headers)
+def _error(code: Code, detail: str, request_id: str | None = None,
+           status: int | None = None) -> Response:
+    headers = {"Retry-After": "1"} if code.retryable and code != Code.DEADLINE_EXCEEDED else {}
+    if request_id:
+        headers["X-Request-Id"] = request_id
+    body = {"detail": detail, "code": code.label, "request_id": request_id}
+    return Response(orjson.dumps(body), status or code.http_status, headers=headers,
+                    media_type="application/json")
 
 
-def service_error(e: ServiceError) -> JSONResponse:
-    headers = {"Retry-After": "1"} if e.code in (Code.RESOURCE_EXHAUSTED,
-                                                 Code.UNAVAILABLE) else None
-    return _error(e.code.http_status, e.code.label, e.message, headers)
+def _request_id(scope: Scope) -> str:
+    return scope.get(REQUEST_ID) or ""
 
 
 def check_key(expected: str, authorization: str | None, x_api_key: str | None) -> bool:
@@ -40,31 +61,43 @@ def check_key(expected: str, authorization: str | None, x_api_key: str | None) -
 
 
 class GuardMiddleware:
-    """API key (everything but the health endpoints) and body-size limit, before routing."""
+    """Before routing: the request id, the API key (everything but the health endpoints), the
+    body-size limit and the body-read timeout. The whole body is read here and handed to the
+    app in one piece."""
 
-    def __init__(self, app: ASGIApp, api_key: str | None, max_body_bytes: int):
-        self.app, self.api_key, self.limit = app, api_key, max_body_bytes
+    def __init__(self, app: ASGIApp, service: PolicyService):
+        s = service.settings
+        self.app, self.service = app, service
+        self.api_key, self.limit, self.body_timeout = s.api_key, s.max_body_bytes, s.body_timeout_s
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
             return await self.app(scope, receive, send)
         headers = {k.decode("latin-1").lower(): v.decode("latin-1")
                    for k, v in scope.get("headers", [])}
+        given = headers.get("x-request-id", "")
+        rid = scope[REQUEST_ID] = given if _ID_OK.match(given) else new_request_id()
         if self.api_key and scope["path"] not in OPEN_PATHS and not check_key(
                 self.api_key, headers.get("authorization"), headers.get("x-api-key")):
-            return await _error(401, Code.UNAUTHENTICATED.label,
-                                "missing or wrong API key: send 'Authorization: Bearer <key>' "
-                                "or 'x-api-key: <key>'",
-                                {"WWW-Authenticate": "Bearer"})(scope, receive, send)
+            self.service.refused("http", Code.UNAUTHENTICATED)
+            r = _error(Code.UNAUTHENTICATED, "missing or wrong API key: send 'Authorization: "
+                       "Bearer <key>' or 'x-api-key: <key>'", rid)
+            r.headers["WWW-Authenticate"] = "Bearer"
+            return await r(scope, receive, send)
         length = headers.get("content-length")
         if length is not None and length.isdigit() and int(length) > self.limit:
             return await self._too_large(scope, receive, send)
-        # Bodies are small (observation windows): read the whole body here, up to the limit,
-        # then hand it to the app in one piece.
         body = bytearray()
         more = True
         while more:
-            msg = await receive()
+            try:
+                msg = await asyncio.wait_for(receive(), self.body_timeout)
+            except TimeoutError:
+                self.service.refused("http", Code.REQUEST_TIMEOUT)
+                r = _error(Code.REQUEST_TIMEOUT, f"request body not received within "
+                           f"{self.body_timeout:g} s", rid)
+                r.headers["Connection"] = "close"
+                return await r(scope, receive, send)
             if msg["type"] != "http.request":       # the client went away
                 return
             body += msg.get("body", b"")
@@ -83,79 +116,158 @@ class GuardMiddleware:
         await self.app(scope, replay, send)
 
     async def _too_large(self, scope: Scope, receive: Receive, send: Send) -> None:
-        await _error(413, "payload_too_large",
-                     f"request body over the {self.limit}-byte limit")(scope, receive, send)
+        self.service.refused("http", Code.PAYLOAD_TOO_LARGE)
+        r = _error(Code.PAYLOAD_TOO_LARGE, f"request body over the {self.limit}-byte limit",
+                   _request_id(scope))
+        r.headers["Connection"] = "close"
+        await r(scope, receive, send)
 
 
-def _validation_message(errors: list[dict]) -> tuple[int, str]:
-    if any(e.get("type") == "json_invalid" for e in errors):
-        e = next(e for e in errors if e.get("type") == "json_invalid")
-        return 400, f"malformed JSON body: {e.get('ctx', {}).get('error', e.get('msg'))}"
+def validation_error(e: ValidationError) -> tuple[Code, str]:
+    errors = e.errors()
+    bad_json = next((x for x in errors if x.get("type") == "json_invalid"), None)
+    if bad_json is not None:
+        return Code.MALFORMED_JSON, \
+            f"malformed JSON body: {bad_json.get('ctx', {}).get('error', bad_json.get('msg'))}"
+    if any(x.get("type") == "model_type" and not x.get("loc") for x in errors):
+        return Code.INVALID_ARGUMENT, "body: must be a JSON object with an `observation`"
     parts = []
-    for e in errors[:6]:
-        loc = ".".join(str(p) for p in e.get("loc", ()) if p != "body")
-        parts.append(f"{loc or 'body'}: {e.get('msg')}")
+    for x in errors[:6]:
+        loc = ".".join(str(p) for p in x.get("loc", ()))
+        parts.append(f"{loc or 'body'}: {x.get('msg')}")
     more = f" (+{len(errors) - 6} more)" if len(errors) > 6 else ""
-    return 422, "; ".join(parts) + more
+    return Code.INVALID_ARGUMENT, "; ".join(parts) + more
 
 
-def encode(out: ActOutput) -> dict:
-    return {
-        "policy": out.policy, "actions": out.actions.tolist(),
-        "chunk": None if out.chunk is None else out.chunk.tolist(), "nfe": out.nfe,
-        "seed": out.seed, "sampler": out.sampler, "base": out.base, "num_steps": out.num_steps,
-        "leap_ratio": out.leap_ratio, "timing_ms": out.timing_ms, "retrieval": out.retrieval,
-        "batch_size": out.batch_size}
+def decode_act(body: bytes) -> c.ActRequest:
+    """An /act body as the contract request; ServiceError when it is not one."""
+    try:
+        m = ActRequestModel.model_validate_json(body)
+    except ValidationError as e:
+        code, detail = validation_error(e)
+        raise ServiceError(code, detail) from None
+    return c.ActRequest(**{k: getattr(m, k) for k in type(m).model_fields})
+
+
+def header_timeout(value: str | None) -> float | None:
+    if value is None:
+        return None
+    try:
+        ms = float(value)
+    except ValueError:
+        ms = math.nan
+    if not (math.isfinite(ms) and ms > 0):
+        raise ServiceError(Code.INVALID_ARGUMENT,
+                           "X-Request-Timeout-Ms must be a positive number of ms")
+    return ms
+
+
+def encode_response(resp: c.ActResponse) -> bytes:
+    return orjson.dumps(resp, option=orjson.OPT_SERIALIZE_NUMPY)
+
+
+async def _client_gone(receive: Receive) -> None:
+    """Returns when the client disconnects (the body has been read already)."""
+    while (await receive())["type"] != "http.disconnect":
+        pass
+
+
+def _openapi_extras(app: FastAPI) -> None:
+    """The /act request body and the error body in the schema (the route reads raw bytes)."""
+    base = app.openapi
+
+    def openapi() -> dict:
+        if app.openapi_schema:
+            return app.openapi_schema
+        schema = base()
+        comps = schema.setdefault("components", {}).setdefault("schemas", {})
+        for model in (ActRequestModel, ErrorModel):
+            js = model.model_json_schema(ref_template="#/components/schemas/{model}")
+            comps.update(js.pop("$defs", {}))
+            comps[model.__name__] = js
+        return schema
+
+    app.openapi = openapi
 
 
 def create_app(service: PolicyService) -> FastAPI:
-    settings = service.settings
     app = FastAPI(title="ragdp policy server", version=__version__,
                   description="Diffusion Policies made fast with retrieval (RAGDP). Every "
                               "endpoint but /healthz and /readyz needs the API key when the "
-                              "server has one.")
-    app.add_middleware(GuardMiddleware, api_key=settings.api_key,
-                       max_body_bytes=settings.max_body_bytes)
+                              "server has one. Fields and errors: docs/api.md.")
+    app.add_middleware(GuardMiddleware, service=service)
+    errors = {s: {"model": ErrorModel, "description": ", ".join(
+        code.label for code in Code if code.http_status == s)} for s in ERROR_STATUSES}
 
     @app.exception_handler(ServiceError)
-    async def _on_service_error(_: Request, e: ServiceError) -> JSONResponse:
-        return service_error(e)
+    async def _on_service_error(request: Request, e: ServiceError) -> Response:
+        return _error(e.code, e.message, _request_id(request.scope))
 
-    @app.exception_handler(RequestValidationError)
-    async def _on_invalid(_: Request, e: RequestValidationError) -> JSONResponse:
-        status, message = _validation_message(list(e.errors()))
-        return _error(status, "malformed_json" if status == 400 else
-                      Code.INVALID_ARGUMENT.label, message)
+    @app.exception_handler(StarletteHTTPException)
+    async def _on_http_error(request: Request, e: StarletteHTTPException) -> Response:
+        code = _STATUS_CODE.get(e.status_code, Code.INVALID_ARGUMENT)
+        service.refused("http", code)
+        return _error(code, str(e.detail), _request_id(request.scope), status=e.status_code)
 
-    @app.post("/act", response_model=ActResponseBody, responses=ERRORS,
-              summary="One control step: observation window in, action sequence out")
-    async def act(body: ActRequestBody,
-                  x_request_timeout_ms: float | None = Header(None)) -> Response:
-        if x_request_timeout_ms is not None and not (math.isfinite(x_request_timeout_ms)
-                                                     and x_request_timeout_ms > 0):
-            raise ServiceError(Code.INVALID_ARGUMENT,
-                               "X-Request-Timeout-Ms must be a positive number of ms")
-        out = await service.act(body.to_input(x_request_timeout_ms), "http")
-        return Response(json.dumps(encode(out)), media_type="application/json")
+    @app.exception_handler(Exception)
+    async def _on_bug(request: Request, e: Exception) -> Response:
+        rid = _request_id(request.scope)
+        log.error("request %s: unhandled %s", rid, type(e).__name__, exc_info=e)
+        service.refused("http", Code.INTERNAL)
+        return _error(Code.INTERNAL, f"internal error ({type(e).__name__}); request {rid} is "
+                                     f"in the server log", rid)
 
-    @app.get("/v1/policies", response_model=PolicyList, summary="The policies being served")
-    async def policies() -> dict:
-        return {"policies": service.policies()}
+    @app.post("/act", response_model=ActResponseModel, responses=errors,
+              summary="One control step: observation window in, action sequence out",
+              openapi_extra={"requestBody": {"required": True, "content": {
+                  "application/json": {"schema": {
+                      "$ref": "#/components/schemas/ActRequest"}}}}})
+    async def act(request: Request) -> Response:
+        rid = _request_id(request.scope)
+        try:
+            timeout_ms = header_timeout(request.headers.get("x-request-timeout-ms"))
+            req = decode_act(await request.body())
+        except ServiceError as e:
+            service.refused("http", e.code)
+            raise
+        if req.timeout_ms is not None:
+            timeout_ms = req.timeout_ms
+        work = asyncio.ensure_future(service.act(
+            req, "http", rid, None if timeout_ms is None else timeout_ms / 1e3))
+        gone = asyncio.ensure_future(_client_gone(request.receive))
+        try:
+            await asyncio.wait({work, gone}, return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            gone.cancel()
+        if not work.done():                  # dropped from the queue if it had not started
+            work.cancel()
+            return Response(status_code=499)
+        out = work.result()
+        return Response(encode_response(out), media_type="application/json",
+                        headers={"X-Request-Id": rid})
+
+    @app.get("/v1/policies", response_model=PolicyListModel,
+             summary="The policies being served")
+    async def policies() -> Response:
+        return Response(orjson.dumps(c.PolicyList(service.policies())),
+                        media_type="application/json")
 
     @app.get("/healthz", summary="Liveness: the process answers")
     async def healthz() -> dict:
         return {"status": "alive", "state": service.state}
 
     @app.get("/readyz", summary="Readiness: 503 until every policy is loaded and warmed up",
-             responses={503: {"model": ErrorBody}})
-    async def readyz() -> JSONResponse:
+             responses={503: {"model": ErrorModel}})
+    async def readyz(request: Request) -> Response:
         if service.ready:
             return JSONResponse({"status": "ready", "policies": service.registry.names()})
         detail = f"not ready: {service.state}" + (f" ({service.error})" if service.error else "")
-        return _error(503, Code.UNAVAILABLE.label, detail)
+        return _error(Code.UNAVAILABLE, detail, _request_id(request.scope))
 
-    @app.get("/metrics", summary="Prometheus metrics")
+    @app.get("/metrics", summary="Prometheus metrics (text exposition format)",
+             response_class=PlainTextResponse)
     async def metrics() -> Response:
         return Response(service.metrics.render(), media_type=service.metrics.content_type)
 
+    _openapi_extras(app)
     return app

@@ -43,8 +43,11 @@ class Metrics(RuntimeHooks):
             "ragdp_batch_size", "Requests per inference batch.", ["policy"],
             buckets=BATCH_BUCKETS, registry=r)
         self.depth = Gauge("ragdp_queue_depth", "Act requests waiting for a worker.", registry=r)
-        self.drops = Counter("ragdp_dropped", "Queued requests dropped without computing them.",
-                             ["policy", "reason"], registry=r)
+        self.drops = Counter("ragdp_dropped", "Queued requests dropped without computing them "
+                             "(deadline, cancelled, shutdown).", ["policy", "reason"], registry=r)
+        self.failures = Counter("ragdp_failed", "Computed requests answered with an error "
+                                "(non_finite actions, exception).", ["policy", "reason"],
+                                registry=r)
         self.ready = Gauge("ragdp_ready", "1 once every policy is loaded and warmed up.",
                            registry=r)
         self.policies = Gauge("ragdp_policies_loaded", "Policies being served.", registry=r)
@@ -59,6 +62,9 @@ class Metrics(RuntimeHooks):
 
     def dropped(self, policy: str, reason: str) -> None:
         self.drops.labels(policy, reason).inc()
+
+    def failed(self, policy: str, reason: str) -> None:
+        self.failures.labels(policy, reason).inc()
 
     # per request
     def request(self, policy: str, sampler: str, transport: str, status: str,

@@ -10,7 +10,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ragdp.bundle import MANIFEST, BundleError, load_bundle, read_manifest
+from proto.contract import PolicyInfo, SamplerDefaults
+from ragdp.bundle import BundleError, load_bundle, read_manifest
+from ragdp.digest import MANIFEST
 from ragdp.policy import Policy
 
 from .config import DEFAULT_BUNDLE, BundleRef
@@ -23,10 +25,15 @@ class Entry:
     name: str
     policy: Policy
     bundle: Path
+    is_default: bool = False      # its bundle's default policy
 
-    def describe(self) -> dict:
-        return {**self.policy.describe(), "name": self.name, "policy": self.policy.name,
-                "bundle": str(self.bundle)}
+    def describe(self, max_nfe: int) -> PolicyInfo:
+        d = self.policy.describe()
+        return PolicyInfo(**{**d, "defaults": SamplerDefaults(**d["defaults"]),
+                             "sampler_defaults": {k: SamplerDefaults(**v) for k, v in
+                                                  d["sampler_defaults"].items()}},
+                          name=self.name, bundle=str(self.bundle), is_default=self.is_default,
+                          max_nfe=max_nfe)
 
 
 # A loader returns the entries to serve; the default reads bundles from disk. Tests pass their
@@ -59,7 +66,7 @@ def load_entries(refs: list[BundleRef], device: str = "cpu") -> list[Entry]:
                 raise BundleError(f"policy name {name!r} from {ref.path} is already taken by "
                                   f"{seen[name]}; name the bundle: --bundle OTHER={ref.path}")
             seen[name] = ref.path
-            entries.append(Entry(name, policy, ref.path))
+            entries.append(Entry(name, policy, ref.path, pname == bundle.manifest.default))
         log.info("loaded %s (%s) in %.2f s", ref.path, ", ".join(bundle.policies),
                  time.perf_counter() - t)
     return entries
@@ -96,8 +103,17 @@ class Registry:
     def entries(self) -> list[Entry]:
         return list(self._entries.values())
 
+    def default(self) -> Entry | None:
+        """The entry a request without a policy gets: the only one, else the first bundle's
+        default policy (None when the first bundle declares none)."""
+        entries = list(self._entries.values())
+        if len(entries) == 1:
+            return entries[0]
+        first = entries[0].bundle if entries else None
+        return next((e for e in entries if e.bundle == first and e.is_default), None)
+
     def lookup(self, name: str | None) -> Entry | None:
-        """The named entry; with no name, the only one (None when ambiguous or unknown)."""
-        if not name:
-            return next(iter(self._entries.values())) if len(self._entries) == 1 else None
+        """The named entry, or with no name the default one (None when unknown)."""
+        if name is None:
+            return self.default()
         return self._entries.get(name)

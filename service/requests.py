@@ -1,6 +1,6 @@
-"""The one request-validation path: a transport-neutral act request becomes a validated `Job`
-(policy, sampling plan, observation window, seed), or a `ServiceError` (INVALID_ARGUMENT)
-whose message says what is wrong and where."""
+"""The one request-validation path: a contract `ActRequest` (decoded by either transport)
+becomes a validated `Job` (policy, sampling plan, observation window, seed), or a
+`ServiceError` (INVALID_ARGUMENT) whose message says what is wrong and where."""
 
 from __future__ import annotations
 
@@ -13,29 +13,14 @@ from typing import Any
 
 import numpy as np
 
+from proto.contract import SEED_LIMIT, ActRequest
 from ragdp.policy import ObservationError, Policy
 from ragdp.sampling import SamplingError, SamplingPlan
 
 from .errors import invalid
 from .registry import Entry, Registry
 
-SEED_LIMIT = 1 << 64            # seeds are uint64
 DRAWN_SEED_LIMIT = 1 << 32      # drawn seeds stay exact in JSON clients (doubles)
-
-
-@dataclass
-class ActInput:
-    """An act request as decoded by a transport. `observation` is the last T_o observations:
-    a (T_o, obs_dim) array-like in the policy's key order, or a mapping key -> (T_o, dim)."""
-    observation: Any
-    policy: str | None = None
-    sampler: str | None = None
-    num_steps: int | None = None
-    leap_ratio: float | None = None
-    base: str | None = None
-    seed: int | None = None
-    return_chunk: bool = False
-    timeout_s: float | None = None      # the client's deadline, relative to arrival
 
 
 @dataclass(eq=False)
@@ -45,7 +30,8 @@ class Job:
     obs: np.ndarray                     # (T_o, obs_dim) float32, finite
     seed: int
     return_chunk: bool
-    deadline: float | None              # time.monotonic() after which the job is dropped
+    deadline: float | None              # time.monotonic() after which a queued job is dropped
+    request_id: str = ""
     arrived: float = field(default_factory=time.monotonic)
 
     @property
@@ -60,8 +46,8 @@ def resolve_entry(registry: Registry, name: str | None) -> Entry:
     if entry is not None:
         return entry
     loaded = ", ".join(registry.names()) or "none"
-    if not name:
-        raise invalid(f"policy: required when more than one policy is loaded; loaded: {loaded}")
+    if name is None:
+        raise invalid(f"policy: required (no default policy is declared); loaded: {loaded}")
     raise invalid(f"policy: unknown policy {name!r}; loaded: {loaded}")
 
 
@@ -84,7 +70,8 @@ def _as_matrix(value: Any, what: str, rows: int, cols: int) -> np.ndarray:
     if arr.shape != (rows, cols):
         raise invalid(f"{what}: must be {rows} steps x {cols} values, got shape "
                       f"{tuple(arr.shape)}")
-    return arr.astype(np.float32, copy=False)
+    with np.errstate(over="ignore"):
+        return arr.astype(np.float32, copy=False)
 
 
 def observation_window(policy: Policy, observation: Any) -> np.ndarray:
@@ -111,25 +98,39 @@ def observation_window(policy: Policy, observation: Any) -> np.ndarray:
         raise invalid(str(e)) from None
 
 
-def prepare(registry: Registry, inp: ActInput, now: float | None = None) -> Job:
-    entry = resolve_entry(registry, inp.policy)
-    if inp.leap_ratio is not None and not math.isfinite(inp.leap_ratio):
-        raise invalid(f"leap_ratio must be in [0, 1), got {inp.leap_ratio}")
+def _nonempty(name: str, value: str | None) -> None:
+    if value is not None and not value:
+        raise invalid(f"{name}: must not be empty (leave it out for the default)")
+
+
+def prepare(registry: Registry, req: ActRequest, timeout_s: float | None = None,
+            max_nfe: int | None = None, request_id: str = "",
+            now: float | None = None) -> Job:
+    """Validate `req`; `timeout_s` is the transport's deadline (relative to arrival)."""
+    for name in ("policy", "sampler", "base"):
+        _nonempty(name, getattr(req, name))
+    entry = resolve_entry(registry, req.policy)
+    if req.leap_ratio is not None and not math.isfinite(req.leap_ratio):
+        raise invalid(f"leap_ratio must be in [0, 1), got {req.leap_ratio}")
     try:
-        plan = entry.policy.plan(inp.sampler, inp.num_steps, inp.leap_ratio, inp.base)
+        plan = entry.policy.plan(req.sampler, req.num_steps, req.leap_ratio, req.base)
     except SamplingError as e:
         raise invalid(f"policy {entry.name!r}: {e}") from None
-    obs = observation_window(entry.policy, inp.observation)
-    if inp.seed is None:
+    if max_nfe is not None and plan.expected_nfe > max_nfe:
+        raise invalid(f"this request costs {plan.expected_nfe} network evaluations, over the "
+                      f"server's cap of {max_nfe} (RAGDP_MAX_NFE); use fewer num_steps")
+    obs = observation_window(entry.policy, req.observation)
+    if req.seed is None:
         seed = secrets.randbelow(DRAWN_SEED_LIMIT)
-    elif not 0 <= inp.seed < SEED_LIMIT:
-        raise invalid(f"seed must be in [0, 2^64), got {inp.seed}")
+    elif not 0 <= req.seed < SEED_LIMIT:
+        raise invalid(f"seed must be in [0, 2^64), got {req.seed}")
     else:
-        seed = int(inp.seed)
+        seed = int(req.seed)
     now = time.monotonic() if now is None else now
     deadline = None
-    if inp.timeout_s is not None:
-        if not inp.timeout_s > 0:
-            raise invalid(f"timeout must be positive, got {inp.timeout_s}")
-        deadline = now + inp.timeout_s
-    return Job(entry, plan, obs, seed, bool(inp.return_chunk), deadline, arrived=now)
+    if timeout_s is not None:
+        if not (math.isfinite(timeout_s) and timeout_s > 0):
+            raise invalid(f"timeout must be a positive number, got {timeout_s}")
+        deadline = now + timeout_s
+    return Job(entry, plan, obs, seed, bool(req.return_chunk), deadline, request_id,
+               arrived=now)

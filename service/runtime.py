@@ -6,7 +6,12 @@ merge concurrent requests sharing (policy, plan) into one batch.
   arrival) for up to `max_batch` jobs with the same key, then runs them as one `Policy.act`.
   Every row keeps its own seed, so a request's result does not depend on its batch.
 - Jobs whose deadline passed while queued are dropped with DEADLINE_EXCEEDED, and cancelled
-  jobs (the client went away) are dropped without being computed.
+  jobs (the client went away) are dropped without being computed. A job that started before
+  its deadline runs to the end and is answered.
+- A row whose actions are not finite is answered with INTERNAL (and counted), never returned.
+- `close(grace)` stops accepting, lets the workers run what is queued for up to `grace`
+  seconds, answers whatever is still queued with UNAVAILABLE (not computed), and joins the
+  workers after their current batch: every accepted request gets an answer.
 - Inference never runs on the event loop: callers await the returned future.
 """
 
@@ -34,6 +39,7 @@ class JobResult:
     chunk: np.ndarray            # (T_p, A)
     nfe: int
     retrieval: dict | None       # {distance, demo, step} of this row
+    start: str                   # prior, retrieved, retrieved-only
     queue_ms: float              # arrival -> batch start
     retrieve_ms: float           # of the whole batch
     denoise_ms: float            # of the whole batch
@@ -52,6 +58,7 @@ class RuntimeHooks:
     def queue_depth(self, depth: int) -> None: ...
     def batch(self, policy: str, size: int, seconds: float) -> None: ...
     def dropped(self, policy: str, reason: str) -> None: ...
+    def failed(self, policy: str, reason: str) -> None: ...
 
 
 class Runtime:
@@ -71,14 +78,29 @@ class Runtime:
         for t in self._threads:
             t.start()
 
-    def close(self, timeout: float | None = None) -> None:
-        """Stop accepting; finish what is queued; join the workers."""
+    def close(self, grace_s: float = 5.0) -> None:
+        """Stop accepting; run what is queued for up to `grace_s`; answer the rest with
+        UNAVAILABLE; join the workers once their current batch is done."""
+        end = time.monotonic() + grace_s
         with self._cond:
             self._closing = True
             self._cond.notify_all()
+            alive = any(t.is_alive() for t in self._threads)
+            while self._pending and alive and time.monotonic() < end:
+                self._cond.wait(min(0.05, max(0.0, end - time.monotonic())))
+            left = list(self._pending)
+            self._pending.clear()
+            self.hooks.queue_depth(0)
+            self._cond.notify_all()
+        for q in left:
+            if q.future.set_running_or_notify_cancel():
+                q.future.set_exception(ServiceError(
+                    Code.UNAVAILABLE, "the server is shutting down: not computed; retry "
+                                      "against another replica or after the restart"))
+                self.hooks.dropped(q.job.entry.name, "shutdown")
         for t in self._threads:
             if t.is_alive():
-                t.join(timeout)
+                t.join()
 
     @property
     def depth(self) -> int:
@@ -129,6 +151,7 @@ class Runtime:
                     for q in batch:
                         self._pending.remove(q)
                     self.hooks.queue_depth(len(self._pending))
+                    self._cond.notify_all()          # close() waits for the queue to drain
                     return batch
                 self._cond.wait(wait)
 
@@ -162,17 +185,31 @@ class Runtime:
         try:
             res = entry.policy.act(np.stack([j.obs for j in jobs]), plan, [j.seed for j in jobs])
         except Exception as e:
-            log.exception("inference failed for %s (batch of %d)", entry.name, len(jobs))
+            ids = ", ".join(j.request_id for j in jobs)
+            log.exception("inference failed for %s (batch of %d: %s)", entry.name, len(jobs),
+                          ids)
+            self.hooks.failed(entry.name, "exception")
             err = ServiceError(Code.INTERNAL, f"inference failed: {type(e).__name__}: {e}")
             for q in batch:
                 q.future.set_exception(err)
             return
         self.hooks.batch(entry.name, len(jobs), time.perf_counter() - t)
+        finite = np.isfinite(res.chunks).reshape(len(jobs), -1).all(axis=1)
         for i, q in enumerate(batch):
-            retrieval = None
-            if res.retrieval is not None:
-                retrieval = {k: v[i] for k, v in res.retrieval.items()}
+            if i in res.errors:
+                q.future.set_exception(ServiceError(Code.INVALID_ARGUMENT, res.errors[i]))
+                continue
+            if not finite[i]:
+                log.error("non-finite actions for request %s (%s, %s): not returned",
+                          q.job.request_id, entry.name, plan.sampler)
+                self.hooks.failed(entry.name, "non_finite")
+                q.future.set_exception(ServiceError(
+                    Code.INTERNAL, f"the policy produced non-finite actions for this "
+                                   f"observation (request {q.job.request_id}); nothing to "
+                                   f"execute"))
+                continue
             q.future.set_result(JobResult(
-                actions=res.actions[i], chunk=res.chunks[i], nfe=res.nfe, retrieval=retrieval,
-                queue_ms=(start - q.job.arrived) * 1e3, retrieve_ms=res.retrieve_ms,
-                denoise_ms=res.denoise_ms, batch_size=len(jobs)))
+                actions=res.actions[i], chunk=res.chunks[i], nfe=res.nfe,
+                retrieval=None if res.retrieval is None else res.retrieval[i],
+                start=res.starts[i], queue_ms=(start - q.job.arrived) * 1e3,
+                retrieve_ms=res.retrieve_ms, denoise_ms=res.denoise_ms, batch_size=len(jobs)))

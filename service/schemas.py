@@ -1,103 +1,59 @@
-"""HTTP request and response bodies (and so the OpenAPI schema)."""
+"""The HTTP bodies as pydantic models, built from the contract's dataclasses
+(proto/contract.py): same fields, same docs, strict types (no `true` or `"7"` for a number),
+unknown fields refused, and the contract's bounds in the OpenAPI schema."""
 
 from __future__ import annotations
 
-from pydantic import BaseModel, ConfigDict, Field
+import dataclasses
+import functools
+import types
+import typing
+from typing import Any, Union
 
-from .requests import SEED_LIMIT, ActInput
+from pydantic import BaseModel, ConfigDict, Field, create_model
 
-Matrix = list[list[float]]
+from proto import contract as c
 
-
-class ActRequestBody(BaseModel):
-    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{
-        "policy": "square_ph-edm", "sampler": "ragdp-ve", "leap_ratio": 0.75,
-        "observation": {"robot0_eef_pos": [[0.1, 0.0, 1.0], [0.1, 0.0, 1.0]], "...": "..."}}]})
-
-    observation: Matrix | dict[str, Matrix] = Field(
-        description="The last T_o observations: a list of T_o flat vectors in the policy's "
-                    "observation key order, or an object keyed by observation name with T_o "
-                    "rows each.")
-    policy: str | None = Field(None, description="Optional when exactly one policy is loaded.")
-    sampler: str | None = Field(None, description="Default: the policy's default sampler.")
-    num_steps: int | None = Field(None, description="T of the schedule.")
-    leap_ratio: float | None = Field(None, description="r in [0, 1), ragdp samplers only.")
-    base: str | None = Field(None, description="Base solver of a ragdp sampler.")
-    seed: int | None = Field(None, ge=0, lt=SEED_LIMIT,
-                             description="Drawn by the server (and returned) when absent.")
-    return_chunk: bool = Field(False, description="Also return the full T_p-step chunk.")
-    timeout_ms: float | None = Field(
-        None, gt=0, description="Deadline: a request still queued after this is dropped (504). "
-                                "Also accepted as the X-Request-Timeout-Ms header.")
-
-    def to_input(self, timeout_ms: float | None = None) -> ActInput:
-        t = self.timeout_ms if self.timeout_ms is not None else timeout_ms
-        return ActInput(observation=self.observation, policy=self.policy, sampler=self.sampler,
-                        num_steps=self.num_steps, leap_ratio=self.leap_ratio, base=self.base,
-                        seed=self.seed, return_chunk=self.return_chunk,
-                        timeout_s=None if t is None else t / 1e3)
+# The contract's bounds as JSON Schema keywords: shown in the OpenAPI schema, checked by the
+# one validation path (service/requests.py) so that both transports give the same message.
+BOUNDS = {"ge": "minimum", "gt": "exclusiveMinimum", "lt": "exclusiveMaximum",
+          "le": "maximum", "min_length": "minLength"}
 
 
-class Timing(BaseModel):
-    queue: float
-    retrieve: float
-    denoise: float
-    total: float
+def _map_type(tp: Any, transport: str) -> Any:
+    """`tp` with every contract dataclass replaced by its pydantic model."""
+    if dataclasses.is_dataclass(tp):
+        return model_for(tp, transport)
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin in (Union, types.UnionType):
+        mapped = tuple(_map_type(a, transport) for a in args)
+        return Union[mapped]  # noqa: UP007 - a runtime-built union
+    if origin is list:
+        return list[_map_type(args[0], transport)]
+    if origin is dict:
+        return dict[args[0], _map_type(args[1], transport)]
+    return tp
 
 
-class Retrieval(BaseModel):
-    distance: float
-    demo: str
-    step: int
+@functools.cache
+def model_for(cls: type, transport: str = "http") -> type[BaseModel]:
+    """The strict pydantic model of a contract dataclass (fields of other transports left out)."""
+    hints = typing.get_type_hints(cls)
+    fields: dict[str, Any] = {}
+    for f in dataclasses.fields(cls):
+        if f.metadata.get("transport") not in (None, transport):
+            continue
+        required = f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
+        bounds = {js: f.metadata[k] for k, js in BOUNDS.items() if k in f.metadata}
+        default = ... if required else f.default
+        fields[f.name] = (_map_type(hints[f.name], transport),
+                          Field(default, description=f.metadata.get("doc"),
+                                json_schema_extra=bounds or None))
+    return create_model(cls.__name__, __config__=ConfigDict(strict=True, extra="forbid"),
+                        **fields)
 
 
-class ActResponseBody(BaseModel):
-    policy: str
-    actions: Matrix = Field(description="T_a x action_dim, un-normalised, ready to execute.")
-    chunk: Matrix | None = Field(None, description="T_p x action_dim, when asked for.")
-    nfe: int
-    seed: int
-    sampler: str
-    base: str
-    num_steps: int
-    leap_ratio: float
-    timing_ms: Timing
-    retrieval: Retrieval | None
-    batch_size: int = Field(description="How many requests ran in the same batch.")
-
-
-class SamplerDefaults(BaseModel):
-    sampler: str
-    num_steps: int
-    leap_ratio: float
-
-
-class PolicyInfo(BaseModel):
-    name: str = Field(description="The name to send as `policy`.")
-    policy: str = Field(description="The policy's name inside its bundle.")
-    task: str
-    bundle: str
-    model: str
-    observation_keys: list[str]
-    observation_dims: dict[str, int]
-    obs_dim: int
-    action_dim: int
-    n_obs_steps: int
-    horizon: int
-    n_action_steps: int
-    samplers: list[str]
-    max_steps: int
-    defaults: SamplerDefaults
-    knowledge_base_entries: int
-    fingerprint: str = Field(description="sha256 over the weights, knowledge base, normalisers "
-                             "and settings that decide the actions; equal fingerprints, same "
-                             "actions for the same request and seed.")
-
-
-class PolicyList(BaseModel):
-    policies: list[PolicyInfo]
-
-
-class ErrorBody(BaseModel):
-    detail: str
-    code: str
+ActRequestModel = model_for(c.ActRequest)
+ActResponseModel = model_for(c.ActResponse)
+PolicyListModel = model_for(c.PolicyList)
+ErrorModel = model_for(c.ErrorBody)

@@ -16,6 +16,7 @@ import grpc
 import uvicorn
 
 from .config import Settings
+from .connections import protocol_class
 from .grpc_server import start_grpc
 from .http import create_app
 from .registry import Loader
@@ -60,9 +61,15 @@ class Server:
         self._grpc, self.grpc_port = await start_grpc(self.service, s.host, s.grpc_port)
         sock = _bind(s.host, s.http_port)
         self.http_port = sock.getsockname()[1]
-        config = uvicorn.Config(create_app(self.service), log_level=s.log_level.lower(),
-                                access_log=False, lifespan="off", timeout_graceful_shutdown=
-                                max(1, int(s.shutdown_grace_s)))
+        config = uvicorn.Config(
+            create_app(self.service), log_level=s.log_level.lower(), access_log=False,
+            lifespan="off", http=protocol_class(s.header_timeout_s),
+            timeout_keep_alive=max(1, round(s.keep_alive_s)),
+            limit_concurrency=s.max_connections,
+            h11_max_incomplete_event_size=16 * 1024,
+            # every request is answered before the ports close (service.close), so this only
+            # bounds how long a stuck connection can hold the exit
+            timeout_graceful_shutdown=max(1, int(s.shutdown_grace_s)))
         self._uvicorn = _Uvicorn(config)
         self._tasks.append(asyncio.create_task(self._uvicorn.serve(sockets=[sock])))
         while not self._uvicorn.started:
@@ -80,7 +87,8 @@ class Server:
         return self.service.state
 
     async def stop(self) -> None:
-        """Graceful: readiness drops, in-flight requests finish, then the ports close."""
+        """Graceful: readiness drops, every queued request is answered (computed within the
+        grace period, else UNAVAILABLE), then the ports close."""
         grace = self.settings.shutdown_grace_s
         if len(self._tasks) > 1 and not self._tasks[1].done():
             self._tasks[1].cancel()
@@ -130,9 +138,11 @@ class BackgroundServer:
         self._started.set()
         self._loop.run_forever()
 
-    def start(self) -> BackgroundServer:
+    def start(self, timeout: float = 60) -> BackgroundServer:
+        """Start the thread and wait up to `timeout` s for the ports to open."""
         self._thread.start()
-        self._started.wait(60)
+        if not self._started.wait(timeout):
+            raise TimeoutError(f"the server did not open its ports within {timeout} s")
         if self._error is not None:
             raise self._error
         return self

@@ -1,44 +1,36 @@
 """What both transports call: readiness, the validation path, the runtime and the metrics.
-A transport only decodes its wire format into an `ActInput`, awaits `PolicyService.act` and
-encodes the `ActOutput` (or maps the `ServiceError`)."""
+A transport only decodes its wire format into a contract `ActRequest`, awaits
+`PolicyService.act` and encodes the contract `ActResponse` (or maps the `ServiceError`).
+
+This is the server's error boundary: anything unexpected below it becomes INTERNAL (logged
+with the request id and counted), never an unformatted 500 or gRPC UNKNOWN."""
 
 from __future__ import annotations
 
 import asyncio
 import logging
+import secrets
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from concurrent.futures import Future
 
-import numpy as np
 import torch
 
+from proto.contract import ActRequest, ActResponse, PolicyInfo, Retrieval, Timing
 from ragdp.sampling import SAMPLER_NAMES
 
 from .config import Settings
 from .errors import Code, ServiceError
 from .metrics import Metrics
 from .registry import Loader, Registry, bundle_loader, warm_up
-from .requests import ActInput, prepare
+from .requests import prepare
 from .runtime import Runtime
 
 log = logging.getLogger("service")
 
 
-@dataclass
-class ActOutput:
-    policy: str
-    actions: np.ndarray                  # (T_a, A)
-    chunk: np.ndarray | None             # (T_p, A) when asked for
-    nfe: int
-    seed: int
-    sampler: str
-    base: str
-    num_steps: int
-    leap_ratio: float
-    timing_ms: dict[str, float]          # queue, retrieve, denoise, total
-    retrieval: dict | None               # distance, demo, step
-    batch_size: int
+def new_request_id() -> str:
+    return secrets.token_hex(8)
 
 
 class PolicyService:
@@ -94,49 +86,83 @@ class PolicyService:
         self.metrics.policies.set(len(self.registry))
 
     async def close(self) -> None:
+        """Readiness drops, then every queued request is answered (run, or UNAVAILABLE once
+        the grace period is over) before this returns."""
         if self.state != "failed":
             await self._set_state("stopping")
         await asyncio.to_thread(self.runtime.close, self.settings.shutdown_grace_s)
 
-    def policies(self) -> list[dict]:
-        return [e.describe() for e in self.registry.entries()]
+    def policies(self) -> list[PolicyInfo]:
+        return [e.describe(self.settings.max_nfe) for e in self.registry.entries()]
 
     # -- requests -----------------------------------------------------------------------------
-    def _labels(self, inp: ActInput) -> tuple[str, str]:
-        entry = self.registry.lookup(inp.policy)
-        sampler = inp.sampler if inp.sampler in SAMPLER_NAMES else \
-            ("default" if inp.sampler is None else "invalid")
+    def _labels(self, req: ActRequest | None) -> tuple[str, str]:
+        if req is None:
+            return "unknown", "invalid"
+        entry = self.registry.lookup(req.policy) if self.ready else None
+        sampler = req.sampler if req.sampler in SAMPLER_NAMES else \
+            ("default" if req.sampler is None else "invalid")
         return (entry.name if entry else "unknown"), sampler
 
-    async def act(self, inp: ActInput, transport: str) -> ActOutput:
+    def refused(self, transport: str, code: Code, req: ActRequest | None = None) -> None:
+        """Count a request refused before it reached `act` (schema, decoding, size, auth)."""
+        self.metrics.request(*self._labels(req), transport, code.label)
+
+    async def act(self, req: ActRequest, transport: str, request_id: str | None = None,
+                  timeout_s: float | None = None) -> ActResponse:
+        """Run one request. `timeout_s`: the transport's deadline, relative to now. Raises
+        ServiceError only."""
         t0 = time.perf_counter()
+        rid = request_id or new_request_id()
         labels: tuple[str, str] | None = None
+        fut: Future | None = None
         try:
             if not self.ready:
                 raise ServiceError(Code.UNAVAILABLE, f"not ready: {self.state}"
                                    + (f" ({self.error})" if self.error else ""))
-            job = prepare(self.registry, inp)
+            job = prepare(self.registry, req, timeout_s, self.settings.max_nfe, rid)
             labels = (job.entry.name, job.plan.sampler)
             fut = self.runtime.submit(job)
-            timeout = None if job.deadline is None else max(0.0, job.deadline - time.monotonic())
-            try:
-                res = await asyncio.wait_for(asyncio.wrap_future(fut), timeout)
-            except TimeoutError:
-                raise ServiceError(Code.DEADLINE_EXCEEDED,
-                                   f"deadline of {inp.timeout_s * 1e3:.0f} ms exceeded") from None
+            res = await self._result(fut, job.deadline)
         except ServiceError as e:
-            self.metrics.request(*(labels or self._labels(inp)), transport, e.code.label)
+            self.metrics.request(*(labels or self._labels(req)), transport, e.code.label)
             raise
-        except asyncio.CancelledError:
-            self.metrics.request(*(labels or self._labels(inp)), transport, "cancelled")
+        except asyncio.CancelledError:          # the client went away: drop it if queued
+            if fut is not None:
+                fut.cancel()
+            self.metrics.request(*(labels or self._labels(req)), transport, "cancelled")
             raise
+        except Exception as e:
+            log.exception("request %s failed", rid)
+            self.metrics.request(*(labels or self._labels(req)), transport, Code.INTERNAL.label)
+            raise ServiceError(Code.INTERNAL, f"internal error ({type(e).__name__}); request "
+                                              f"{rid} is in the server log") from e
         total = time.perf_counter() - t0
         self.metrics.request(*labels, transport, "ok", total, res.queue_ms / 1e3)
         p = job.plan
-        return ActOutput(
+        return ActResponse(
             policy=job.entry.name, actions=res.actions,
             chunk=res.chunk if job.return_chunk else None, nfe=res.nfe, seed=job.seed,
             sampler=p.sampler, base=p.base, num_steps=p.num_steps, leap_ratio=p.leap_ratio,
-            timing_ms={"queue": res.queue_ms, "retrieve": res.retrieve_ms,
-                       "denoise": res.denoise_ms, "total": total * 1e3},
-            retrieval=res.retrieval, batch_size=res.batch_size)
+            start=res.start,
+            timing_ms=Timing(queue=res.queue_ms, retrieve=res.retrieve_ms,
+                             denoise=res.denoise_ms, total=total * 1e3),
+            retrieval=None if res.retrieval is None else Retrieval(**res.retrieval),
+            batch_size=res.batch_size, request_id=rid)
+
+    @staticmethod
+    async def _result(fut: Future, deadline: float | None):
+        """The job's result. Its deadline applies to the queue: when it passes, a job not yet
+        started is dropped (DEADLINE_EXCEEDED, not computed); one already running is awaited
+        and answered."""
+        wrapped = asyncio.wrap_future(fut)
+        if deadline is None:
+            return await wrapped
+        done, _ = await asyncio.wait({wrapped}, timeout=max(0.0, deadline - time.monotonic()))
+        if done:
+            return wrapped.result()
+        if fut.cancel():
+            raise ServiceError(Code.DEADLINE_EXCEEDED,
+                               "the request's deadline passed while it was queued: dropped, "
+                               "not computed")
+        return await wrapped

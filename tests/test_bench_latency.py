@@ -6,6 +6,7 @@ import json
 import pytest
 
 from bench import latency
+from ragdp.errors import ConfigError
 
 
 def test_paper_grid_on_a_bundle_without_a_student(tiny_bundle, tmp_path):
@@ -27,6 +28,6 @@ def test_a_required_policy_the_bundle_lacks(tiny_bundle, tmp_path):
     grid = tmp_path / "grid.json"
     grid.write_text(json.dumps([{"name": "ctm-2", "policy": "ctm", "sampler": "ctm",
                                  "num_steps": 2}]))
-    with pytest.raises(SystemExit, match="no policy 'square_ph-ctm' with sampler 'ctm'"):
+    with pytest.raises(ConfigError, match="no policy 'square_ph-ctm' with sampler 'ctm'"):
         latency.main(["--bundle", str(tiny_bundle), "--grid", str(grid), "--calls", "1",
                       "--out", str(tmp_path / "x.json")])

@@ -10,8 +10,8 @@ import time
 from pathlib import Path
 
 import httpx
+import numpy as np
 import pytest
-
 from procs import interruptible
 from test_service_support import free_port
 
@@ -75,9 +75,12 @@ def test_rollout_over_each_transport_writes_summary_and_episodes(server, tmp_pat
     assert s["success_rate"] == s["successes"] / 3
     lo, hi = s["ci95"]
     assert 0 <= lo <= s["success_rate"] <= hi <= 1
-    for key in ("call_latency_ms", "server_compute_ms", "server_queue_ms", "overhead_ms"):
-        assert s[key]["p50"] is not None and s[key]["p99"] >= s[key]["p50"]
-    assert s["call_latency_ms"]["p50"] >= s["server_compute_ms"]["p50"]
+    records = [json.loads(x) for x in out.with_suffix(".jsonl").read_text().splitlines()]
+    calls = [ms for r in records for ms in r["call_ms"]]
+    server_ms = [i["timing_ms"]["total"] for r in records for i in r["call_info"]]
+    assert s["call_latency_ms"]["p50"] == pytest.approx(float(np.percentile(calls, 50)))
+    assert s["server_compute_ms"]["p99"] == pytest.approx(float(np.percentile(server_ms, 99)))
+    assert all(c >= t for c, t in zip(calls, server_ms))   # a round trip contains the server
     assert set(s["milestones"]) == {"nut_grasped"} and 0 <= s["milestones"]["nut_grasped"] <= 1
     lines = [json.loads(x) for x in out.with_suffix(".jsonl").read_text().splitlines()]
     assert sorted(r["seed"] for r in lines) == [100000, 100001, 100002]
@@ -114,6 +117,16 @@ def test_resume_refuses_episodes_of_another_policy(server, tmp_path):
     out.write_text(json.dumps(s))                                  # the same policy: resumes
     rollout(*args, "--episodes", 3, "--resume")
     assert json.loads(out.read_text())["episodes"] == 3
+    assert (s["sampler"], s["num_steps"], s["leap_ratio"], s["base"], s["horizon"]) == \
+        ("dpmpp", 2, 0.0, "dpmpp", 8)
+    # another configuration is never merged into these episodes
+    for change, words in ((["--num-steps", 4], "num_steps 2 -> 4"),
+                          (["--horizon", 9], "horizon 8 -> 9"),
+                          (["--seed", 5], "first seed 100000 -> 5"),
+                          (["--sampler", "euler"], "sampler 'dpmpp' -> 'euler'")):
+        r = rollout(*args, *change, "--resume", check=False)
+        assert r.returncode == 2 and "another configuration" in r.stderr and words in r.stderr
+    assert json.loads(out.read_text())["episodes"] == 3
 
 
 def test_bad_request_fails_fast_with_a_message(server, tmp_path):
@@ -125,8 +138,19 @@ def test_bad_request_fails_fast_with_a_message(server, tmp_path):
     assert r.returncode == 2 and "no policy 'nope'" in r.stderr
     r = rollout("--task", "pusht", "--server", server.http, "--policy", "square_ph-ddpm", check=False)
     assert r.returncode == 2 and "task 'pusht' provides" in r.stderr
-    r = rollout("--task", "square_ph", "--server", "http://127.0.0.1:1", "--retries", 0, check=False)
+    r = rollout("--task", "square_ph", "--server", "http://127.0.0.1:1", "--retry-budget", 0,
+                check=False)
     assert r.returncode == 2 and "Connect" in r.stderr
+    # the tiny bundle declares no default policy: only --task is a real ambiguity
+    r = rollout("--task", "square_ph", "--server", server.http, check=False)
+    assert r.returncode == 2 and "none is the declared default" in r.stderr
+    assert "python -m client.rollout --task square_ph --policy square_ph-edm" in r.stderr
+    # --sampler alone picks the one policy that offers it
+    r = rollout("--task", "square_ph", "--server", server.http, "--sampler", "heun",
+                "--num-steps", 2, "--episodes", 1, "--horizon", 8, "--num-envs", 1,
+                "--out", tmp_path / "h.json", check=False)
+    assert r.returncode == 0, r.stderr
+    assert json.loads((tmp_path / "h.json").read_text())["policy"] == "square_ph-edm"
 
 
 def test_server_killed_mid_run_records_errors_then_resume_completes(tiny_bundle, tmp_path):
@@ -134,7 +158,7 @@ def test_server_killed_mid_run_records_errors_then_resume_completes(tiny_bundle,
     out = tmp_path / "k.json"
     args = ["--task", "square_ph", "--server", srv.http, "--policy", "square_ph-edm",
             "--sampler", "dpmpp", "--num-steps", 2, "--episodes", 4, "--num-envs", 1,
-            "--horizon", 120, "--timeout", 2, "--retries", 1, "--out", out]
+            "--horizon", 120, "--timeout", 2, "--retry-budget", 1, "--out", out]
     proc = subprocess.Popen([sys.executable, "-m", "client.rollout", "--no-progress", *map(str, args)],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             preexec_fn=interruptible)
@@ -213,7 +237,8 @@ def test_interrupt_of_the_client_alone_stops_running_episodes(server, tmp_path):
 
 
 def test_client_package_never_imports_torch():
-    code = ("import sys, client.rollout, client.transport, client.sweep, envs.runner, envs.tasks;"
+    code = ("import sys, client.rollout, client.demo, client.sweep, ragdp_client, envs.runner,"
+            " envs.tasks;"
             "envs.tasks.make_env('square_ph');"
             "bad = [m for m in sys.modules if m == 'torch' or m.startswith('torch.')];"
             "assert not bad, bad")
@@ -247,5 +272,17 @@ def test_sweep_runs_a_custom_grid_resumes_and_writes_table_and_plots(server, tmp
     fast.write_text(json.dumps({**recorded, "policy_fingerprint": "e" * 64}))
     other = subprocess.run(list(map(str, args)), cwd=ROOT, capture_output=True, text=True,
                            timeout=600)
-    assert other.returncode != 0 and "fingerprint eeeeeeeeeeee" in other.stderr
+    assert other.returncode == 2 and "fingerprint eeeeeeeeeeee" in other.stderr
     assert json.loads(fast.read_text())["episodes"] == 2
+    # nor one of another configuration (seeds, horizon, steps): refused with a message
+    fast.write_text(json.dumps(recorded))
+    for flag, value, words in (("--seed", 7, "first seed 100000 -> 7"),
+                               ("--horizon", 17, "horizon 16 -> 17")):
+        changed = list(map(str, args))
+        if flag in changed:
+            changed[changed.index(flag) + 1] = str(value)
+        else:
+            changed += [flag, str(value)]
+        r = subprocess.run(changed, cwd=ROOT, capture_output=True, text=True, timeout=600)
+        assert r.returncode == 2 and "another configuration" in r.stderr and words in r.stderr
+    assert json.loads(fast.read_text()) == recorded

@@ -84,6 +84,10 @@ def test_plans_validate_the_ctm_sampler():
         make_plan(VENoiseModel(VEConfig()), "ctm", 2)
     with pytest.raises(SamplingError, match="num_steps"):
         make_plan(ctm, "ctm", 41)
+    # the advertised maximum works (it once asked the schedule for 41 points and failed)
+    top = make_plan(ctm, "ctm", ctm.max_steps)
+    assert top.expected_nfe == ctm.max_steps and len(top.sigmas) == ctm.max_steps + 1
+    assert (top.sigmas[:-1] > top.sigmas[1:]).all() and top.sigmas[-1] == 0
 
 
 @pytest.fixture
@@ -164,6 +168,11 @@ def test_distilled_student_serves_with_one_to_four_jumps(ctm_bundle, square_demo
             assert body["nfe"] == n and np.isfinite(body["actions"]).all()
             outs.append(np.array(body["actions"]))
         assert not np.allclose(outs[0], outs[2])
+        # the advertised maximum answers (it was a non-JSON 500, and gRPC UNKNOWN)
+        top = listing["square_ph-ctm"]["max_steps"]
+        r = c.post("/act", json={"policy": "square_ph-ctm", "num_steps": top, "seed": 3,
+                                 "observation": obs})
+        assert r.status_code == 200 and r.json()["nfe"] == top, r.text
         bad = c.post("/act", json={"policy": "square_ph-ctm", "sampler": "ragdp-ve",
                                    "leap_ratio": 0.5, "observation": obs})
         assert bad.status_code == 422 and "ctm" in bad.text.lower()

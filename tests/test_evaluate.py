@@ -5,11 +5,14 @@ reproduces their success)."""
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import h5py
 
 from envs.episode import EpisodeRecord, summarize, wilson_interval
 from envs.runner import RecordSink, read_records
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def _evaluate(*args):
@@ -60,7 +63,7 @@ def test_evaluator_writes_summary_and_episode_lines_and_resumes(tiny_bundle, tmp
     # episodes of another policy (the DDPM one) are not continued with this one
     other = _evaluate_fails(*[("ddpm" if a == "edm" else a) for a in args], "--episodes", 4,
                             "--resume")
-    assert other.returncode == 1 and "fingerprint" in other.stderr.splitlines()[-1]
+    assert other.returncode == 2 and "fingerprint" in other.stderr.splitlines()[-1]
     assert len(out.with_suffix(".jsonl").read_text().splitlines()) == 3
 
 
@@ -136,6 +139,14 @@ def test_evaluator_reports_bad_sampling_settings_instead_of_a_broken_pool(tiny_b
                           "--sampler", "ragdp-vp", "--leap-ratio", "1.0", "--episodes", "3",
                           "--workers", "1", "--out", str(tmp_path / "e.json")],
                          check=False, capture_output=True, text=True, timeout=300)
-    assert out.returncode == 1
+    assert out.returncode == 2
     assert "leap_ratio must be in [0, 1), got 1.0" in out.stderr.splitlines()[-1]
     assert "BrokenProcessPool" not in out.stderr and not (tmp_path / "e.json").exists()
+
+
+def test_the_evaluator_parent_process_never_imports_torch():
+    code = ("import sys, envs.evaluate as e; info = e.describe('models/square_ph', None);"
+            "assert info['policy'] == 'edm', info; assert len(info['fingerprint']) == 64;"
+            "bad = [m for m in sys.modules if m == 'torch' or m.startswith('torch.')];"
+            "assert not bad, bad")
+    subprocess.run([sys.executable, "-c", code], cwd=ROOT, check=True)

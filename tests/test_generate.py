@@ -17,8 +17,9 @@ import pytest
 os.environ.setdefault("MUJOCO_GL", "disable")
 pytest.importorskip("robosuite", reason="robosuite (the 'sim' extra) is not installed")
 
-from envs.tasks import get_task
 from procs import interruptible
+
+from envs.tasks import get_task
 from ragdp.robomimic import open_dataset, read_demos
 
 ROOT = Path(__file__).resolve().parents[1]

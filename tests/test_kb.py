@@ -100,3 +100,53 @@ def test_corrupted_or_foreign_files_are_refused(tmp_path):
         KnowledgeBase.load(tmp_path)
     with pytest.raises(FileNotFoundError, match="kb.json is missing"):
         KnowledgeBase.load(tmp_path / "nowhere")
+
+
+def _ivf_with_an_empty_list(kb: KnowledgeBase) -> np.ndarray:
+    """Give `kb` an IVF index (nprobe 1) whose second list is empty; returns a raw-unit
+    offset that moves a window into that list's cell."""
+    import faiss
+    d = kb.keys.shape[1]
+    ivf = faiss.IndexIVFFlat(faiss.IndexFlatL2(d), d, 2)
+    ivf.train(np.concatenate([kb.keys, kb.keys + 100]).astype(np.float32))
+    ivf.add(kb.keys)
+    ivf.nprobe = 1
+    kb.index = ivf
+    return (100 / kb.embed.scale).astype(np.float32)
+
+
+def test_an_index_that_finds_nothing_is_reported_never_entry_0():
+    kb, obs, chunks = random_kb(n=400)
+    shift = _ivf_with_an_empty_list(kb)
+    r = kb.retrieve(np.stack([obs[5], obs[7] + shift]), k=1)
+    assert r.found[:, 0].tolist() == [True, False]
+    assert r.ids[1, 0] == -1 and r.demo[1, 0] == -1 and r.step[1, 0] == -1
+    assert np.isinf(r.distances[1, 0]) and not r.chunks[1, 0].any()
+    np.testing.assert_array_equal(r.chunks[0, 0], chunks[5])
+
+
+def test_a_policy_starts_a_row_without_neighbour_from_the_prior(tiny_bundle):
+    import torch
+
+    from ragdp.bundle import load_bundle
+    from ragdp.sampling import RowNoise, run_plan
+    policy = load_bundle(tiny_bundle).policies["edm"]
+    obs = np.repeat(policy.obs_norm.unnormalize(np.zeros((1, 2, 23), np.float32)), 2, axis=0)
+    obs[1] += _ivf_with_an_empty_list(policy.kb)
+    plan = policy.plan("ragdp-ve", leap_ratio=0.75)
+    res = policy.act(obs, plan, [3, 4])
+    assert res.starts == ["retrieved", "prior"] and res.errors == {}
+    assert res.retrieval[0] is not None and res.retrieval[1] is None
+    # the row without a neighbour is exactly the same coarse schedule from pure noise
+    cond = torch.as_tensor(policy.obs_norm.normalize(obs[1:]).reshape(1, -1))
+    shape = (policy.horizons.horizon, policy.action_dim)
+    with torch.inference_mode():
+        alone = run_plan(plan, policy.noise_model, policy.noise_model.denoiser(policy.net, cond),
+                         RowNoise([4], shape), torch.zeros(1, *shape))
+    np.testing.assert_allclose(res.chunks[1], policy.action_norm.unnormalize(alone.x.numpy()[0]),
+                               atol=1e-5)
+    # a plan that would return the retrieved chunk itself has no answer for that row
+    only = policy.plan("ragdp-ve", leap_ratio=0.99)
+    assert only.start == "retrieved-only"
+    res = policy.act(obs, only, [3, 4])
+    assert list(res.errors) == [1] and "no neighbour" in res.errors[1]

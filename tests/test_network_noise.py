@@ -6,11 +6,10 @@ import numpy as np
 import pytest
 import torch
 from diffusers import DDPMScheduler
+from gmm import GaussianMixture, vp_epsilon_net
 
 from ragdp.noise import VEConfig, VENoiseModel, VPConfig, VPNoiseModel, noise_model_from_dict
 from ragdp.unet import ConditionalUnet1D, UNetConfig, count_parameters, preset_config
-
-from gmm import GaussianMixture, vp_epsilon_net
 
 
 def test_paper_preset_has_the_diffusion_policy_parameter_count():

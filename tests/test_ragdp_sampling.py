@@ -2,11 +2,10 @@
 
 import pytest
 import torch
+from gmm import edm_net, standard_mixture, vp_epsilon_net
 
 from ragdp.noise import VEConfig, VENoiseModel, VPConfig, VPNoiseModel
 from ragdp.sampling import RowNoise, SamplingError, make_plan, run_plan
-
-from gmm import edm_net, standard_mixture, vp_epsilon_net
 
 GMM = standard_mixture()
 VP = VPNoiseModel(VPConfig())

@@ -2,11 +2,10 @@
 
 import pytest
 import torch
+from gmm import edm_net, sliced_wasserstein, standard_mixture, vp_epsilon_net
 
 from ragdp.noise import VEConfig, VENoiseModel, VPConfig, VPNoiseModel
 from ragdp.sampling import RowNoise, make_plan, run_plan
-
-from gmm import edm_net, sliced_wasserstein, standard_mixture, vp_epsilon_net
 
 N = 3000
 GMM = standard_mixture()

@@ -3,13 +3,16 @@ model and the same noise: the trajectories agree to float tolerance."""
 
 import pytest
 import torch
-from diffusers import (DDIMScheduler, DDPMScheduler, DPMSolverMultistepScheduler,
-                       EDMDPMSolverMultistepScheduler)
+from diffusers import (
+    DDIMScheduler,
+    DDPMScheduler,
+    DPMSolverMultistepScheduler,
+    EDMDPMSolverMultistepScheduler,
+)
+from gmm import GaussianMixture, edm_net, vp_epsilon_net
 
 from ragdp.noise import VEConfig, VENoiseModel, VPConfig, VPNoiseModel
 from ragdp.sampling import RowNoise, make_plan, run_plan
-
-from gmm import GaussianMixture, edm_net, vp_epsilon_net
 
 SHAPE = (16, 2)  # an action-chunk-like sample
 GMM = GaussianMixture(weights=[0.3, 0.7],

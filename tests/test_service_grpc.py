@@ -11,7 +11,7 @@ from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 from test_service_support import KEYS, flat, running, stub, windows
 
 from proto.ragdp.v1 import policy_pb2 as pb
-from service.grpc_server import array_to_tensor, tensor_to_array
+from proto.wire import array_to_tensor, tensor_to_array
 
 EDM, DDPM = "square_ph-edm", "square_ph-ddpm"
 
@@ -55,7 +55,7 @@ def test_act_flat_and_keyed_match_http(server, grpc_stub, wins):
     assert actions.shape == (8, 7) and tuple(r.chunk.shape) == (16, 7)
     assert (r.sampler, r.seed, r.leap_ratio, r.batch_size) == ("ragdp-ve", 11, 0.75, 1)
     assert r.nfe == 10 and r.HasField("retrieval") and r.retrieval.demo.startswith("demo_")
-    assert r.timing.total_ms >= r.timing.denoise_ms > 0
+    assert r.timing_ms.total >= r.timing_ms.denoise > 0 and r.start == "retrieved"
     keyed = pb.ActRequest(policy=EDM, sampler="ragdp-ve", leap_ratio=0.75, seed=11)
     for k, v in w.items():
         keyed.keyed.keys[k].CopyFrom(array_to_tensor(v))

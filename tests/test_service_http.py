@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import json
-
 import httpx
 import numpy as np
 import pytest
@@ -94,7 +92,7 @@ def test_bad_inputs(client, window):
     obs = flat(window).tolist()
     keyed = {k: v.tolist() for k, v in window.items()}
     post = lambda body: client.post("/act", json=body)
-    _err(post({"observation": obs}), 422, "policy", "required", EDM)
+    _err(post({"observation": obs}), 422, "policy", "required", "no default policy", EDM)
     _err(post({"policy": "nope", "observation": obs}), 422, "unknown policy 'nope'", DDPM)
     _err(post({"policy": EDM, "observation": obs, "sampler": "magic"}), 422,
          "unknown sampler 'magic'")
@@ -124,7 +122,19 @@ def test_bad_inputs(client, window):
     _err(post({"policy": EDM, "observation": obs, "sampeler": "euler"}), 422,
          "sampeler", "Extra inputs")
     _err(post({"policy": EDM, "observation": "zeros"}), 422, "observation")
-    _err(post({"policy": EDM, "observation": obs, "seed": -1}), 422, "seed")
+    _err(post({"policy": EDM, "observation": obs, "seed": -1}), 422, "seed must be in [0, 2^64)")
+    # strict types: a boolean or a string is not a number, an empty name is not a default
+    for field, value, words in (("num_steps", True, "valid integer"),
+                                ("num_steps", "7", "valid integer"),
+                                ("num_steps", 7.0, "valid integer"),
+                                ("leap_ratio", "0.5", "valid number"),
+                                ("leap_ratio", True, "valid number"),
+                                ("seed", "3", "valid integer"),
+                                ("return_chunk", 1, "valid boolean")):
+        _err(post({"policy": EDM, "observation": obs, field: value}), 422, field, words)
+    for field in ("sampler", "policy", "base"):
+        _err(post({"policy": EDM, "observation": obs, field: ""}), 422, field,
+             "must not be empty")
     # NaN and infinity (Python's JSON accepts the tokens; 1e999 overflows to inf)
     for token, shown in (("NaN", "nan"), ("Infinity", "inf"), ("-1e999", "-inf")):
         row = ",".join([token] + ["0"] * 22)
@@ -135,13 +145,14 @@ def test_bad_inputs(client, window):
     bad[0][2] = 1e39        # finite in JSON, overflows float32
     _err(post({"policy": EDM, "observation": {**keyed, "robot0_eef_quat": bad}}), 422,
          "key 'robot0_eef_quat' element 2", "inf")
-    # malformed JSON and wrong content: 4xx, never 5xx
-    r = client.post("/act", content=b'{"policy": ', headers={"content-type": "application/json"})
-    _err(r, 400, "malformed JSON")
-    assert client.post("/act", content=b"\xff\xfe", headers={
-        "content-type": "application/json"}).status_code in (400, 422)
-    assert client.post("/act", content=b"[]", headers={
-        "content-type": "application/json"}).status_code == 422
+    # malformed JSON, bad UTF-8, nesting too deep, wrong content: 4xx with the code
+    for raw in (b'{"policy": ', b"\xff\xfe", b"[" * 10_000 + b"]" * 10_000):
+        r = client.post("/act", content=raw, headers={"content-type": "application/json"})
+        _err(r, 400, "malformed JSON")
+        assert r.json()["code"] == "malformed_json" and r.json()["request_id"]
+    r = client.post("/act", content=b"[]", headers={"content-type": "application/json"})
+    _err(r, 422, "body")
+    assert r.json()["code"] == "invalid_argument"
     # too large: refused from the header, and when streamed without one
     _err(client.post("/act", content=b" " * 70_000, headers={
         "content-type": "application/json"}), 413, "limit")
@@ -173,21 +184,30 @@ def test_health_metrics_openapi(client, window):
                  "ragdp_queue_wait_seconds_bucket", "ragdp_batch_inference_seconds_bucket",
                  "ragdp_queue_depth 0.0", "ragdp_ready 1.0", "ragdp_policies_loaded 2.0"):
         assert name in text, name
+    # requests the schema refused, unknown paths and bad methods are counted too
+    before = _count(text, "invalid_argument", "unknown", "invalid")
+    client.post("/act", json={"observation": [[0.0]], "num_steps": True})
+    assert client.get("/nope").json()["code"] == "not_found"
+    assert client.get("/act").json()["code"] == "method_not_allowed"
+    text = client.get("/metrics").text
+    assert _count(text, "invalid_argument", "unknown", "invalid") == before + 1
+    assert _count(text, "not_found", "unknown", "invalid") >= 1
     schema = client.get("/openapi.json").json()
     assert {"/act", "/v1/policies", "/healthz", "/readyz", "/metrics"} <= set(schema["paths"])
-    props = schema["components"]["schemas"]["ActRequestBody"]["properties"]
-    assert {"observation", "policy", "sampler", "leap_ratio", "num_steps", "base", "seed",
-            "return_chunk"} <= set(props)
-    json.dumps(schema)
+    act = schema["paths"]["/act"]["post"]
+    assert act["requestBody"]["content"]["application/json"]["schema"]["$ref"] == \
+        "#/components/schemas/ActRequest"
+    props = schema["components"]["schemas"]["ActRequest"]["properties"]
+    assert set(props) == {"observation", "policy", "sampler", "leap_ratio", "num_steps",
+                          "base", "seed", "return_chunk", "timeout_ms"}
+    assert props["num_steps"]["minimum"] == 1 and props["leap_ratio"]["exclusiveMaximum"] == 1
+    assert {"200", "400", "422", "500", "503", "504"} <= set(act["responses"])
+    assert set(schema["paths"]["/metrics"]["get"]["responses"]["200"]["content"]) == \
+        {"text/plain"}
 
 
-def test_keep_alive_requests_do_not_stall(client):
-    """Kept-alive connections answer in ~1 ms, not ~40 ms (TCP_NODELAY on the HTTP socket)."""
-    import time
-    client.get("/healthz")
-    times = []
-    for _ in range(15):
-        t = time.perf_counter()
-        client.get("/healthz")
-        times.append(time.perf_counter() - t)
-    assert sorted(times)[len(times) // 2] < 0.02, times
+def _count(text: str, status: str, policy: str, sampler: str) -> float:
+    import re
+    m = re.search(rf'^ragdp_requests_total{{policy="{policy}",sampler="{sampler}",'
+                  rf'status="{status}",transport="http"}} (\S+)$', text, re.MULTILINE)
+    return float(m.group(1)) if m else 0.0

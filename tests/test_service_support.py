@@ -39,16 +39,17 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def settings(bundle: Path, **kw) -> Settings:
-    base = dict(bundles=[BundleRef(path=bundle)], host="127.0.0.1", http_port=0, grpc_port=0,
-                max_wait_ms=0.0, log_level="warning")
+def settings(bundle: Path, bundles_extra: tuple[Path, ...] = (), **kw) -> Settings:
+    base = dict(bundles=[BundleRef(path=b) for b in (bundle, *bundles_extra)], host="127.0.0.1",
+                http_port=0, grpc_port=0,
+                max_wait_ms=0.0, log_level="warning", max_nfe=1000)
     return Settings(**{**base, **kw})
 
 
 @contextlib.contextmanager
 def running(bundle: Path, loader: Loader | None = None, ready: bool = True,
-            **kw) -> Iterator[BackgroundServer]:
-    srv = BackgroundServer(settings(bundle, **kw), loader).start()
+            bundles_extra: tuple[Path, ...] = (), **kw) -> Iterator[BackgroundServer]:
+    srv = BackgroundServer(settings(bundle, tuple(bundles_extra), **kw), loader).start()
     try:
         if ready:
             srv.wait_ready()

@@ -2,6 +2,8 @@
 
 import json
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -10,8 +12,11 @@ import torch
 
 from ragdp.bundle import BundleError, load_bundle
 from ragdp.dataset import load_training_data
+from ragdp.digest import seal
 from ragdp.policy import ObservationError
 from ragdp.train import TrainConfig, ema_decay, lr_at, train
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def _cfg(data, out, model, **kw):
@@ -42,9 +47,10 @@ def test_saved_bundle_reloads_and_acts_the_same(trained, square_demos, model, sa
     assert ra.nfe == plan.expected_nfe
     if sampler.startswith("ragdp"):
         # a training window retrieves itself
-        assert ra.retrieval["distance"] == pytest.approx([0, 0, 0], abs=1e-3)
-        assert ra.retrieval["step"] == [1, 1, 1]   # [o0, o1]: last observed step 1
-        assert ra.retrieval["demo"] == data.train.names[:3]
+        assert [r["distance"] for r in ra.retrieval] == pytest.approx([0, 0, 0], abs=1e-3)
+        assert [r["step"] for r in ra.retrieval] == [1, 1, 1]   # [o0, o1]: last observed step
+        assert [r["demo"] for r in ra.retrieval] == data.train.names[:3]
+        assert ra.starts == ["retrieved"] * 3
 
 
 def test_run_directory_has_log_checkpoint_and_provenance(trained):
@@ -85,10 +91,55 @@ def test_corrupted_weights_and_future_versions_are_refused(trained, tmp_path):
     m = json.loads((future / "bundle.json").read_text())
     m["version"] = 2
     (future / "bundle.json").write_text(json.dumps(m))
+    seal(future)
     with pytest.raises(BundleError, match="format version 2 is newer"):
         load_bundle(future)
     with pytest.raises(BundleError, match="bundle.json is missing"):
         load_bundle(tmp_path)
+
+
+def test_an_edited_manifest_is_refused_until_sealed(trained, tmp_path):
+    """A value changed inside bundle.json (still valid JSON) is not served silently."""
+    b = tmp_path / "edited"
+    shutil.copytree(trained["ddpm"], b)
+    before = load_bundle(b).policies["ddpm"].fingerprint
+    m = json.loads((b / "bundle.json").read_text())
+    m["policies"][0]["noise"]["clip_sample"] = not m["policies"][0]["noise"]["clip_sample"]
+    (b / "bundle.json").write_text(json.dumps(m, indent=1))
+    with pytest.raises(BundleError, match="bundle.json does not match its digest"):
+        load_bundle(b)
+    r = subprocess.run([sys.executable, "-m", "service", "--bundle", str(b)], cwd=ROOT,
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "does not match its digest" in r.stderr
+    (b / "bundle.json.sha256").unlink()
+    with pytest.raises(BundleError, match="bundle.json.sha256 is missing"):
+        load_bundle(b)
+    r = subprocess.run([sys.executable, "-m", "ragdp.bundle", "seal", str(b)], cwd=ROOT,
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert load_bundle(b).policies["ddpm"].fingerprint != before   # accepted, and it shows
+    r = subprocess.run(["sha256sum", "-c", "bundle.json.sha256"], cwd=b, capture_output=True,
+                       text=True)
+    assert r.returncode == 0 and "OK" in r.stdout
+
+
+def test_resume_refuses_changed_flags(square_demos, tmp_path):
+    out = tmp_path / "run"
+
+    def train_cli(*flags):
+        return subprocess.run([sys.executable, "-m", "ragdp.train", "--data", str(square_demos),
+                               "--model", "ddpm", "--preset", "tiny", "--out", str(out),
+                               "--ckpt-every", "2", "--warmup", "1", "--no-progress", *flags],
+                              cwd=ROOT, capture_output=True, text=True, timeout=300)
+
+    assert train_cli("--steps", "4", "--batch-size", "8", "--stop-at-step", "2").returncode == 0
+    r = train_cli("--resume", "--lr", "0.5")
+    assert r.returncode == 2 and "--lr 0.5 (the run has 0.0001)" in r.stderr
+    r = train_cli("--resume", "--batch-size", "16")
+    assert r.returncode == 2 and "--batch-size 16 (the run has 8)" in r.stderr
+    r = train_cli("--resume", "--steps", "6", "--batch-size", "8")
+    assert r.returncode == 0, r.stderr                          # --steps is an override
+    assert json.loads((out / "config.json").read_text())["steps"] == 6
 
 
 def test_policy_refuses_bad_observations(trained):

@@ -1,9 +1,14 @@
-"""Rebuild or extend a bundle's knowledge base from any robomimic-format file, without touching
-its weights, so a policy can retrieve from more or other demonstrations than it was trained on.
+"""Rebuild or extend a bundle's knowledge base from any robomimic-format file or LeRobotDataset
+directory, without touching its weights, so a policy can retrieve from more or other
+demonstrations than it was trained on.
 
     python -m ragdp.kb build --bundle models/square_ph --data data/square_mh.hdf5 \
         [--filter train] [--extend] [--index HNSW32 --search-params efSearch=128] \
         [--refit-embedding]
+
+--data is a robomimic HDF5 file or a LeRobotDataset directory (v2.x / v3.0, detected by its
+meta/info.json; --filter then names one of its splits). Keys come from the bundle's observation
+keys, state features only (ragdp/lerobot_dataset.py).
 
 Keys keep the bundle's embedding statistics (so old and new entries are comparable) unless
 --refit-embedding z-scores with the new data's statistics instead (not with --extend). The
@@ -18,10 +23,25 @@ import sys
 import numpy as np
 
 from ..bundle import load_bundle, manifest_quat, read_manifest, replace_knowledge_base
-from ..dataset import read_demo_set
+from ..dataset import DemoSet, read_demo_set
+from ..errors import ConfigError, cli
+from ..lerobot_dataset import LeRobotDataset, LeRobotDatasetError, is_lerobot_dataset
 from ..normalize import Normalizer
 from ..robomimic import RobomimicFormatError
 from .store import KnowledgeBase, embed_windows, sha256_file
+
+
+def read_demos(data: str, keys: list[str], filter: str | None = None
+               ) -> tuple[DemoSet, dict[str, int], str, type[ConfigError]]:
+    """Demos of a robomimic file or a LeRobotDataset directory: (demos, observation dims,
+    sha256 of the source, the source format's error type)."""
+    if is_lerobot_dataset(data):
+        ds = LeRobotDataset(data)
+        episodes = ds.read(keys, ds.split(filter) if filter else None)
+        return (DemoSet(episodes.names, episodes.obs, episodes.actions), episodes.dims,
+                ds.digest(), LeRobotDatasetError)
+    demos, spec, _ = read_demo_set(data, keys, filter)
+    return demos, dict(spec.dims), sha256_file(data), RobomimicFormatError
 
 
 def build(bundle: str, data: str, filter: str | None = None, extend: bool = False,
@@ -30,18 +50,18 @@ def build(bundle: str, data: str, filter: str | None = None, extend: bool = Fals
     manifest = read_manifest(bundle)
     current = load_bundle(bundle, policies=[]).kb
     if extend and current is None:
-        raise ValueError(f"{bundle} has no knowledge base to extend")
+        raise ConfigError(f"{bundle} has no knowledge base to extend")
     if extend and refit_embedding:
-        raise ValueError("--refit-embedding would make old and new keys incomparable; "
-                         "rebuild without --extend instead")
-    demos, spec, _ = read_demo_set(data, manifest.observation.keys, filter)
-    if spec.dims != manifest.observation.dims:
-        raise RobomimicFormatError(f"{data}: observation dims {spec.dims} do not match the "
-                                   f"bundle's {manifest.observation.dims}")
+        raise ConfigError("--refit-embedding would make old and new keys incomparable; "
+                          "rebuild without --extend instead")
+    demos, dims, digest, FormatError = read_demos(data, manifest.observation.keys, filter)
+    if dims != manifest.observation.dims:
+        raise FormatError(f"{data}: observation dims {dims} do not match the "
+                          f"bundle's {manifest.observation.dims}")
     width = {a.shape[1] for a in demos.actions}
     if width != {manifest.action_dim}:
-        raise RobomimicFormatError(f"{data}: action dim {sorted(width)} != bundle's "
-                                   f"{manifest.action_dim}")
+        raise FormatError(f"{data}: action dim {sorted(width)} != bundle's "
+                          f"{manifest.action_dim}")
     action_norm = Normalizer.from_dict(manifest.normalizers["action"])
     quat = manifest_quat(manifest)
     if quat is not None:
@@ -65,20 +85,23 @@ def build(bundle: str, data: str, filter: str | None = None, extend: bool = Fals
         names = current.demo_names + names
     kb = KnowledgeBase(keys, values, origins, embed, manifest.horizons.n_obs_steps, names,
                        index_factory=factory, search_params=params)
-    source = {"path": str(data), "sha256": sha256_file(data), "filter": filter,
+    source = {"path": str(data), "sha256": digest, "filter": filter,
               "demos": len(demos), "entries": len(w), "mode": "extend" if extend else "rebuild"}
     replace_knowledge_base(bundle, kb, source)
     return kb
 
 
+@cli("python -m ragdp.kb")
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(prog="python -m ragdp.kb", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
     b = sub.add_parser("build", help="rebuild or extend a bundle's knowledge base")
     b.add_argument("--bundle", required=True)
-    b.add_argument("--data", required=True)
-    b.add_argument("--filter", default=None, help="mask filter of the file (default: all demos)")
+    b.add_argument("--data", required=True,
+                   help="robomimic HDF5 file or LeRobotDataset directory")
+    b.add_argument("--filter", default=None,
+                   help="mask filter of the file, or split of a LeRobotDataset (default: all)")
     b.add_argument("--extend", action="store_true", help="add to the existing entries")
     b.add_argument("--index", default=None, help="FAISS factory string (default: keep; Flat)")
     b.add_argument("--search-params", default=None, help='e.g. "efSearch=128" or "nprobe=16"')
@@ -92,4 +115,4 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -24,18 +24,11 @@ import faiss
 import numpy as np
 from safetensors.numpy import load_file, save_file
 
+from ..digest import sha256_file
 from ..normalize import Normalizer
 
 FORMAT = "ragdp.kb/1"
 FLAT = "Flat"
-
-
-def sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def _atomic_write_bytes(path: Path, data: bytes) -> None:
@@ -51,6 +44,11 @@ class Retrieval:
     ids: np.ndarray        # (B, k) entry index
     demo: np.ndarray       # (B, k) demo index (see KnowledgeBase.demo_names)
     step: np.ndarray       # (B, k) step within that demo
+
+    @property
+    def found(self) -> np.ndarray:
+        """(B, k) False where the index found no entry (id -1)."""
+        return self.ids >= 0
 
 
 class KnowledgeBase:
@@ -77,7 +75,7 @@ class KnowledgeBase:
     # -- construction -------------------------------------------------------------------------
     @classmethod
     def from_windows(cls, obs_windows: np.ndarray, chunks: np.ndarray, demo: np.ndarray,
-                     step: np.ndarray, embed: Normalizer, **kw) -> "KnowledgeBase":
+                     step: np.ndarray, embed: Normalizer, **kw) -> KnowledgeBase:
         """obs_windows (W, T_o, obs_dim) in raw units; chunks (W, T_p, A) normalised."""
         n_obs_steps = obs_windows.shape[1]
         keys = embed_windows(embed, obs_windows)
@@ -116,10 +114,16 @@ class KnowledgeBase:
         return np.sqrt(np.maximum(sq, 0)), ids
 
     def retrieve(self, obs_windows: np.ndarray, k: int = 1) -> Retrieval:
-        """Nearest expert chunks for raw observation windows (B, T_o, obs_dim)."""
+        """Nearest expert chunks for raw observation windows (B, T_o, obs_dim). An approximate
+        index may find fewer than k: those places have id -1, a zero chunk, demo and step -1
+        and an infinite distance (`Retrieval.found` is False there), never another entry."""
         dist, ids = self.search(embed_windows(self.embed, obs_windows), k)
-        safe = np.where(ids < 0, 0, ids)  # approximate indexes may return -1 when short
-        return Retrieval(self.values[safe], dist, ids, self.origins[safe, 0], self.origins[safe, 1])
+        found = ids >= 0
+        safe = np.where(found, ids, 0)
+        chunks = np.where(found[..., None, None], self.values[safe], 0.0).astype(np.float32)
+        origins = np.where(found[..., None], self.origins[safe], -1)
+        return Retrieval(chunks, np.where(found, dist, np.inf), ids, origins[..., 0],
+                         origins[..., 1])
 
     # -- persistence --------------------------------------------------------------------------
     def save(self, directory: str | Path) -> dict[str, str]:
@@ -151,7 +155,7 @@ class KnowledgeBase:
         return {**hashes, "kb.json": sha256_file(directory / "kb.json")}
 
     @classmethod
-    def load(cls, directory: str | Path) -> "KnowledgeBase":
+    def load(cls, directory: str | Path) -> KnowledgeBase:
         directory = Path(directory)
         meta_path = directory / "kb.json"
         if not meta_path.exists():
@@ -185,10 +189,17 @@ class KnowledgeBase:
         return kb
 
 
+KEY_CLIP = 1e3
+"""Embedded keys are clipped to [-KEY_CLIP, KEY_CLIP]: training data lies within a few units,
+and a finite but huge observation must not overflow the L2 distances."""
+
+
 def embed_windows(embed: Normalizer, obs_windows: np.ndarray) -> np.ndarray:
     """The paper's f: z-score every step of the window, flatten over the T_o steps."""
     obs_windows = np.asarray(obs_windows, dtype=np.float32)
     if obs_windows.ndim != 3 or obs_windows.shape[2] != embed.dim:
         raise ValueError(f"observation windows must be (B, T_o, {embed.dim}), "
                          f"got {obs_windows.shape}")
-    return embed.normalize(obs_windows).reshape(len(obs_windows), -1).astype(np.float32)
+    with np.errstate(over="ignore", invalid="ignore"):
+        keys = embed.normalize(obs_windows)
+    return np.clip(keys, -KEY_CLIP, KEY_CLIP).reshape(len(obs_windows), -1).astype(np.float32)

@@ -1,8 +1,10 @@
-from google.protobuf.internal import containers as _containers
+from collections.abc import Iterable as _Iterable
+from collections.abc import Mapping as _Mapping
+from typing import ClassVar as _ClassVar
+
 from google.protobuf import descriptor as _descriptor
 from google.protobuf import message as _message
-from collections.abc import Iterable as _Iterable, Mapping as _Mapping
-from typing import ClassVar as _ClassVar, Optional as _Optional, Union as _Union
+from google.protobuf.internal import containers as _containers
 
 DESCRIPTOR: _descriptor.FileDescriptor
 
@@ -12,7 +14,7 @@ class Tensor(_message.Message):
     DATA_FIELD_NUMBER: _ClassVar[int]
     shape: _containers.RepeatedScalarFieldContainer[int]
     data: _containers.RepeatedScalarFieldContainer[float]
-    def __init__(self, shape: _Optional[_Iterable[int]] = ..., data: _Optional[_Iterable[float]] = ...) -> None: ...
+    def __init__(self, shape: _Iterable[int] | None = ..., data: _Iterable[float] | None = ...) -> None: ...
 
 class KeyedObservation(_message.Message):
     __slots__ = ("keys",)
@@ -22,10 +24,10 @@ class KeyedObservation(_message.Message):
         VALUE_FIELD_NUMBER: _ClassVar[int]
         key: str
         value: Tensor
-        def __init__(self, key: _Optional[str] = ..., value: _Optional[_Union[Tensor, _Mapping]] = ...) -> None: ...
+        def __init__(self, key: str | None = ..., value: Tensor | _Mapping | None = ...) -> None: ...
     KEYS_FIELD_NUMBER: _ClassVar[int]
     keys: _containers.MessageMap[str, Tensor]
-    def __init__(self, keys: _Optional[_Mapping[str, Tensor]] = ...) -> None: ...
+    def __init__(self, keys: _Mapping[str, Tensor] | None = ...) -> None: ...
 
 class ActRequest(_message.Message):
     __slots__ = ("policy", "flat", "keyed", "sampler", "num_steps", "leap_ratio", "base", "seed", "return_chunk")
@@ -47,19 +49,19 @@ class ActRequest(_message.Message):
     base: str
     seed: int
     return_chunk: bool
-    def __init__(self, policy: _Optional[str] = ..., flat: _Optional[_Union[Tensor, _Mapping]] = ..., keyed: _Optional[_Union[KeyedObservation, _Mapping]] = ..., sampler: _Optional[str] = ..., num_steps: _Optional[int] = ..., leap_ratio: _Optional[float] = ..., base: _Optional[str] = ..., seed: _Optional[int] = ..., return_chunk: _Optional[bool] = ...) -> None: ...
+    def __init__(self, policy: str | None = ..., flat: Tensor | _Mapping | None = ..., keyed: KeyedObservation | _Mapping | None = ..., sampler: str | None = ..., num_steps: int | None = ..., leap_ratio: float | None = ..., base: str | None = ..., seed: int | None = ..., return_chunk: bool | None = ...) -> None: ...
 
 class Timing(_message.Message):
-    __slots__ = ("queue_ms", "retrieve_ms", "denoise_ms", "total_ms")
-    QUEUE_MS_FIELD_NUMBER: _ClassVar[int]
-    RETRIEVE_MS_FIELD_NUMBER: _ClassVar[int]
-    DENOISE_MS_FIELD_NUMBER: _ClassVar[int]
-    TOTAL_MS_FIELD_NUMBER: _ClassVar[int]
-    queue_ms: float
-    retrieve_ms: float
-    denoise_ms: float
-    total_ms: float
-    def __init__(self, queue_ms: _Optional[float] = ..., retrieve_ms: _Optional[float] = ..., denoise_ms: _Optional[float] = ..., total_ms: _Optional[float] = ...) -> None: ...
+    __slots__ = ("queue", "retrieve", "denoise", "total")
+    QUEUE_FIELD_NUMBER: _ClassVar[int]
+    RETRIEVE_FIELD_NUMBER: _ClassVar[int]
+    DENOISE_FIELD_NUMBER: _ClassVar[int]
+    TOTAL_FIELD_NUMBER: _ClassVar[int]
+    queue: float
+    retrieve: float
+    denoise: float
+    total: float
+    def __init__(self, queue: float | None = ..., retrieve: float | None = ..., denoise: float | None = ..., total: float | None = ...) -> None: ...
 
 class Retrieval(_message.Message):
     __slots__ = ("distance", "demo", "step")
@@ -69,10 +71,10 @@ class Retrieval(_message.Message):
     distance: float
     demo: str
     step: int
-    def __init__(self, distance: _Optional[float] = ..., demo: _Optional[str] = ..., step: _Optional[int] = ...) -> None: ...
+    def __init__(self, distance: float | None = ..., demo: str | None = ..., step: int | None = ...) -> None: ...
 
 class ActResponse(_message.Message):
-    __slots__ = ("policy", "actions", "chunk", "nfe", "seed", "sampler", "base", "num_steps", "leap_ratio", "timing", "retrieval", "batch_size")
+    __slots__ = ("policy", "actions", "chunk", "nfe", "seed", "sampler", "base", "num_steps", "leap_ratio", "timing_ms", "retrieval", "batch_size", "start", "request_id")
     POLICY_FIELD_NUMBER: _ClassVar[int]
     ACTIONS_FIELD_NUMBER: _ClassVar[int]
     CHUNK_FIELD_NUMBER: _ClassVar[int]
@@ -82,9 +84,11 @@ class ActResponse(_message.Message):
     BASE_FIELD_NUMBER: _ClassVar[int]
     NUM_STEPS_FIELD_NUMBER: _ClassVar[int]
     LEAP_RATIO_FIELD_NUMBER: _ClassVar[int]
-    TIMING_FIELD_NUMBER: _ClassVar[int]
+    TIMING_MS_FIELD_NUMBER: _ClassVar[int]
     RETRIEVAL_FIELD_NUMBER: _ClassVar[int]
     BATCH_SIZE_FIELD_NUMBER: _ClassVar[int]
+    START_FIELD_NUMBER: _ClassVar[int]
+    REQUEST_ID_FIELD_NUMBER: _ClassVar[int]
     policy: str
     actions: Tensor
     chunk: Tensor
@@ -94,34 +98,47 @@ class ActResponse(_message.Message):
     base: str
     num_steps: int
     leap_ratio: float
-    timing: Timing
+    timing_ms: Timing
     retrieval: Retrieval
     batch_size: int
-    def __init__(self, policy: _Optional[str] = ..., actions: _Optional[_Union[Tensor, _Mapping]] = ..., chunk: _Optional[_Union[Tensor, _Mapping]] = ..., nfe: _Optional[int] = ..., seed: _Optional[int] = ..., sampler: _Optional[str] = ..., base: _Optional[str] = ..., num_steps: _Optional[int] = ..., leap_ratio: _Optional[float] = ..., timing: _Optional[_Union[Timing, _Mapping]] = ..., retrieval: _Optional[_Union[Retrieval, _Mapping]] = ..., batch_size: _Optional[int] = ...) -> None: ...
+    start: str
+    request_id: str
+    def __init__(self, policy: str | None = ..., actions: Tensor | _Mapping | None = ..., chunk: Tensor | _Mapping | None = ..., nfe: int | None = ..., seed: int | None = ..., sampler: str | None = ..., base: str | None = ..., num_steps: int | None = ..., leap_ratio: float | None = ..., timing_ms: Timing | _Mapping | None = ..., retrieval: Retrieval | _Mapping | None = ..., batch_size: int | None = ..., start: str | None = ..., request_id: str | None = ...) -> None: ...
 
 class ListPoliciesRequest(_message.Message):
     __slots__ = ()
     def __init__(self) -> None: ...
 
 class SamplerDefaults(_message.Message):
-    __slots__ = ("sampler", "num_steps", "leap_ratio")
+    __slots__ = ("sampler", "num_steps", "leap_ratio", "base", "nfe")
     SAMPLER_FIELD_NUMBER: _ClassVar[int]
     NUM_STEPS_FIELD_NUMBER: _ClassVar[int]
     LEAP_RATIO_FIELD_NUMBER: _ClassVar[int]
+    BASE_FIELD_NUMBER: _ClassVar[int]
+    NFE_FIELD_NUMBER: _ClassVar[int]
     sampler: str
     num_steps: int
     leap_ratio: float
-    def __init__(self, sampler: _Optional[str] = ..., num_steps: _Optional[int] = ..., leap_ratio: _Optional[float] = ...) -> None: ...
+    base: str
+    nfe: int
+    def __init__(self, sampler: str | None = ..., num_steps: int | None = ..., leap_ratio: float | None = ..., base: str | None = ..., nfe: int | None = ...) -> None: ...
 
 class PolicyInfo(_message.Message):
-    __slots__ = ("name", "task", "model", "observation_keys", "observation_dims", "obs_dim", "action_dim", "n_obs_steps", "horizon", "n_action_steps", "samplers", "max_steps", "defaults", "knowledge_base_entries", "bundle", "fingerprint")
+    __slots__ = ("name", "task", "model", "observation_keys", "observation_dims", "obs_dim", "action_dim", "n_obs_steps", "horizon", "n_action_steps", "samplers", "max_steps", "defaults", "knowledge_base_entries", "bundle", "fingerprint", "policy", "is_default", "max_nfe", "sampler_defaults")
     class ObservationDimsEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
         VALUE_FIELD_NUMBER: _ClassVar[int]
         key: str
         value: int
-        def __init__(self, key: _Optional[str] = ..., value: _Optional[int] = ...) -> None: ...
+        def __init__(self, key: str | None = ..., value: int | None = ...) -> None: ...
+    class SamplerDefaultsEntry(_message.Message):
+        __slots__ = ("key", "value")
+        KEY_FIELD_NUMBER: _ClassVar[int]
+        VALUE_FIELD_NUMBER: _ClassVar[int]
+        key: str
+        value: SamplerDefaults
+        def __init__(self, key: str | None = ..., value: SamplerDefaults | _Mapping | None = ...) -> None: ...
     NAME_FIELD_NUMBER: _ClassVar[int]
     TASK_FIELD_NUMBER: _ClassVar[int]
     MODEL_FIELD_NUMBER: _ClassVar[int]
@@ -138,6 +155,10 @@ class PolicyInfo(_message.Message):
     KNOWLEDGE_BASE_ENTRIES_FIELD_NUMBER: _ClassVar[int]
     BUNDLE_FIELD_NUMBER: _ClassVar[int]
     FINGERPRINT_FIELD_NUMBER: _ClassVar[int]
+    POLICY_FIELD_NUMBER: _ClassVar[int]
+    IS_DEFAULT_FIELD_NUMBER: _ClassVar[int]
+    MAX_NFE_FIELD_NUMBER: _ClassVar[int]
+    SAMPLER_DEFAULTS_FIELD_NUMBER: _ClassVar[int]
     name: str
     task: str
     model: str
@@ -154,10 +175,14 @@ class PolicyInfo(_message.Message):
     knowledge_base_entries: int
     bundle: str
     fingerprint: str
-    def __init__(self, name: _Optional[str] = ..., task: _Optional[str] = ..., model: _Optional[str] = ..., observation_keys: _Optional[_Iterable[str]] = ..., observation_dims: _Optional[_Mapping[str, int]] = ..., obs_dim: _Optional[int] = ..., action_dim: _Optional[int] = ..., n_obs_steps: _Optional[int] = ..., horizon: _Optional[int] = ..., n_action_steps: _Optional[int] = ..., samplers: _Optional[_Iterable[str]] = ..., max_steps: _Optional[int] = ..., defaults: _Optional[_Union[SamplerDefaults, _Mapping]] = ..., knowledge_base_entries: _Optional[int] = ..., bundle: _Optional[str] = ..., fingerprint: _Optional[str] = ...) -> None: ...
+    policy: str
+    is_default: bool
+    max_nfe: int
+    sampler_defaults: _containers.MessageMap[str, SamplerDefaults]
+    def __init__(self, name: str | None = ..., task: str | None = ..., model: str | None = ..., observation_keys: _Iterable[str] | None = ..., observation_dims: _Mapping[str, int] | None = ..., obs_dim: int | None = ..., action_dim: int | None = ..., n_obs_steps: int | None = ..., horizon: int | None = ..., n_action_steps: int | None = ..., samplers: _Iterable[str] | None = ..., max_steps: int | None = ..., defaults: SamplerDefaults | _Mapping | None = ..., knowledge_base_entries: int | None = ..., bundle: str | None = ..., fingerprint: str | None = ..., policy: str | None = ..., is_default: bool | None = ..., max_nfe: int | None = ..., sampler_defaults: _Mapping[str, SamplerDefaults] | None = ...) -> None: ...
 
 class ListPoliciesResponse(_message.Message):
     __slots__ = ("policies",)
     POLICIES_FIELD_NUMBER: _ClassVar[int]
     policies: _containers.RepeatedCompositeFieldContainer[PolicyInfo]
-    def __init__(self, policies: _Optional[_Iterable[_Union[PolicyInfo, _Mapping]]] = ...) -> None: ...
+    def __init__(self, policies: _Iterable[PolicyInfo | _Mapping] | None = ...) -> None: ...

@@ -1,0 +1,74 @@
+"""ragdp in a few minutes: the same seeds under the slow base sampler and under the fast ones,
+one table of success (95 % Wilson interval), NFE and p50 latency.
+
+    python -m client.demo [--task square_ph] [--episodes 10] [--server URL] [--num-envs 2]
+    python -m client.demo --sampler ragdp-ve --leap-ratio 0.75      # base beside one request
+
+By default it runs `client.sweep`'s "demo" grid (the EDM policy's DPM++-40 base, RAGDP-VE at
+r = 0.875 = 5 NFE, DPM++ at 5 steps); with sampler settings it runs the base beside that one
+request. Rows finished earlier with the same policy and configuration are reused.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from envs.base import EVAL_SEED_START
+from envs.tasks import task_names
+from ragdp.errors import EpisodesFailed, cli
+
+from .rollout import add_server_args, server_policies
+from .sweep import demo_grid, resolve_grid, run_grid
+
+
+def grid_for(args: argparse.Namespace) -> list[dict]:
+    grid = demo_grid()
+    asked = {k: getattr(args, k) for k in ("sampler", "num_steps", "leap_ratio", "base")
+             if getattr(args, k) is not None}
+    if not asked and args.policy is None:
+        return grid
+    base = grid[0]
+    name = "-".join(str(v) for v in (args.policy or "", *asked.values()) if v != "") or "asked"
+    return [base, {"name": name, "policy": args.policy or base["policy"],
+                   "sampler": asked.get("sampler", "ragdp-ve"), "reference": base["name"],
+                   **{k: v for k, v in asked.items() if k != "sampler"}}]
+
+
+@cli("python -m client.demo")
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m client.demo", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--task", default="square_ph", choices=task_names())
+    add_server_args(ap, timeout=60.0)
+    ap.add_argument("--episodes", type=int, default=10)
+    ap.add_argument("--seed", type=int, default=EVAL_SEED_START)
+    ap.add_argument("--num-envs", type=int, default=2)
+    ap.add_argument("--horizon", type=int, default=None)
+    ap.add_argument("--out", type=Path, default=Path("results/demo"))
+    ap.add_argument("--policy", default=None, help="a policy of the task (default: edm)")
+    ap.add_argument("--sampler", default=None)
+    ap.add_argument("--num-steps", type=int, default=None)
+    ap.add_argument("--leap-ratio", type=float, default=None)
+    ap.add_argument("--base", default=None)
+    ap.add_argument("--no-progress", action="store_true")
+    args = ap.parse_args(argv)
+    offered = {p.name: p for p in server_policies(args.server, args.api_key, args.timeout,
+                                                   args.retry_budget)}
+    configs = resolve_grid(grid_for(args), args.task, offered)
+    rows = run_grid(args.task, configs, args.out, server=args.server, episodes=args.episodes,
+                    seed=args.seed, num_envs=args.num_envs, horizon=args.horizon,
+                    api_key=args.api_key, timeout_s=args.timeout, budget_s=args.retry_budget,
+                    progress=not args.no_progress)
+    print(f"\n{args.task}, {args.episodes} episodes per row from seed {args.seed} "
+          f"(the same seeds in every row):\n")
+    print((args.out / "table.md").read_text())
+    print(f"results in {args.out}", file=sys.stderr)
+    if any(r["errors"] for r in rows):
+        raise EpisodesFailed("some episodes ended in errors: rerun to retry them")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,226 @@
+"""The wire contract of the ragdp policy server, defined once.
+
+Every message that crosses the wire is a dataclass here: the server's HTTP models (and so the
+OpenAPI schema), its gRPC encoding, both clients' decoding and docs/api.md are derived from
+these definitions (`service.schemas`, `proto.wire`, `python -m proto.docs`), and
+tests/test_contract.py proves field by field that `ragdp/v1/policy.proto` says the same.
+
+This module imports only the standard library, so the robot-side client (`ragdp_client`)
+carries it without pydantic, torch or anything else.
+
+In Python objects a `Matrix` is a float32 numpy array; on HTTP it is a list of rows of numbers,
+on gRPC a `Tensor` (shape + packed float32 data). Field metadata: `doc` (the description),
+validation bounds (`ge`, `gt`, `lt`, `min_length`) that the HTTP schema enforces and the server
+checks for both transports, and `transport` for a field only one transport has.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field
+from typing import Any, Union
+
+Matrix = list[list[float]]
+"""A T x D float32 array, row-major."""
+
+Observation = Union[Matrix, dict[str, Matrix]]
+"""The last T_o observations: one T_o x obs_dim matrix in the policy's key order, or one
+T_o x dim matrix per observation key."""
+
+SEED_LIMIT = 1 << 64            # seeds are uint64
+API_VERSION = "ragdp.v1"
+
+
+def meta(doc: str, **extra: Any) -> dict[str, Any]:
+    return {"doc": doc, **extra}
+
+
+def opt(doc: str, **extra: Any) -> Any:
+    """An optional field (None = unset: the server's default applies)."""
+    return field(default=None, metadata=meta(doc, **extra))
+
+
+# -- act --------------------------------------------------------------------------------------
+@dataclass
+class ActRequest:
+    observation: Observation = field(metadata=meta(
+        "The last T_o observations: a list of T_o flat vectors in the policy's observation key "
+        "order, or an object keyed by observation name with T_o rows each (gRPC: the oneof "
+        "`flat` or `keyed`)."))
+    policy: str | None = opt("The policy to run (`name` in the listing). Default: the server's "
+                             "default policy (`is_default` in the listing).", min_length=1)
+    sampler: str | None = opt("Default: the policy's default request (`defaults`).",
+                              min_length=1)
+    num_steps: int | None = opt("T of the sampler's schedule. Default: `sampler_defaults`.",
+                                ge=1)
+    leap_ratio: float | None = opt("r in [0, 1), ragdp samplers only.", ge=0.0, lt=1.0)
+    base: str | None = opt("The solver a ragdp sampler runs (e.g. dpmpp, ddpm).", min_length=1)
+    seed: int | None = opt("Sampling seed in [0, 2^64); drawn by the server (and returned) "
+                           "when absent. Equal seeds give equal actions.", ge=0, lt=SEED_LIMIT)
+    return_chunk: bool = field(default=False, metadata=meta(
+        "Also return the full T_p-step chunk."))
+    timeout_ms: float | None = opt(
+        "Deadline in ms from arrival: a request still queued when it passes is dropped, not "
+        "computed (504). Also accepted as the X-Request-Timeout-Ms header; gRPC uses the call's "
+        "deadline.", gt=0.0, transport="http")
+
+
+@dataclass
+class Timing:
+    queue: float = field(metadata=meta("Arrival to the start of its batch, ms."))
+    retrieve: float = field(metadata=meta("Knowledge-base search of the whole batch, ms."))
+    denoise: float = field(metadata=meta("Denoising of the whole batch, ms."))
+    total: float = field(metadata=meta("Arrival to reply inside the server, ms."))
+
+
+@dataclass
+class Retrieval:
+    distance: float = field(metadata=meta("L2 distance of the query to the retrieved key."))
+    demo: str = field(metadata=meta("The demonstration the retrieved chunk comes from."))
+    step: int = field(metadata=meta("Its step inside that demonstration."))
+
+
+@dataclass
+class ActResponse:
+    policy: str = field(metadata=meta("The policy that ran."))
+    actions: Matrix = field(metadata=meta("T_a x action_dim, un-normalised, ready to execute."))
+    nfe: int = field(metadata=meta("Network evaluations spent on this chunk."))
+    seed: int = field(metadata=meta("The seed used (drawn when the request had none)."))
+    sampler: str = field(metadata=meta("The sampler used."))
+    base: str = field(metadata=meta("The solver that ran."))
+    num_steps: int = field(metadata=meta("T of the schedule used."))
+    leap_ratio: float = field(metadata=meta("The leap ratio used (0 for plain samplers)."))
+    start: str = field(metadata=meta(
+        "Where the denoising started: `prior` (noise), `retrieved` (a noised retrieved chunk) "
+        "or `retrieved-only` (the retrieved chunk itself, no network evaluation)."))
+    timing_ms: Timing = field(metadata=meta("Where the time went inside the server."))
+    batch_size: int = field(metadata=meta("How many requests ran in the same batch."))
+    request_id: str = field(metadata=meta("The request's id (also the X-Request-Id header); "
+                                          "the server's log lines carry it."))
+    chunk: Matrix | None = opt("T_p x action_dim, when `return_chunk` was set.")
+    retrieval: Retrieval | None = opt("The retrieved neighbour, for samplers that retrieve.")
+
+
+# -- listing ----------------------------------------------------------------------------------
+@dataclass
+class SamplerDefaults:
+    sampler: str = field(metadata=meta("The sampler."))
+    num_steps: int = field(metadata=meta("Its default T."))
+    leap_ratio: float = field(metadata=meta("Its default leap ratio (0 for plain samplers)."))
+    base: str = field(metadata=meta("The solver it runs."))
+    nfe: int = field(metadata=meta("Network evaluations this request costs."))
+
+
+@dataclass
+class PolicyInfo:
+    name: str = field(metadata=meta("The name to send as `policy`: `<task>-<policy>`, or "
+                                    "`<NAME>-<policy>` for a bundle served as NAME=DIR."))
+    policy: str = field(metadata=meta("The policy's name inside its bundle."))
+    task: str = field(metadata=meta("The task it was trained for."))
+    bundle: str = field(metadata=meta("The bundle directory it was loaded from."))
+    model: str = field(metadata=meta(
+        "Its noise model: `vp` (DDPM, epsilon- or sample-predicting), `ve` (EDM) or `ctm` (a "
+        "consistency-trajectory student)."))
+    is_default: bool = field(metadata=meta(
+        "The bundle's default policy for its task (and, for the first bundle, the server's "
+        "default for requests without `policy`)."))
+    observation_keys: list[str] = field(metadata=meta("Observation keys, in the flat order."))
+    observation_dims: dict[str, int] = field(metadata=meta("Dimension of each key."))
+    obs_dim: int = field(metadata=meta("Sum of the dimensions."))
+    action_dim: int = field(metadata=meta("Action dimension."))
+    n_obs_steps: int = field(metadata=meta("T_o: observations per request."))
+    horizon: int = field(metadata=meta("T_p: steps of a predicted chunk."))
+    n_action_steps: int = field(metadata=meta("T_a: actions returned (from step T_o - 1)."))
+    samplers: list[str] = field(metadata=meta("The samplers this policy offers."))
+    max_steps: int = field(metadata=meta("The largest num_steps."))
+    max_nfe: int = field(metadata=meta("The server's cap on network evaluations per request."))
+    defaults: SamplerDefaults = field(metadata=meta("What a request without sampler settings "
+                                                    "runs."))
+    sampler_defaults: dict[str, SamplerDefaults] = field(metadata=meta(
+        "Per offered sampler, the settings a request naming only that sampler runs."))
+    knowledge_base_entries: int = field(metadata=meta("Entries of its knowledge base."))
+    fingerprint: str = field(metadata=meta(
+        "sha256 over the weights, knowledge base, normalisers and settings that decide the "
+        "actions (not the name or defaults): equal fingerprints, same actions for the same "
+        "request and seed."))
+
+
+@dataclass
+class PolicyList:
+    policies: list[PolicyInfo] = field(metadata=meta("Every policy being served."))
+
+
+# -- errors -----------------------------------------------------------------------------------
+class Code(enum.Enum):
+    """Every error the server answers, with its HTTP status, gRPC status and whether a client
+    may retry it (the request was not computed and may succeed later)."""
+    #                     label                 HTTP  gRPC status          retryable
+    MALFORMED_JSON = ("malformed_json", 400, "INVALID_ARGUMENT", False)
+    UNAUTHENTICATED = ("unauthenticated", 401, "UNAUTHENTICATED", False)
+    NOT_FOUND = ("not_found", 404, "UNIMPLEMENTED", False)
+    METHOD_NOT_ALLOWED = ("method_not_allowed", 405, "UNIMPLEMENTED", False)
+    REQUEST_TIMEOUT = ("request_timeout", 408, "DEADLINE_EXCEEDED", False)
+    PAYLOAD_TOO_LARGE = ("payload_too_large", 413, "RESOURCE_EXHAUSTED", False)
+    INVALID_ARGUMENT = ("invalid_argument", 422, "INVALID_ARGUMENT", False)
+    INTERNAL = ("internal", 500, "INTERNAL", False)
+    UNAVAILABLE = ("unavailable", 503, "UNAVAILABLE", True)
+    RESOURCE_EXHAUSTED = ("resource_exhausted", 503, "RESOURCE_EXHAUSTED", True)
+    DEADLINE_EXCEEDED = ("deadline_exceeded", 504, "DEADLINE_EXCEEDED", True)
+
+    @property
+    def label(self) -> str:
+        return self.value[0]
+
+    @property
+    def http_status(self) -> int:
+        return self.value[1]
+
+    @property
+    def grpc_name(self) -> str:
+        return self.value[2]
+
+    @property
+    def retryable(self) -> bool:
+        return self.value[3]
+
+    @classmethod
+    def from_label(cls, label: str | None) -> Code | None:
+        return next((c for c in cls if c.label == label), None)
+
+
+CODE_WHEN = {
+    Code.MALFORMED_JSON: "the body is not JSON (bad syntax or UTF-8, nesting too deep)",
+    Code.UNAUTHENTICATED: "API key missing or wrong (`Authorization: Bearer <key>` or "
+                          "`x-api-key`; gRPC metadata the same)",
+    Code.NOT_FOUND: "no such path",
+    Code.METHOD_NOT_ALLOWED: "wrong HTTP method for the path",
+    Code.REQUEST_TIMEOUT: "HTTP only: the body did not arrive in time (the connection is closed)",
+    Code.PAYLOAD_TOO_LARGE: "body over the server's size limit",
+    Code.INVALID_ARGUMENT: "a request the server cannot run: wrong type, shape or key, NaN/inf, "
+                           "unknown policy or sampler, a setting out of range, a request over "
+                           "the NFE cap, an unknown field",
+    Code.INTERNAL: "a failure inside the server (logged with the request id, counted); also a "
+                   "non-finite result, which is never returned as actions",
+    Code.UNAVAILABLE: "still loading, or shutting down (`Retry-After: 1`)",
+    Code.RESOURCE_EXHAUSTED: "the queue is full: refused at once (`Retry-After: 1`)",
+    Code.DEADLINE_EXCEEDED: "the request's deadline passed while it was queued: dropped, not "
+                            "computed",
+}
+
+ERROR_CODE_KEY = "ragdp-code"       # gRPC trailing metadata: the error's label
+REQUEST_ID_KEY = "x-request-id"     # HTTP header and gRPC metadata: the request's id
+
+
+@dataclass
+class ErrorBody:
+    detail: str = field(metadata=meta("What is wrong and where."))
+    code: str = field(metadata=meta("One of the codes in the error table."))
+    request_id: str | None = opt("The request's id, when it got one.")
+
+
+# The messages shared with ragdp/v1/policy.proto, by proto message name.
+MESSAGES: dict[str, type] = {
+    "ActRequest": ActRequest, "ActResponse": ActResponse, "Timing": Timing,
+    "Retrieval": Retrieval, "SamplerDefaults": SamplerDefaults, "PolicyInfo": PolicyInfo,
+    "ListPoliciesResponse": PolicyList,
+}

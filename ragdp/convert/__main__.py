@@ -1,0 +1,55 @@
+"""Convert a policy trained elsewhere into a ragdp bundle.
+
+    python -m ragdp.convert lerobot --checkpoint DIR --out BUNDLE [--data DATASET_DIR]
+        [--filter SPLIT] [--task NAME] [--name diffusion] [--index Flat]
+
+DIR is the directory LeRobot's save_pretrained wrote (config.json, model.safetensors and its
+policy_preprocessor / policy_postprocessor files); DATASET_DIR a LeRobotDataset directory
+(v2.x or v3.0) whose state features become the bundle's knowledge base (and whose
+meta/stats.json normalises a checkpoint that carries no statistics). The bundle is written
+atomically: on any error nothing is left behind. Exit status 0 on success, 2 with
+`error: ...` on a checkpoint or dataset that cannot be converted exactly.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from ..bundle import load_bundle
+from ..errors import cli
+from .lerobot import convert
+
+
+@cli("python -m ragdp.convert")
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(prog="python -m ragdp.convert", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="source", required=True)
+    lr = sub.add_parser("lerobot", help="a LeRobot DiffusionPolicy checkpoint directory")
+    lr.add_argument("--checkpoint", required=True, help="directory written by save_pretrained")
+    lr.add_argument("--out", required=True, help="the bundle directory to write")
+    lr.add_argument("--data", default=None, help="LeRobotDataset directory for the knowledge base")
+    lr.add_argument("--filter", default=None, help="a split of the dataset (default: all)")
+    lr.add_argument("--task", default=None, help="task name (default: the dataset's directory)")
+    lr.add_argument("--name", default="diffusion", help="the policy's name in the bundle")
+    lr.add_argument("--index", default="Flat", help="FAISS factory string of the knowledge base")
+    lr.add_argument("--search-params", default="", help='e.g. "efSearch=128"')
+    args = ap.parse_args(argv)
+    out = convert(args.checkpoint, args.out, data=args.data, task=args.task, name=args.name,
+                  filter=args.filter, index=args.index, search_params=args.search_params)
+    policy = load_bundle(out).policies[args.name]      # the written bundle loads and verifies
+    for note in policy.spec.provenance.get("notes", []):
+        print(f"python -m ragdp.convert: note: {note}", file=sys.stderr)
+    print(json.dumps({"bundle": str(out), "policy": policy.name, "samplers": policy.samplers,
+                      "default_sampler": policy.spec.defaults.sampler,
+                      "num_steps": policy.spec.defaults.num_steps,
+                      "observation_dims": dict(policy.observation.dims),
+                      "action_dim": policy.action_dim,
+                      "knowledge_base_entries": len(policy.kb) if policy.kb else 0}),
+          file=sys.stderr)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,133 @@
+"""`auto`: the fastest built backend per batch-size bucket, from a short measurement.
+
+At build time every candidate runs each bucket's batch in interleaved rounds (so that a slow
+spell of a shared machine falls on all of them alike) and the median decides. The table is
+stored in the cache directory, keyed by the network, the machine, the thread count and the
+library versions, and reused by later builds instead of measuring again.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import platform
+import statistics
+import time
+from pathlib import Path
+
+import torch
+
+from .base import Backend, BackendError, bucket_for
+
+log = logging.getLogger("ragdp.runtime")
+
+
+class AutoBackend(Backend):
+    kind = "auto"
+
+    def __init__(self, engines: dict[str, Backend], table: dict[int, str],
+                 timings: dict[int, dict[str, float]] | None = None, from_cache: bool = False):
+        first = next(iter(engines.values()))
+        super().__init__(first.net)
+        # only the engines the table uses stay (each holds its own compiled weights)
+        engines = {k: e for k, e in engines.items() if k in set(table.values())}
+        self.engines, self.table, self.timings = engines, table, timings or {}
+        self.buckets = tuple(sorted(table))
+        self.from_cache = from_cache
+        self.skipped: dict[str, str] = {}
+        # FiLM-split engines share the split's values: one context serves every engine
+        self._preparer = next((e for e in engines.values() if e.kind != "eager"),
+                              next(iter(engines.values())))
+
+    def engine_for(self, batch: int) -> Backend:
+        return self.engines[self.table[bucket_for(batch, self.buckets)]]
+
+    def prepare(self, cond):
+        return self._preparer.prepare(cond)
+
+    def forward(self, sample, step, ctx, target=None):
+        return self.engine_for(sample.shape[0]).forward(sample, step, ctx, target)
+
+    def describe(self) -> dict:
+        return {"kind": self.kind, "precision": self.precision,
+                "table": {str(b): k for b, k in self.table.items()},
+                "engines": {k: e.describe() for k, e in self.engines.items()},
+                "median_ms": {str(b): t for b, t in self.timings.items()},
+                "from_cache": self.from_cache, "skipped": self.skipped}
+
+
+def measure(engines: dict[str, Backend], buckets: tuple[int, ...], horizon: int,
+            rounds: int = 7, warmup: int = 2, seed: int = 0) -> dict[int, dict[str, float]]:
+    """Median ms of one forward per bucket and engine, over interleaved rounds."""
+    net = next(iter(engines.values())).net
+    g = torch.Generator().manual_seed(seed)
+    out: dict[int, dict[str, float]] = {}
+    for rows in buckets:
+        sample = torch.randn(rows, horizon, net.cfg.input_dim, generator=g)
+        cond = torch.randn(rows, net.cfg.cond_dim, generator=g)
+        step = torch.tensor(0.5).expand(rows)
+        ctxs = {k: e.prepare(cond) for k, e in engines.items()}
+        times: dict[str, list[float]] = {k: [] for k in engines}
+        for i in range(warmup + rounds):
+            for k, e in engines.items():
+                t = time.perf_counter()
+                e.forward(sample, step, ctxs[k])
+                if i >= warmup:
+                    times[k].append((time.perf_counter() - t) * 1e3)
+        out[rows] = {k: statistics.median(v) for k, v in times.items()}
+    return out
+
+
+def machine_key() -> dict:
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {"cpu": cpu, "cores": os.cpu_count(), "torch_threads": torch.get_num_threads()}
+
+
+def _table_path(cache_dir: Path, key: dict) -> Path:
+    digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:20]
+    return cache_dir / f"auto-{digest}.json"
+
+
+def build_auto(engines: dict[str, Backend], buckets: tuple[int, ...], horizon: int,
+               cache_dir: str | Path | None, key: dict, remeasure: bool = False,
+               rounds: int = 7) -> AutoBackend:
+    """An AutoBackend over `engines`: its table from the cache when stored for `key` (plus
+    the machine and the engines' versions), else measured now (and stored)."""
+    if not engines:
+        raise BackendError("auto: no backend could be built")
+    key = {**key, "machine": machine_key(), "buckets": list(buckets), "horizon": horizon,
+           "engines": {k: {kk: vv for kk, vv in e.describe().items()
+                           if kk not in ("onnx", "from_cache")} for k, e in engines.items()}}
+    path = _table_path(Path(cache_dir), key) if cache_dir is not None else None
+    if path is not None and path.is_file() and not remeasure:
+        try:
+            stored = json.loads(path.read_text())
+            table = {int(b): k for b, k in stored["table"].items()}
+            if stored.get("key") == key and set(table.values()) <= set(engines) \
+                    and sorted(table) == sorted(buckets):
+                timings = {int(b): t for b, t in stored.get("median_ms", {}).items()}
+                return AutoBackend(engines, table, timings, from_cache=True)
+        except (OSError, ValueError, KeyError, TypeError):
+            pass
+    timings = measure(engines, buckets, horizon, rounds=rounds)
+    table = {b: min(t, key=t.get) for b, t in timings.items()}
+    if path is not None:
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_name(f".{path.name}.{os.getpid()}")
+            tmp.write_text(json.dumps({"key": key, "table": {str(b): k for b, k in table.items()},
+                                       "median_ms": {str(b): t for b, t in timings.items()}},
+                                      indent=1))
+            os.replace(tmp, path)
+        except OSError as e:
+            log.info("auto: could not store the backend table in %s (%s)", path.parent, e)
+    return AutoBackend(engines, table, timings)

@@ -1,0 +1,107 @@
+"""OpenVINO (CPU) over the exported FiLM-split trunk, one static-shape model per batch bucket.
+
+Static shapes let OpenVINO fuse the element-wise work (GroupNorm, Mish, FiLM) into its
+convolutions' neighbours, which a dynamic batch axis does not: a batch is padded up to its
+bucket (rows are independent, so padding never changes a real row) and batches above the
+largest bucket run in chunks. The precision is always set explicitly: without the hint,
+CPUs with AMX / AVX-512 bf16 would run bf16 and drift from eager by ~1e-2.
+"""
+
+from __future__ import annotations
+
+import threading
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..unet import ConditionalUnet1D
+from .base import (
+    DEFAULT_BUCKETS,
+    BackendError,
+    BackendUnavailable,
+    bucket_for,
+    check_precision,
+    require_cpu,
+)
+from .eager import FilmBackend
+from .export import INPUTS, trunk_onnx
+
+
+class _Bucket:
+    """One compiled model and its infer request, with inputs written in place."""
+
+    def __init__(self, compiled, rows: int):
+        self.rows = rows
+        self.request = compiled.create_infer_request()
+        self.sample = self.request.get_input_tensor(0).data
+        self.films = self.request.get_input_tensor(1).data
+        self.sample[...] = 0
+        self.films[...] = 0
+
+    def run(self, sample: np.ndarray, films: np.ndarray) -> np.ndarray:
+        n = len(sample)
+        self.sample[:n] = sample
+        self.films[:n] = films
+        self.request.infer()
+        return self.request.get_output_tensor(0).data[:n].copy()
+
+
+class OpenVINOBackend(FilmBackend):
+    kind = "openvino"
+
+    def __init__(self, net: ConditionalUnet1D, horizon: int, cache_dir: str | Path | None = None,
+                 fingerprint: str | None = None, precision: str = "f32",
+                 threads: int | None = None, buckets: tuple[int, ...] = DEFAULT_BUCKETS):
+        try:
+            import openvino as ov
+        except ImportError as e:
+            raise BackendUnavailable(f"openvino is not installed ({e}); "
+                                     "pip install 'ragdp[fast]'") from None
+        require_cpu(net, self.kind)
+        super().__init__(net)
+        self.precision = check_precision(precision, ("f32", "bf16"), self.kind)
+        self.horizon, self.buckets = horizon, tuple(sorted(set(buckets)))
+        self.file = trunk_onnx(net, self.split, horizon, cache_dir, fingerprint)
+        self.version = ov.__version__
+        self.config = {"INFERENCE_NUM_THREADS": threads or torch.get_num_threads(),
+                       "NUM_STREAMS": 1, "PERFORMANCE_HINT": "LATENCY",
+                       "INFERENCE_PRECISION_HINT": self.precision}
+        core = ov.Core()
+        try:
+            self._buckets = {b: _Bucket(self._compile(core, b), b) for b in self.buckets}
+        except Exception as e:  # noqa: BLE001 - any compile failure means: not this backend
+            raise BackendError(f"openvino could not compile the exported network: "
+                               f"{str(e).strip().splitlines()[-1] if str(e) else e!r}") from None
+        self._lock = threading.Lock()
+
+    def _compile(self, core, rows: int):
+        model = core.read_model(str(self.file.path))
+        model.reshape({INPUTS[0]: [rows, self.horizon, self.net.cfg.input_dim],
+                       INPUTS[1]: [rows, self.split.dim]})
+        try:
+            return core.compile_model(model, "CPU", self.config)
+        except RuntimeError as e:
+            if "snippets" not in str(e).lower() and "jitter" not in str(e):
+                raise
+            # some OpenVINO releases fail to tokenise a fused subgraph: compile without that pass
+            return core.compile_model(model, "CPU", {**self.config, "SNIPPETS_MODE": "DISABLE"})
+
+    def run(self, sample, films):
+        B = sample.shape[0]
+        if sample.shape[1] != self.horizon:
+            return self.trunk(sample, films)
+        x = sample.numpy()
+        f = films.expand(B, -1).numpy()
+        top = self.buckets[-1]
+        outs = []
+        with self._lock:
+            for start in range(0, B, top):
+                n = min(top, B - start)
+                bucket = self._buckets[bucket_for(n, self.buckets)]
+                outs.append(bucket.run(x[start:start + n], f[start:start + n]))
+        return torch.from_numpy(outs[0] if len(outs) == 1 else np.concatenate(outs))
+
+    def describe(self) -> dict:
+        return {**super().describe(), "openvino": self.version, "onnx": str(self.file.path),
+                "from_cache": self.file.cached, "buckets": list(self.buckets)}

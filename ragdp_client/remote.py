@@ -1,0 +1,105 @@
+"""`RemotePolicy`: a served policy as a local object, for a robot's control loop.
+
+    from ragdp_client import RemotePolicy
+    policy = RemotePolicy("http://127.0.0.1:8000", task="square_ph")   # or grpc://HOST:50051
+    actions = policy.act(observation)     # (T_o, obs_dim) or {key: (T_o, dim)} -> (T_a, A)
+
+With no `policy`, the task's default policy (`is_default` in the listing) is used, or the one
+policy of the task that offers the asked `sampler`; only a real ambiguity is an error.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+from proto.contract import ActRequest, ActResponse, PolicyInfo
+
+from .transport import RetryPolicy, Transport, connect
+
+
+class PolicyChoiceError(ValueError):
+    """No served policy fits, or several do; `choices` are the candidates' names."""
+
+    def __init__(self, message: str, choices: list[str]):
+        super().__init__(message)
+        self.choices = choices
+
+
+def select_policy(policies: list[PolicyInfo], task: str | None = None,
+                  name: str | None = None, sampler: str | None = None) -> PolicyInfo:
+    """The policy a client means: by `name`; else among the `task`'s policies (all policies
+    when `task` is None), the one offering `sampler` (the default one if several do), or the
+    default one when no sampler is asked for."""
+    names = [p.name for p in policies]
+    if name is not None:
+        for p in policies:
+            if p.name == name:
+                return p
+        raise PolicyChoiceError(f"the server has no policy {name!r}; it serves {names}", names)
+    pool = [p for p in policies if task is None or p.task == task]
+    if not pool:
+        raise PolicyChoiceError(f"the server serves no policy for task {task!r}; it serves "
+                                f"{names}", names)
+    if sampler is not None:
+        offering = [p for p in pool if sampler in p.samplers]
+        if not offering:
+            offered = {p.name: p.samplers for p in pool}
+            raise PolicyChoiceError(f"no policy for {task or 'this server'} offers sampler "
+                                    f"{sampler!r}: {offered}", [p.name for p in pool])
+        pool = offering
+    if len(pool) == 1:
+        return pool[0]
+    defaults = [p for p in pool if p.is_default]
+    if len(defaults) == 1:
+        return defaults[0]
+    choices = [p.name for p in pool]
+    raise PolicyChoiceError(f"{len(choices)} policies fit ({choices}) and none is the "
+                            f"declared default: name one", choices)
+
+
+class RemotePolicy:
+    """A policy behind a ragdp server. Sampling settings given here apply to every call
+    (None: the policy's default request); `act` returns un-normalised actions to execute."""
+
+    def __init__(self, server: str = "http://127.0.0.1:8000", *, task: str | None = None,
+                 policy: str | None = None, sampler: str | None = None,
+                 num_steps: int | None = None, leap_ratio: float | None = None,
+                 base: str | None = None, api_key: str | None = None, timeout_s: float = 30.0,
+                 retry: RetryPolicy = RetryPolicy(), transport: Transport | None = None):
+        self.transport = transport or connect(server, api_key, timeout_s, retry)
+        self.info = select_policy(self.transport.policies(), task, policy, sampler)
+        self.settings = {"sampler": sampler, "num_steps": num_steps, "leap_ratio": leap_ratio,
+                         "base": base}
+        self.last: ActResponse | None = None
+
+    @property
+    def name(self) -> str:
+        return self.info.name
+
+    def request(self, observation: Any, seed: int | None = None,
+                return_chunk: bool = False) -> ActResponse:
+        """One call; the whole response (actions, nfe, timing, retrieval, ...)."""
+        if isinstance(observation, Mapping):
+            obs: Any = {k: np.asarray(v, dtype=np.float32) for k, v in observation.items()}
+        else:
+            obs = np.asarray(observation, dtype=np.float32)
+        req = ActRequest(observation=obs, policy=self.info.name, seed=seed,
+                         return_chunk=return_chunk, **self.settings)
+        self.last = self.transport.act(req)
+        return self.last
+
+    def act(self, observation: Any, seed: int | None = None) -> np.ndarray:
+        """The next T_a actions (float32, T_a x action_dim) for the last T_o observations."""
+        return self.request(observation, seed).actions
+
+    def close(self) -> None:
+        self.transport.close()
+
+    def __enter__(self) -> RemotePolicy:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

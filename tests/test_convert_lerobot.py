@@ -1,0 +1,372 @@
+"""`python -m ragdp.convert lerobot`: LeRobot DiffusionPolicy checkpoints become ragdp bundles
+whose network, normalisation, sampling and executed actions are LeRobot's own.
+
+The references are computed by LeRobot 0.4.4 itself (scripts/lerobot_fixtures.py, run in the
+separate LeRobot venv) and committed under tests/fixtures/lerobot/: randomly initialised tiny
+policies, their saved directories and LeRobot's outputs for fixed inputs and seeds. LeRobot is
+not installed here; nothing below imports it.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file, save_file
+
+from ragdp.bundle import load_bundle
+from ragdp.convert import ConversionError, convert
+from ragdp.sampling import make_plan, run_plan
+
+FIXTURES = Path(__file__).parent / "fixtures" / "lerobot"
+DATASET = FIXTURES / "pusht_v3"
+POLICIES = ["eps_cos_ddim", "sample_linear_ddpm", "pusht_ddpm", "eps_cos_ddim_clip"]
+# Runs whose scheduler ragdp's sampler of the same name reproduces step for step.
+EXACT = ["eps_cos_ddim", "sample_linear_ddpm", "pusht_ddpm"]
+
+
+def reference(name: str) -> tuple[dict[str, torch.Tensor], dict]:
+    return (load_file(str(FIXTURES / name / "reference.safetensors")),
+            json.loads((FIXTURES / name / "reference.json").read_text()))
+
+
+@pytest.fixture(scope="module")
+def bundles(tmp_path_factory) -> dict[str, Path]:
+    root = tmp_path_factory.mktemp("converted")
+    out = {}
+    for name in POLICIES:
+        data = DATASET if name == "pusht_ddpm" else None
+        out[name] = convert(FIXTURES / name / "checkpoint", root / name, data=data)
+    return out
+
+
+def policy(bundles, name):
+    return load_bundle(bundles[name]).policies["diffusion"]
+
+
+class SharedGeneratorNoise:
+    """RowNoise's call interface, drawing the whole batch from one generator as LeRobot's
+    conditional_sample(batch, generator=g) does (initial sample, then one draw per DDPM step)."""
+
+    def __init__(self, seed: int, shape: tuple[int, ...]):
+        self.generator = torch.Generator().manual_seed(seed)
+        self.shape = shape
+
+    def __call__(self) -> torch.Tensor:
+        return torch.randn(self.shape, generator=self.generator)
+
+
+def assert_actions_close(p, got: np.ndarray, want: np.ndarray) -> None:
+    """Un-normalised actions to 1e-4, or to 1e-4 of a dimension's normalised unit where that
+    is larger (Push-T's actions are pixels up to ~500, where float32 itself resolves 3e-5)."""
+    tol = 1e-4 * np.maximum(1.0, 1.0 / p.action_norm.scale)
+    err = np.abs(got - want)
+    assert (err <= tol).all(), f"max error {err.max():.3g} (tolerance {tol.min():.3g}..)"
+
+
+def run_like_lerobot(p, ref, meta) -> torch.Tensor:
+    """ragdp's run of the policy's default sampler, from LeRobot's conditioning and noise."""
+    plan = make_plan(p.noise_model, p.spec.defaults.sampler, p.spec.defaults.num_steps)
+    cond = ref["run.global_cond"]
+    noise = SharedGeneratorNoise(meta["run_seed"], (len(cond), p.horizons.horizon, p.action_dim))
+    with torch.inference_mode():
+        return run_plan(plan, p.noise_model, p.noise_model.denoiser(p.net, cond), noise).x
+
+
+@pytest.mark.parametrize("name", POLICIES)
+def test_unet_matches_lerobot(bundles, name):
+    ref, _ = reference(name)
+    p = policy(bundles, name)
+    with torch.inference_mode():
+        out = p.net(ref["unet.sample"], ref["unet.timestep"].float(), ref["unet.cond"])
+    torch.testing.assert_close(out, ref["unet.out"], rtol=0, atol=1e-5)
+
+
+@pytest.mark.parametrize("name", POLICIES)
+def test_observation_normalisation_and_conditioning_match_lerobot(bundles, name):
+    ref, _ = reference(name)
+    p = policy(bundles, name)
+    obs = torch.cat([ref["run.obs.state"], ref["run.obs.env"]], dim=-1).numpy()
+    normed = p.obs_norm.normalize(obs)
+    want = torch.cat([ref["run.norm.state"], ref["run.norm.env"]], dim=-1).numpy()
+    np.testing.assert_allclose(normed, want, rtol=0, atol=1e-5)
+    # LeRobot's global condition: the normalised window flattened step-major, as ragdp's cond
+    np.testing.assert_allclose(normed.reshape(len(obs), -1), ref["run.global_cond"].numpy(),
+                               rtol=0, atol=1e-5)
+
+
+@pytest.mark.parametrize("name", EXACT)
+def test_full_sampling_run_matches_lerobot(bundles, name):
+    """DDIM / DDPM from the same initial noise (and, for DDPM, the same step noise): the
+    normalised chunk, the un-normalised chunk and the executed slice are LeRobot's."""
+    ref, meta = reference(name)
+    p = policy(bundles, name)
+    assert p.spec.defaults.sampler == meta["scheduler"].lower()
+    assert p.spec.defaults.num_steps == meta["num_inference_steps"]
+    x = run_like_lerobot(p, ref, meta)
+    torch.testing.assert_close(x, ref["run.chunk_normalized"], rtol=0, atol=1e-4)
+    chunk = p.action_norm.unnormalize(x.numpy())
+    assert_actions_close(p, chunk, ref["run.chunk"].numpy())
+    assert_actions_close(p, chunk[:, p.horizons.window.action_slice], ref["run.executed"].numpy())
+
+
+@pytest.mark.parametrize("name", EXACT)
+def test_policy_act_executes_lerobots_actions(bundles, name):
+    """Policy.act (the server's call) with seed s gives the n_action_steps actions LeRobot's
+    select_action executed after torch.manual_seed(s), over two chunks of an episode (the first
+    window is the first frame repeated, as LeRobot's queue fills it)."""
+    ref, meta = reference(name)
+    p = policy(bundles, name)
+    frames, executed = ref["episode.frames"].numpy(), ref["episode.actions"].numpy()
+    To, Ta = p.horizons.n_obs_steps, p.horizons.n_action_steps
+    plan = p.plan()
+    for c, seed in enumerate(meta["episode_seeds"]):
+        start = c * Ta
+        window = frames[[max(j, 0) for j in range(start - To + 1, start + 1)]]
+        result = p.act(window[None], plan, [seed])
+        assert_actions_close(p, result.actions[0], executed[start:start + Ta])
+
+
+def test_ddim_with_clipping_steps_with_the_clipped_epsilon(bundles):
+    """LeRobot's DDIM with clip_sample steps with the network's unclipped epsilon; ragdp's
+    ddim (Euler in sigma space) with the epsilon of the clipped x0, which is diffusers' DDIM
+    with use_clipped_model_output=True, recorded from LeRobot's own scheduler. The converter
+    says so in the bundle."""
+    ref, meta = reference("eps_cos_ddim_clip")
+    p = policy(bundles, "eps_cos_ddim_clip")
+    x = run_like_lerobot(p, ref, meta)
+    torch.testing.assert_close(x, ref["run.chunk_normalized_clipped_eps"], rtol=0, atol=1e-4)
+    assert (x - ref["run.chunk_normalized"]).abs().max() > 1e-2
+    notes = p.spec.provenance["notes"]
+    assert any("use_clipped_model_output" in n for n in notes)
+    exact = policy(bundles, "eps_cos_ddim")
+    assert exact.spec.provenance["notes"] == []
+
+
+def test_converted_bundle_serves_every_vp_sampler_and_retrieval(bundles):
+    p = policy(bundles, "pusht_ddpm")
+    assert p.samplers == ["ddpm", "ddim", "dpmpp", "ragdp-vp"]
+    ref, _ = reference("pusht_ddpm")
+    window = ref["episode.frames"].numpy()[:2][None]
+    for sampler, steps, leap in [("ddpm", 10, None), ("ddim", 10, None), ("dpmpp", 5, None),
+                                 ("ragdp-vp", 20, 0.75)]:
+        r = p.act(window, p.plan(sampler, steps, leap), [0])
+        assert r.actions.shape == (1, 8, 2) and np.isfinite(r.actions).all()
+        assert r.nfe == (5 if sampler == "ragdp-vp" else steps)
+    assert r.retrieval    # ragdp-vp started from a retrieved chunk
+
+
+def test_cli_converts_and_loads(tmp_path):
+    out = tmp_path / "bundle"
+    proc = subprocess.run([sys.executable, "-m", "ragdp.convert", "lerobot", "--checkpoint",
+                           str(FIXTURES / "pusht_ddpm" / "checkpoint"), "--out", str(out),
+                           "--data", str(DATASET), "--task", "pusht_lerobot"],
+                          check=False, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    b = load_bundle(out)
+    assert b.manifest.task == "pusht_lerobot"
+    assert b.manifest.observation.keys == ["observation.state", "observation.environment_state"]
+    assert len(b.kb) > 0 and b.manifest.kb_sources[0]["sha256"]
+
+
+# -- refused checkpoints -----------------------------------------------------------------------
+
+def _copy(tmp_path: Path, name: str = "eps_cos_ddim") -> Path:
+    dst = tmp_path / "ckpt"
+    shutil.copytree(FIXTURES / name / "checkpoint", dst)
+    return dst
+
+
+def _edit_config(path: Path, **changes) -> None:
+    cfg = json.loads((path / "config.json").read_text())
+    for k, v in changes.items():
+        if v is None:
+            cfg.pop(k)
+        else:
+            cfg[k] = v
+    (path / "config.json").write_text(json.dumps(cfg))
+
+
+@pytest.mark.parametrize("change, message", [
+    ({"type": "act"}, "policy type 'act'"),
+    ({"noise_net": "transformer"}, "option 'noise_net' is unknown"),
+    ({"noise_scheduler_type": "PNDM"}, "noise_scheduler_type 'PNDM'"),
+    ({"beta_schedule": "sigmoid"}, "beta_schedule 'sigmoid'"),
+    ({"prediction_type": "v_prediction"}, "prediction_type 'v_prediction'"),
+    ({"horizon": 6}, "horizon 6 is not a multiple"),
+    ({"n_action_steps": 8}, "n_action_steps 8"),
+])
+def test_unsupported_options_are_refused_by_name(tmp_path, change, message):
+    ckpt = _copy(tmp_path)
+    _edit_config(ckpt, **change)
+    with pytest.raises(ConversionError, match=message):
+        convert(ckpt, tmp_path / "out")
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_missing_feature_is_refused(tmp_path):
+    ckpt = _copy(tmp_path)
+    cfg = json.loads((ckpt / "config.json").read_text())
+    del cfg["input_features"]["observation.environment_state"]
+    (ckpt / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(ConversionError, match="observation.environment_state"):
+        convert(ckpt, tmp_path / "out")
+
+
+def test_an_image_policy_is_refused_naming_its_image_feature(tmp_path):
+    with pytest.raises(ConversionError, match=r"image features \['observation.image'\]"):
+        convert(FIXTURES / "image_policy", tmp_path / "out")
+
+
+def test_missing_statistics_are_refused_unless_the_dataset_gives_them(tmp_path):
+    ckpt = _copy(tmp_path, "pusht_ddpm")
+    for f in ckpt.glob("policy_*processor*"):
+        f.unlink()
+    with pytest.raises(ConversionError, match="pass --data"):
+        convert(ckpt, tmp_path / "out")
+    # the dataset's meta/stats.json are the statistics LeRobot's processors were made from
+    with_stats = convert(ckpt, tmp_path / "out", data=DATASET)
+    ref, _ = reference("pusht_ddpm")
+    p = load_bundle(with_stats).policies["diffusion"]
+    obs = torch.cat([ref["run.obs.state"], ref["run.obs.env"]], dim=-1).numpy()
+    want = torch.cat([ref["run.norm.state"], ref["run.norm.env"]], dim=-1).numpy()
+    np.testing.assert_allclose(p.obs_norm.normalize(obs), want, rtol=0, atol=1e-5)
+
+
+def test_statistics_missing_for_a_normalised_feature_are_refused(tmp_path):
+    ckpt = _copy(tmp_path)
+    step = ckpt / "policy_preprocessor_step_3_normalizer_processor.safetensors"
+    stats = {k: v for k, v in load_file(str(step)).items()
+             if not k.startswith("observation.state.")}
+    save_file(stats, str(step))
+    with pytest.raises(ConversionError, match="'observation.state' is normalised with MIN_MAX"):
+        convert(ckpt, tmp_path / "out")
+
+
+def test_weights_that_do_not_fit_are_refused(tmp_path):
+    ckpt = _copy(tmp_path)
+    weights = load_file(str(ckpt / "model.safetensors"))
+    weights.pop("diffusion.unet.mid_modules.1.conv2.block.0.weight")
+    save_file(weights, str(ckpt / "model.safetensors"))
+    with pytest.raises(ConversionError, match="do not fit the network"):
+        convert(ckpt, tmp_path / "out")
+
+
+def test_cli_reports_a_refusal_with_exit_status_2(tmp_path):
+    ckpt = _copy(tmp_path)
+    _edit_config(ckpt, noise_scheduler_type="PNDM")
+    proc = subprocess.run([sys.executable, "-m", "ragdp.convert", "lerobot", "--checkpoint",
+                           str(ckpt), "--out", str(tmp_path / "out")],
+                          check=False, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2
+    assert "error:" in proc.stderr and "noise_scheduler_type 'PNDM'" in proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert not (tmp_path / "out").exists()
+    assert [p.name for p in tmp_path.iterdir()] == ["ckpt"]    # no staging directory left
+
+
+# -- image policies: LeRobot's DiffusionRgbEncoder in ragdp.vision ------------------------------
+
+IMAGE_POLICIES = ["image_crop", "image_2cam_resize"]
+
+
+def backbone_tensor(key: str, shape: tuple[int, ...]) -> torch.Tensor:
+    """The fixtures' ResNet-18 trunk weights (scripts/lerobot_fixtures.py, same formula)."""
+    import math
+    import zlib
+    g = torch.Generator().manual_seed(zlib.crc32(key.encode()))
+    x = torch.randn(shape, generator=g)
+    if len(shape) == 4:
+        return x * math.sqrt(2.0 / (shape[1] * shape[2] * shape[3]))
+    return 1 + 0.1 * x if key.endswith(".weight") else 0.1 * x
+
+
+def image_checkpoint(tmp_path: Path, name: str) -> Path:
+    """The fixture's checkpoint with its ResNet-18 trunk weights put back."""
+    from ragdp.vision import conditioning_from_lerobot_config
+    ckpt = tmp_path / name
+    shutil.copytree(FIXTURES / name / "checkpoint", ckpt)
+    weights = load_file(str(FIXTURES / name / "weights_without_backbone.safetensors"))
+    config = json.loads((ckpt / "config.json").read_text())
+    for key, value in conditioning_from_lerobot_config(config).state_dict().items():
+        if ".backbone." in key:
+            weights[f"diffusion.{key}"] = backbone_tensor(f"diffusion.{key}", tuple(value.shape))
+    save_file(weights, str(ckpt / "model.safetensors"))
+    return ckpt
+
+
+@pytest.mark.parametrize("name", IMAGE_POLICIES)
+def test_image_encoder_and_conditioning_match_lerobot(tmp_path, name):
+    from ragdp.convert.lerobot import read_checkpoint
+    from ragdp.vision import from_lerobot
+    ref, meta = reference(name)
+    ckpt = read_checkpoint(image_checkpoint(tmp_path, name), allow_images=True)
+    assert ckpt.image_keys == meta["cameras"]
+    cond_net = from_lerobot(ckpt.raw_config, ckpt.weights)
+    norm = {}
+    for key in ["observation.state", "observation.environment_state", *ckpt.image_keys]:
+        if f"raw.{key}" not in ref:
+            continue
+        n = ckpt.norms[key]
+        shape = (-1, 1, 1) if key in ckpt.image_keys else (-1,)
+        offset, scale = (torch.as_tensor(v).reshape(shape) for v in (n.offset, n.scale))
+        norm[key] = (ref[f"raw.{key}"] - offset) * scale
+        torch.testing.assert_close(norm[key], ref[f"norm.{key}"], rtol=0, atol=1e-5)
+    images = torch.stack([norm[k] for k in ckpt.image_keys], dim=2)
+    with torch.inference_mode():
+        first = cond_net.rgb_encoder[0] if cond_net.separate else cond_net.rgb_encoder
+        features = first(images.reshape(-1, *images.shape[3:]))
+        cond = cond_net(norm["observation.state"], images,
+                        norm.get("observation.environment_state"))
+    torch.testing.assert_close(features, ref["features.first_encoder"], rtol=0, atol=1e-5)
+    torch.testing.assert_close(cond, ref["run.global_cond"], rtol=0, atol=1e-5)
+    # the U-Net on that condition: LeRobot's DDIM run from the same noise
+    from ragdp.noise import VPNoiseModel
+    from ragdp.unet import ConditionalUnet1D
+    net = ConditionalUnet1D(ckpt.unet).eval()
+    net.load_state_dict(ckpt.state)
+    model = VPNoiseModel(ckpt.noise)
+    plan = make_plan(model, ckpt.defaults.sampler, ckpt.defaults.num_steps)
+    noise = SharedGeneratorNoise(meta["run_seed"], (len(cond), ckpt.horizons.horizon,
+                                                    ckpt.action_dim))
+    with torch.inference_mode():
+        x = run_plan(plan, model, model.denoiser(net, cond), noise).x
+    torch.testing.assert_close(x, ref["run.chunk_normalized"], rtol=0, atol=1e-4)
+
+
+def test_image_policies_are_read_but_not_converted_into_bundles(tmp_path):
+    ckpt = image_checkpoint(tmp_path, "image_crop")
+    with pytest.raises(ConversionError, match="image features"):
+        convert(ckpt, tmp_path / "out")
+    assert not (tmp_path / "out").exists()
+
+
+# -- the noise-model and network options the conversion added ----------------------------------
+
+def test_new_options_leave_existing_manifests_unchanged():
+    from ragdp.noise import VPConfig, VPNoiseModel
+    from ragdp.unet import UNetConfig
+    assert set(VPNoiseModel(VPConfig()).to_dict()) == {
+        "kind", "num_train_steps", "beta_schedule", "beta_start", "beta_end", "clip_sample",
+        "timestep_spacing", "default_sampler", "default_steps"}
+    assert "final_n_groups" not in UNetConfig(input_dim=2, cond_dim=4).to_dict()
+    d = VPNoiseModel(VPConfig(prediction_type="sample", clip_sample_range=1.5)).to_dict()
+    assert (d["prediction_type"], d["clip_sample_range"]) == ("sample", 1.5)
+
+
+@pytest.mark.parametrize("schedule", ["linear", "scaled_linear", "squaredcos_cap_v2"])
+def test_beta_schedules_match_diffusers(schedule):
+    from diffusers import DDPMScheduler
+
+    from ragdp.noise import VPConfig, VPNoiseModel
+    ours = VPNoiseModel(VPConfig(beta_schedule=schedule, beta_start=2e-4, beta_end=0.03))
+    ref = DDPMScheduler(num_train_timesteps=100, beta_schedule=schedule, beta_start=2e-4,
+                        beta_end=0.03)
+    torch.testing.assert_close(ours.alphas_cumprod.float(), ref.alphas_cumprod, rtol=1e-5,
+                               atol=1e-7)
