@@ -34,7 +34,7 @@ COPY pyproject.toml README.md ./
 COPY ragdp/ ragdp/
 COPY service/ service/
 COPY proto/ proto/
-RUN pip install --find-links /tmp/wheels ".[serve]"
+RUN pip install --find-links /tmp/wheels ".[serve,fast]"
 
 # -- the server (target `server`)  ---------------------------------------------------------
 FROM debian:bookworm-slim AS server
@@ -53,7 +53,8 @@ WORKDIR /app
 COPY --chown=ragdp:ragdp models/ /app/models/
 ENV PATH=/opt/venv/bin:$PATH PYTHONUNBUFFERED=1 PYTHONDONTWRITEBYTECODE=1 \
     RAGDP_HOST=0.0.0.0 RAGDP_HTTP_PORT=8000 RAGDP_GRPC_PORT=50051 \
-    RAGDP_BUNDLES=/app/models/square_ph RAGDP_TORCH_THREADS=1 MUJOCO_GL=disable
+    RAGDP_BUNDLES=/app/models/square_ph RAGDP_TORCH_THREADS=1 MUJOCO_GL=disable \
+    RAGDP_CACHE_DIR=/tmp/ragdp-cache
 USER ragdp
 EXPOSE 8000 50051
 HEALTHCHECK --interval=10s --timeout=3s --start-period=60s --retries=3 \

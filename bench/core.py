@@ -50,7 +50,8 @@ def bench_kb(n: int, factory: str, params: str) -> dict:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default="bench/results/core.json")
     ap.add_argument("--kb-sizes", type=int, nargs="+", default=[30_000, 1_000_000])
     ap.add_argument("--hnsw-max", type=int, default=100_000)

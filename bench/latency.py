@@ -11,8 +11,9 @@ embedding normaliser, so retrieval does the same work as in an episode), seeds 0
 The configurations are timed in rounds, one call of each per round, so that a slow spell of a
 shared machine falls on all of them alike.
 Configurations whose policy or sampler the bundle lacks are skipped when the grid marks them
-optional (the `ctm` rows without a student), as the sweep does (the same `resolve_grid`). Per configuration: NFE, p10 / median /
-p90 ms per call and the median per executed action (ms / T_a).
+optional (the `ctm` rows without a student), as the sweep does (the same `resolve_grid`).
+Per configuration: NFE, p10 / median / p90 ms per call and the median per executed action
+(ms / T_a).
 """
 
 from __future__ import annotations
@@ -24,12 +25,12 @@ from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
-import torch
 
 from bench.common import machine, write_json
 from client.sweep import load_grid, resolve_grid
 from ragdp.bundle import load_bundle
 from ragdp.policy import Policy
+from ragdp.threads import set_threads
 
 
 def observation_windows(policy: Policy, n: int) -> np.ndarray:
@@ -79,7 +80,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.calls < 1:
         ap.error("--calls must be at least 1")
-    torch.set_num_threads(args.threads)
+    set_threads(args.threads)
     bundle = load_bundle(args.bundle)
     task = bundle.manifest.task
     offered = {name: SimpleNamespace(samplers=p.samplers) for name, p in bundle.policies.items()}

@@ -1,7 +1,8 @@
 """Success against RAGDP-VE's leap ratio r (the paper's hyperparameter figure), from the output
 folder of `python -m client.sweep --grid bench/grids/leap_ratio.yaml`.
 
-    python -m bench.leap_ratio docs/sweeps/square_ph-leap-ratio [--out bench/results/leap_ratio.json]
+    python -m bench.leap_ratio docs/sweeps/square_ph-leap-ratio \
+        [--out bench/results/leap_ratio.json]
 
 Writes the points (r, NFE, success, 95 % Wilson interval) as JSON and a PNG beside it, with the
 base sampler's success as a horizontal band.

@@ -32,8 +32,10 @@ METHODS: dict[str, tuple[str, dict[str, str]]] = {
                                            "x20": "edm-ragdp-ve-0.95"}),
 }
 # The paper's average recovery rates (reference notes, from its table)
-PAPER = {"DPM++ (DDPM-100)": (0.9997, 0.6114, 0.1646), "RAGDP-VP (DDPM-100)": (0.7258, 0.6851, 0.6398),
-         "DPM++ (EDM-40)": (0.9629, 0.9184, 0.7962), "CP / CTM (EDM-40 teacher)": (None, 0.7593, 0.6944),
+PAPER = {"DPM++ (DDPM-100)": (0.9997, 0.6114, 0.1646),
+         "RAGDP-VP (DDPM-100)": (0.7258, 0.6851, 0.6398),
+         "DPM++ (EDM-40)": (0.9629, 0.9184, 0.7962),
+         "CP / CTM (EDM-40 teacher)": (None, 0.7593, 0.6944),
          "RAGDP-VE (EDM-40)": (1.0336, 0.9572, 0.8186)}
 SPEEDUPS = ("x4", "x10", "x20")
 
@@ -93,15 +95,17 @@ def cell_text(c: dict | None) -> str:
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(prog="python -m bench.paper_table", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("sweeps", type=Path, nargs="+", help="client.sweep output folders, one per task")
+    ap.add_argument("sweeps", type=Path, nargs="+",
+                    help="client.sweep output folders, one per task")
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args(argv)
     loaded = {s.name: load(s) for s in args.sweeps}
     per_task = {t: cells(r) for t, r in loaded.items()}
     bases = {t: {b: r.get(b) for b in ("ddpm-100", "edm-dpmpp-40")} for t, r in loaded.items()}
     means: dict[str, dict[str, dict]] = {}
-    lines = ["| method (base) | " + " | ".join(f"{sp} mean recovery | {sp} paper" for sp in SPEEDUPS)
-             + " |", "|---" * (1 + 2 * len(SPEEDUPS)) + "|"]
+    lines = ["| method (base) | "
+             + " | ".join(f"{sp} mean recovery | {sp} paper" for sp in SPEEDUPS) + " |",
+             "|---" * (1 + 2 * len(SPEEDUPS)) + "|"]
     for method in METHODS:
         row = [method]
         means[method] = {}

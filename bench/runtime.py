@@ -113,12 +113,14 @@ class _WholeNetwork:
         net, h = policy.net, policy.horizons.horizon
         path = folder / "whole.onnx"
         if not path.exists():
-            ex = (torch.zeros(2, h, policy.action_dim), torch.zeros(2), torch.zeros(2, net.cfg.cond_dim))
+            ex = (torch.zeros(2, h, policy.action_dim), torch.zeros(2),
+                  torch.zeros(2, net.cfg.cond_dim))
             with warnings.catch_warnings(), redirect_stdout(io.StringIO()), torch.no_grad():
                 warnings.simplefilter("ignore")
                 torch.onnx.export(net, ex, str(path), input_names=["sample", "step", "cond"],
                                   output_names=["out"], opset_version=18, dynamo=False,
-                                  dynamic_axes={n: {0: "b"} for n in ("sample", "step", "cond", "out")})
+                                  dynamic_axes={n: {0: "b"}
+                                                for n in ("sample", "step", "cond", "out")})
         self.engine = engine
         if engine == "onnxruntime":
             import onnxruntime as ort
@@ -216,8 +218,8 @@ def section_forward(bench: Bench) -> dict:
                "p10": _targets(rows, bench.batches, "p10_ms", "p10_ratio_to_floor")}
     lo, hi = min(bench.batches), max(bench.batches)
     if hi > lo:
-        summary["note"] = (f"both targets together need batch {hi} to run at "
-                           f"{TARGET_BATCH_GAIN / TARGET_FLOOR_RATIO * lo / hi * flops[hi] / flops[lo]:.2f}x "
+        need = TARGET_BATCH_GAIN / TARGET_FLOOR_RATIO * lo / hi * flops[hi] / flops[lo]
+        summary["note"] = (f"both targets together need batch {hi} to run at {need:.2f}x "
                            "the SGEMM rate")
     return {"sgemm_512_gflops": gflops, "sgemm_512_gflops_p10": gflops_p10,
             "flops": {str(B): f for B, f in flops.items()}, "rows": rows, "summary": summary}

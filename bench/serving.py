@@ -1,36 +1,52 @@
-"""Serving overhead and throughput of the policy server on this machine.
+"""What the server adds to a policy call, against the floors of its transports, measured in
+one run on this machine.
 
-    python -m bench.serving --bundle DIR [--out bench/results/serving.json] [--seconds 3]
+    python -m bench.serving [--bundle models/square_ph] [--also models/pusht] [--backend auto]
+        [--requests 300] [--seconds 5] [--clients 1 4 16 32] [--out bench/results/serving.json]
 
-- overhead: one request at a time (p50/p99 over --requests calls) of an in-process
-  `Policy.act`, of HTTP /act and of gRPC Act for the same request (policy, plan, observation,
-  seed), against a server started as a separate process with batching off;
-- throughput: requests/s with 1, 4 and 16 concurrent clients (closed loop, --seconds each) over
-  HTTP and gRPC, with batching on (max batch 16, max wait 2 ms) and off (max batch 1).
-The server runs with 1 torch thread; so does the in-process reference.
+One request throughout: the bundle's default (its EDM policy, RAGDP-VE r = 0.875, 5 NFE) on an
+observation window from its knowledge base, body and message encoded once. Sections:
+
+- in-process: `Policy.act` on the server's backend at batch 1 (p50) and batch 16 (rows/s);
+- floors: a bare FastAPI/uvicorn echo of the same body with the same HTTP client, and a bare
+  grpc.aio echo with the same stub (bench/echo.py, its own process);
+- overhead: /act and gRPC Act one at a time against the server (its own process, batching off):
+  p50 minus the in-process p50, beside the echo floor;
+- batching: the 1-client p50 with batching on (max batch 16, max wait 2 ms) against off;
+- throughput: closed-loop clients (--clients) on HTTP and gRPC with batching on: requests/s,
+  p50 / p99 latency, mean batch, against 1 client and against the in-process batch-16 rows/s;
+- memory: the server's resident set with --bundle and --also loaded.
+
+The server runs with 1 intra-op thread; so does the in-process reference. The clients share
+the machine's cores with the server: on 2 cores they cap the throughput, and the JSON says
+so. Targets (issue 17) are checked and printed; absolute times drift 2x on a shared VM, so the
+comparisons are within this run.
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import json
 import os
 import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
 import grpc
 import httpx
 import numpy as np
-import torch
 
 from bench.common import machine, write_json
-from proto.ragdp.v1 import policy_pb2 as pb
+from proto import contract as c
 from proto.ragdp.v1 import policy_pb2_grpc as pb_grpc
+from proto.wire import to_json, to_message
 from ragdp.bundle import load_bundle
+from ragdp.threads import set_threads
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -42,102 +58,94 @@ def _port() -> int:
 
 
 def _stats(ms: list[float]) -> dict:
-    a = np.sort(np.asarray(ms))
+    a = np.asarray(ms)
     return {"p50_ms": float(np.percentile(a, 50)), "p99_ms": float(np.percentile(a, 99)),
             "mean_ms": float(a.mean()), "runs": len(a)}
 
 
-class ServerProcess:
-    def __init__(self, bundle: str, max_batch: int, max_wait_ms: float):
+class Process:
+    """A server (python -m service) or an echo (python -m bench.echo) on free ports."""
+
+    def __init__(self, argv: list[str], env: dict[str, str] | None = None):
         self.http, self.grpc = _port(), _port()
         env = {**os.environ, "PYTHONPATH": str(ROOT), "RAGDP_LOG_LEVEL": "warning",
-               "RAGDP_MAX_BATCH": str(max_batch), "RAGDP_MAX_WAIT_MS": str(max_wait_ms),
-               "RAGDP_QUEUE_SIZE": "256", "RAGDP_TORCH_THREADS": "1",
-               "RAGDP_HTTP_PORT": str(self.http), "RAGDP_GRPC_PORT": str(self.grpc)}
-        self.proc = subprocess.Popen([sys.executable, "-m", "service", "--bundle", bundle],
-                                     cwd=ROOT, env=env)
-        deadline = time.monotonic() + 120
+               "RAGDP_HTTP_PORT": str(self.http), "RAGDP_GRPC_PORT": str(self.grpc),
+               **(env or {})}
+        argv = [a.replace("{http}", str(self.http)).replace("{grpc}", str(self.grpc))
+                for a in argv]
+        self.proc = subprocess.Popen([sys.executable, "-m", *argv], cwd=ROOT, env=env)
+        deadline = time.monotonic() + 300
         while time.monotonic() < deadline:
             try:
-                if httpx.get(f"http://127.0.0.1:{self.http}/readyz", timeout=1).status_code == 200:
+                if httpx.get(f"{self.url}/readyz", timeout=1).status_code == 200:
                     return
             except httpx.TransportError:
                 pass
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"{argv} exited with {self.proc.returncode}")
             time.sleep(0.1)
         self.close()
-        raise RuntimeError("server did not become ready")
+        raise RuntimeError(f"{argv} did not become ready")
+
+    @property
+    def url(self) -> str:
+        return f"http://127.0.0.1:{self.http}"
+
+    def rss_mib(self) -> float:
+        for line in Path(f"/proc/{self.proc.pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+        return float("nan")
 
     def close(self) -> None:
         self.proc.send_signal(signal.SIGTERM)
         try:
-            self.proc.wait(30)
+            self.proc.wait(60)
         except subprocess.TimeoutExpired:
             self.proc.kill()
 
 
-def overhead(bundle: str, policy_name: str, req: dict, n: int) -> dict:
-    b = load_bundle(bundle)
-    policy = b.policies[policy_name.split("-", 1)[1]]
-    obs = np.asarray(req["observation"], np.float32)[None]
-    plan = policy.plan(req["sampler"], req.get("num_steps"), req.get("leap_ratio"))
-    for _ in range(5):
-        policy.act(obs, plan, [req["seed"]])
-    inproc = []
-    for _ in range(n):
-        t = time.perf_counter()
-        policy.act(obs, plan, [req["seed"]])
-        inproc.append((time.perf_counter() - t) * 1e3)
-    srv = ServerProcess(bundle, max_batch=1, max_wait_ms=0)
-    try:
-        http_ms = []
-        with httpx.Client(base_url=f"http://127.0.0.1:{srv.http}", timeout=30) as c:
-            for i in range(n + 5):
-                t = time.perf_counter()
-                r = c.post("/act", json=req)
-                if i >= 5:
-                    http_ms.append((time.perf_counter() - t) * 1e3)
-                assert r.status_code == 200, r.text
-        grpc_ms = []
-        with grpc.insecure_channel(f"127.0.0.1:{srv.grpc}") as ch:
-            stub = pb_grpc.PolicyServiceStub(ch)
-            msg = _grpc_request(req)
-            for i in range(n + 5):
-                t = time.perf_counter()
-                stub.Act(msg, timeout=30)
-                if i >= 5:
-                    grpc_ms.append((time.perf_counter() - t) * 1e3)
-    finally:
-        srv.close()
-    ip, h, g = _stats(inproc), _stats(http_ms), _stats(grpc_ms)
-    return {"in_process": ip, "http": h, "grpc": g,
-            "http_overhead_ms": {"p50": h["p50_ms"] - ip["p50_ms"],
-                                 "p99": h["p99_ms"] - ip["p99_ms"]},
-            "grpc_overhead_ms": {"p50": g["p50_ms"] - ip["p50_ms"],
-                                 "p99": g["p99_ms"] - ip["p99_ms"]}}
+def server(bundles: list[str], backend: str, max_batch: int, max_wait_ms: float) -> Process:
+    args = ["service"] + [a for b in bundles for a in ("--bundle", b)]
+    return Process(args, {"RAGDP_MAX_BATCH": str(max_batch), "RAGDP_MAX_WAIT_MS": str(max_wait_ms),
+                          "RAGDP_QUEUE_SIZE": "512", "RAGDP_TORCH_THREADS": "1",
+                          "RAGDP_BACKEND": backend, "RAGDP_MAX_CONNECTIONS": "4096"})
 
 
-def _grpc_request(req: dict) -> pb.ActRequest:
-    obs = np.asarray(req["observation"], np.float32)
-    return pb.ActRequest(policy=req["policy"], sampler=req["sampler"],
-                         leap_ratio=req.get("leap_ratio", 0.0), seed=req["seed"],
-                         flat=pb.Tensor(shape=list(obs.shape), data=obs.ravel().tolist()))
+def one_at_a_time(url: str, grpc_target: str, body: bytes, msg, n: int) -> dict:
+    http_ms, grpc_ms = [], []
+    with httpx.Client(base_url=url, timeout=30) as cl:
+        for i in range(n + 10):
+            t = time.perf_counter()
+            r = cl.post("/act", content=body, headers={"content-type": "application/json"})
+            if i >= 10:
+                http_ms.append((time.perf_counter() - t) * 1e3)
+            assert r.status_code == 200, r.text
+    with grpc.insecure_channel(grpc_target) as ch:
+        stub = pb_grpc.PolicyServiceStub(ch)
+        for i in range(n + 10):
+            t = time.perf_counter()
+            stub.Act(msg, timeout=30)
+            if i >= 10:
+                grpc_ms.append((time.perf_counter() - t) * 1e3)
+    return {"http": _stats(http_ms), "grpc": _stats(grpc_ms)}
 
 
-async def _closed_loop(transport: str, port: int, req: dict, clients: int,
+async def _closed_loop(transport: str, proc: Process, body: bytes, msg, clients: int,
                        seconds: float) -> dict:
-    stop = time.perf_counter() + seconds
     lat: list[float] = []
     batch: list[int] = []
+    stop = time.perf_counter() + seconds
+    headers = {"content-type": "application/json"}
 
-    async def http_worker(c: httpx.AsyncClient):
+    async def http_worker(cl: httpx.AsyncClient):
         while time.perf_counter() < stop:
             t = time.perf_counter()
-            r = await c.post("/act", json=req)
+            r = await cl.post("/act", content=body, headers=headers)
             lat.append((time.perf_counter() - t) * 1e3)
-            batch.append(r.json()["batch_size"])
+            batch.append(json.loads(r.content)["batch_size"])
 
     async def grpc_worker(stub):
-        msg = _grpc_request(req)
         while time.perf_counter() < stop:
             t = time.perf_counter()
             r = await stub.Act(msg, timeout=30)
@@ -146,12 +154,11 @@ async def _closed_loop(transport: str, port: int, req: dict, clients: int,
 
     t0 = time.perf_counter()
     if transport == "http":
-        limits = httpx.Limits(max_connections=clients)
-        async with httpx.AsyncClient(base_url=f"http://127.0.0.1:{port}", timeout=30,
-                                     limits=limits) as c:
-            await asyncio.gather(*(http_worker(c) for _ in range(clients)))
+        async with httpx.AsyncClient(base_url=proc.url, timeout=30,
+                                     limits=httpx.Limits(max_connections=clients)) as cl:
+            await asyncio.gather(*(http_worker(cl) for _ in range(clients)))
     else:
-        async with grpc.aio.insecure_channel(f"127.0.0.1:{port}") as ch:
+        async with grpc.aio.insecure_channel(f"127.0.0.1:{proc.grpc}") as ch:
             stub = pb_grpc.PolicyServiceStub(ch)
             await asyncio.gather(*(grpc_worker(stub) for _ in range(clients)))
     wall = time.perf_counter() - t0
@@ -159,57 +166,130 @@ async def _closed_loop(transport: str, port: int, req: dict, clients: int,
             "mean_batch": float(np.mean(batch)), **_stats(lat)}
 
 
-def throughput(bundle: str, req: dict, seconds: float, levels: list[int]) -> dict:
-    out = {}
-    for mode, (mb, mw) in {"batching_on": (16, 2.0), "batching_off": (1, 0.0)}.items():
-        srv = ServerProcess(bundle, mb, mw)
-        try:
-            out[mode] = {"max_batch": mb, "max_wait_ms": mw}
-            for transport, port in (("http", srv.http), ("grpc", srv.grpc)):
-                out[mode][transport] = [
-                    asyncio.run(_closed_loop(transport, port, req, n, seconds)) for n in levels]
-                for r in out[mode][transport]:
-                    print(f"{mode:13s} {transport:4s} clients={r['clients']:2d} "
-                          f"{r['rps']:7.1f} req/s  p50 {r['p50_ms']:6.1f} ms  "
-                          f"p99 {r['p99_ms']:6.1f} ms  mean batch {r['mean_batch']:.1f}")
-        finally:
-            srv.close()
+def in_process(bundle: str, policy_name: str, backend: str, window: np.ndarray, n: int) -> dict:
+    set_threads(1)
+    policy = load_bundle(bundle).policies[policy_name]
+    if backend != "eager":
+        policy.use_backend(backend, cache_dir=Path(tempfile.gettempdir()) / "ragdp-bench-cache")
+    plan = policy.plan()
+    out = {"backend": policy.backend.describe()}
+    for b in (1, 16):
+        obs = np.repeat(window[None], b, axis=0)
+        for _ in range(5):
+            policy.act(obs, plan, list(range(b)))
+        ms = []
+        for _ in range(n if b == 1 else max(20, n // 8)):
+            t = time.perf_counter()
+            policy.act(obs, plan, list(range(b)))
+            ms.append((time.perf_counter() - t) * 1e3)
+        out[f"batch_{b}"] = {**_stats(ms), "rows_per_s": b * 1e3 / float(np.median(ms))}
     return out
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__,
+def targets(r: dict) -> dict:
+    ip = r["in_process"]["batch_1"]["p50_ms"]
+    t = {}
+    for tr, limit in (("http", 1.0), ("grpc", 0.5)):
+        over = r["overhead"][tr]["p50_ms"] - ip
+        floor = r["floors"][tr]["p50_ms"]
+        t[f"{tr}_overhead_within_{limit}_ms_of_floor"] = {
+            "overhead_ms": over, "floor_ms": floor, "met": over - floor <= limit}
+    for tr in ("http", "grpc"):
+        rows = {x["clients"]: x for x in r["throughput"][tr]}
+        if 1 in rows and 16 in rows:
+            gain = rows[16]["rps"] / rows[1]["rps"]
+            share = rows[16]["rps"] / r["in_process"]["batch_16"]["rows_per_s"]
+            tail = rows[16]["p99_ms"] / rows[16]["p50_ms"]
+            t[f"{tr}_16_clients"] = {"x_one_client": gain, "share_of_in_process_b16": share,
+                                     "p99_over_p50": tail,
+                                     "met": gain >= 5 and share >= 0.8 and tail <= 3}
+        gap = r["batching_1_client"][tr]["on_p50_ms"] - r["batching_1_client"][tr]["off_p50_ms"]
+        t[f"{tr}_1_client_batching_gap"] = {"ms": gap, "met": gap <= 1.0}
+    t["rss_both_bundles"] = {"mib": r["rss_mib"], "met": r["rss_mib"] <= 1024}
+    return t
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m bench.serving", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--bundle", required=True)
-    ap.add_argument("--policy", default=None, help="default: <task>-edm")
-    ap.add_argument("--sampler", default="ragdp-ve")
-    ap.add_argument("--leap-ratio", type=float, default=0.75)
-    ap.add_argument("--requests", type=int, default=200)
-    ap.add_argument("--seconds", type=float, default=3.0)
-    ap.add_argument("--clients", type=int, nargs="+", default=[1, 4, 16])
+    ap.add_argument("--bundle", default="models/square_ph")
+    ap.add_argument("--also", nargs="*", default=["models/pusht"],
+                    help="more bundles the server loads (for the memory figure)")
+    ap.add_argument("--backend", default="auto")
+    ap.add_argument("--requests", type=int, default=300)
+    ap.add_argument("--seconds", type=float, default=5.0)
+    ap.add_argument("--clients", type=int, nargs="+", default=[1, 4, 16, 32])
     ap.add_argument("--out", default="bench/results/serving.json")
-    args = ap.parse_args()
-    torch.set_num_threads(1)
+    args = ap.parse_args(argv)
     b = load_bundle(args.bundle)
-    name = args.policy or f"{b.manifest.task}-edm"
-    p = b.policies[name.split("-", 1)[1]]
-    obs = np.zeros((p.horizons.n_obs_steps, p.observation.dim), np.float32)
-    req = {"policy": name, "observation": obs.tolist(), "sampler": args.sampler, "seed": 0}
-    if args.sampler.startswith("ragdp"):
-        req["leap_ratio"] = args.leap_ratio
-    print("overhead ...")
-    ov = overhead(args.bundle, name, req, args.requests)
-    for k in ("in_process", "http", "grpc"):
-        print(f"  {k:10s} p50 {ov[k]['p50_ms']:6.2f} ms  p99 {ov[k]['p99_ms']:6.2f} ms")
-    print("throughput ...")
-    tp = throughput(args.bundle, req, args.seconds, args.clients)
-    write_json(args.out, {
-        "machine": machine(), "bundle": str(args.bundle), "policy": name,
-        "request": {k: v for k, v in req.items() if k != "observation"},
-        "network": {"preset": p.spec.preset, "nfe": p.plan(args.sampler, None,
-                                                           req.get("leap_ratio")).expected_nfe},
-        "overhead": ov, "throughput": tp})
+    pname = b.manifest.default
+    policy = b.policies[pname]
+    kb = policy.kb
+    key = kb.keys[len(kb) // 2].reshape(policy.horizons.n_obs_steps, -1)
+    window = np.asarray(kb.embed.unnormalize(key), dtype=np.float32)
+    served = f"{b.manifest.task}-{pname}"
+    req = c.ActRequest(observation=window, policy=served, seed=0)
+    body, msg = json.dumps(to_json(req, drop_unset=True)).encode(), to_message(req)
+    res: dict = {"machine": machine(), "bundle": args.bundle, "policy": served,
+                 "request": policy.describe()["defaults"], "backend_setting": args.backend,
+                 "clients_share_the_cores": os.cpu_count()}
+
+    print("in-process ...", file=sys.stderr)
+    res["in_process"] = in_process(args.bundle, pname, args.backend, window, args.requests)
+    srv = server([args.bundle], args.backend, 1, 0.0)
+    try:
+        canned = httpx.post(f"{srv.url}/act", content=body,
+                            headers={"content-type": "application/json"}).content
+        print("overhead (batching off) ...", file=sys.stderr)
+        res["overhead"] = one_at_a_time(srv.url, f"127.0.0.1:{srv.grpc}", body, msg,
+                                        args.requests)
+    finally:
+        srv.close()
+    with tempfile.NamedTemporaryFile(suffix=".json") as f:
+        f.write(canned)
+        f.flush()
+        echo = Process(["bench.echo", "--http-port", "{http}", "--grpc-port", "{grpc}",
+                        "--response", f.name])
+        try:
+            print("floors (echo) ...", file=sys.stderr)
+            res["floors"] = one_at_a_time(echo.url, f"127.0.0.1:{echo.grpc}", body, msg,
+                                          args.requests)
+        finally:
+            echo.close()
+    srv = server([args.bundle, *args.also], args.backend, 16, 2.0)
+    try:
+        res["rss_mib"] = srv.rss_mib()
+        print("batching on, 1 client; throughput ...", file=sys.stderr)
+        on = one_at_a_time(srv.url, f"127.0.0.1:{srv.grpc}", body, msg, args.requests)
+        res["batching_1_client"] = {
+            tr: {"on_p50_ms": on[tr]["p50_ms"], "off_p50_ms": res["overhead"][tr]["p50_ms"]}
+            for tr in ("http", "grpc")}
+        res["throughput"] = {tr: [asyncio.run(_closed_loop(tr, srv, body, msg, n, args.seconds))
+                                  for n in args.clients] for tr in ("http", "grpc")}
+        res["rss_mib_after_load"] = srv.rss_mib()
+    finally:
+        srv.close()
+    res["targets"] = targets(res)
+    _print(res)
+    write_json(args.out, res)
+    return 0
+
+
+def _print(r: dict) -> None:
+    ip = r["in_process"]
+    print(f"in-process Policy.act: batch 1 p50 {ip['batch_1']['p50_ms']:.2f} ms, batch 16 "
+          f"{ip['batch_16']['rows_per_s']:.0f} rows/s ({ip['backend'].get('kind')})")
+    for tr in ("http", "grpc"):
+        print(f"{tr:4s} one at a time p50 {r['overhead'][tr]['p50_ms']:.2f} ms "
+              f"(echo floor {r['floors'][tr]['p50_ms']:.2f} ms); batching on "
+              f"{r['batching_1_client'][tr]['on_p50_ms']:.2f} ms")
+        for x in r["throughput"][tr]:
+            print(f"     {x['clients']:3d} clients {x['rps']:7.1f} req/s  p50 {x['p50_ms']:6.1f} "
+                  f"p99 {x['p99_ms']:6.1f} ms  mean batch {x['mean_batch']:.1f}")
+    print(f"server RSS {r['rss_mib']:.0f} MiB")
+    for k, v in r["targets"].items():
+        print(f"  {'met' if v['met'] else 'NOT met'}: {k} {v}")
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

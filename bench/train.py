@@ -36,7 +36,8 @@ def bench_preset(preset: str, batch: int) -> dict:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default="bench/results/train.json")
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--presets", nargs="+", default=list(PRESETS))
@@ -48,8 +49,8 @@ def main() -> None:
     for preset in args.presets:
         for b in args.batch_sizes:
             r = bench_preset(preset, b)
-            print(f"{preset:>6} ({r['params'] / 1e6:.2f}M) batch {b:>3}: {r['steps_per_s']:.2f} steps/s "
-                  f"({r['median_ms']:.0f} ms/step)")
+            print(f"{preset:>6} ({r['params'] / 1e6:.2f}M) batch {b:>3}: "
+                  f"{r['steps_per_s']:.2f} steps/s ({r['median_ms']:.0f} ms/step)")
             results["train_step"].append(r)
     results["machine"]["load_avg_1m_end"] = machine()["load_avg_1m"]
     write_json(args.out, results)

@@ -115,7 +115,8 @@ def main(argv: list[str] | None = None) -> None:
     out = args.out or Path("bench/results") / f"curve-{args.task}.json"
     args.results.mkdir(parents=True, exist_ok=True)
     while True:
-        pending = [(run, step, snap) for run in args.run for step, snap in snapshots(run, args.every)
+        pending = [(run, step, snap) for run in args.run
+                   for step, snap in snapshots(run, args.every)
                    if not finished(point_path(args.results, run, step, label))]
         for run, step, snap in pending:
             evaluate(snap, point_path(args.results, run, step, label), args)

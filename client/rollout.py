@@ -141,7 +141,8 @@ def format_summary(s: dict[str, Any]) -> str:
                            f"max {s['length']['max']}"),
         ("NFE per call", "-" if s["nfe_per_call"] is None else f"{s['nfe_per_call']:.1f}"),
     ]
-    for label, key in (("round trip ms", "call_latency_ms"), ("server total ms", "server_compute_ms"),
+    for label, key in (("round trip ms", "call_latency_ms"),
+                       ("server total ms", "server_compute_ms"),
                        ("server queue ms", "server_queue_ms"), ("overhead ms", "overhead_ms")):
         d = s[key]
         rows.append((label, f"p50 {ms(d, 'p50')}  p95 {ms(d, 'p95')}  p99 {ms(d, 'p99')}"))
@@ -236,8 +237,9 @@ def main(argv: list[str] | None = None) -> int:
                       leap_ratio=args.leap_ratio, base=args.base)
     out = args.out
     if out is None:
-        tag = "-".join(str(x) for x in (args.task, args.policy or "default", args.sampler or "default",
-                                        args.num_steps or "", args.leap_ratio or "") if x != "")
+        parts = (args.task, args.policy or "default", args.sampler or "default",
+                 args.num_steps or "", args.leap_ratio or "")
+        tag = "-".join(str(x) for x in parts if x != "")
         out = Path("results") / f"{tag}.json"
     try:
         s = rollout(args.task, args.server, request, args.episodes, args.seed, args.num_envs,

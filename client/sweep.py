@@ -141,12 +141,16 @@ def write_table(rows: list[dict], out: Path) -> None:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))
         w.writeheader()
         w.writerows(rows)
-    lines = ["| config | sampler | NFE | success | 95% CI | recovery | latency p50 (ms/call) | ms/action | episodes (errors) |",
+    lines = ["| config | sampler | NFE | success | 95% CI | recovery | latency p50 (ms/call) | "
+             "ms/action | episodes (errors) |",
              "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        lines.append(f"| {r['config']} | {r['sampler']} | {_fmt(r['nfe'])} | {_fmt(r['success'], True)} | "
-                     f"[{_fmt(r['ci_low'], True)}, {_fmt(r['ci_high'], True)}] | {_fmt(r['recovery'], True)} | "
-                     f"{_fmt(r['latency_p50_ms'])} | {_fmt(r['latency_per_action_ms'])} | {r['episodes']} ({r['errors']}) |")
+        lines.append(f"| {r['config']} | {r['sampler']} | {_fmt(r['nfe'])} | "
+                     f"{_fmt(r['success'], True)} | "
+                     f"[{_fmt(r['ci_low'], True)}, {_fmt(r['ci_high'], True)}] | "
+                     f"{_fmt(r['recovery'], True)} | "
+                     f"{_fmt(r['latency_p50_ms'])} | {_fmt(r['latency_per_action_ms'])} | "
+                     f"{r['episodes']} ({r['errors']}) |")
     (out / "table.md").write_text("\n".join(lines) + "\n")
 
 
@@ -161,8 +165,10 @@ def write_plots(rows: list[dict], out: Path, task: str) -> None:
     groups: dict[str, list[dict]] = {}
     for r in rows:
         groups.setdefault(family(r), []).append(r)
-    for x_key, label, fname in (("nfe", "network evaluations per action chunk", "success_vs_steps.png"),
-                                ("latency_p50_ms", "round-trip latency per call, p50 (ms)", "success_vs_latency.png")):
+    for x_key, label, fname in (("nfe", "network evaluations per action chunk",
+                                 "success_vs_steps.png"),
+                                ("latency_p50_ms", "round-trip latency per call, p50 (ms)",
+                                 "success_vs_latency.png")):
         fig, ax = plt.subplots(figsize=(6.4, 4.2))
         for name, rs in sorted(groups.items()):
             rs = sorted((r for r in rs if r[x_key]), key=lambda r: r[x_key])

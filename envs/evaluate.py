@@ -36,10 +36,9 @@ class InProcessPolicy:
     def __init__(self, bundle: str, policy: str | None, sampler: str | None,
                  num_steps: int | None, leap_ratio: float | None, base: str | None,
                  threads: int = 1):
-        import torch
-
         from ragdp.bundle import load_bundle
-        torch.set_num_threads(threads)
+        from ragdp.threads import set_threads
+        set_threads(threads)
         b = load_bundle(bundle, policies=[policy] if policy else None)
         policy = policy or b.manifest.default
         if policy is None:

@@ -25,7 +25,8 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m envs.measure_expert",
                                 description=__doc__.split("\n")[0])
     p.add_argument("--task", required=True, choices=task_names())
-    p.add_argument("--seeds", type=parse_seeds, default=list(range(100)), help="START:STOP or a,b,c")
+    p.add_argument("--seeds", type=parse_seeds, default=list(range(100)),
+                   help="START:STOP or a,b,c")
     p.add_argument("--profile", default=None)
     p.add_argument("--json", type=Path, default=None)
     args = p.parse_args(argv)

@@ -18,12 +18,12 @@ from __future__ import annotations
 
 import enum
 from dataclasses import dataclass, field
-from typing import Any, Union
+from typing import Any
 
 Matrix = list[list[float]]
 """A T x D float32 array, row-major."""
 
-Observation = Union[Matrix, dict[str, Matrix]]
+Observation = Matrix | dict[str, Matrix]
 """The last T_o observations: one T_o x obs_dim matrix in the policy's key order, or one
 T_o x dim matrix per observation key."""
 

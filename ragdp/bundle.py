@@ -119,8 +119,9 @@ def save_bundle(path: str | Path, *, task: str, observation: ObservationSpec, ac
         files: dict[str, str] = {}
         for spec, state in policies:
             dtype = getattr(torch, spec.weights_dtype)
-            weights = {k: (v.detach().cpu().to(dtype) if v.is_floating_point() else v.detach().cpu())
-                       .contiguous() for k, v in state.items()}
+            weights = {k: (v.detach().cpu().to(dtype) if v.is_floating_point()
+                           else v.detach().cpu()).contiguous()
+                       for k, v in state.items()}
             save_file(weights, str(tmp / spec.weights), metadata={"policy": spec.name})
             files[spec.weights] = sha256_file(tmp / spec.weights)
         if kb is not None:

@@ -91,8 +91,9 @@ def read_raw_manifest(directory: str | Path) -> dict[str, Any]:
 
 def fingerprint(manifest: dict[str, Any], spec: dict[str, Any]) -> str:
     """sha256 over what decides a policy's actions for a request, from the JSON form of the
-    manifest and of the policy's entry in it (`spec`): its weights file digest, network and noise settings, the knowledge base files,
-    normalisers, observation layout and horizons (not its name, defaults or provenance).
+    manifest and of the policy's entry in it (`spec`): its weights file digest, network and noise
+    settings, the knowledge base files, normalisers, observation layout and horizons (not its
+    name, defaults or provenance).
     Results recorded with one fingerprint are comparable (and resumable) only with the same."""
     files = manifest.get("files", {})
     kb = {k: v for k, v in sorted(files.items()) if k.startswith(f"{KB_DIR}/")}

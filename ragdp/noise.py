@@ -14,6 +14,7 @@ For a VP model sigma = sqrt((1 - abar) / abar) and the VP sample is x / sqrt(1 +
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -158,12 +159,27 @@ class VPNoiseModel:
         predicts_sample = self.cfg.prediction_type == "sample"
 
         def denoise(x: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:
-            t = self.sigma_to_t(sigma).to(x.dtype).expand(x.shape[0])
-            sigma = sigma.to(x.dtype)
-            out = net(x / torch.sqrt(1 + sigma**2), t, cond)
+            if sigma.numel() == 1:      # sampling: one sigma for the batch, inputs cached
+                t, sigma, scale = self._step_inputs(float(sigma), x.dtype, x.device)
+                t = t.expand(x.shape[0])
+            else:                       # per-row sigmas (distillation)
+                t = self.sigma_to_t(sigma).to(x.dtype).reshape(-1)
+                sigma = sigma.to(x.dtype)
+                scale = torch.sqrt(1 + sigma**2)
+            out = net(x / scale, t, cond)
             return _clip(out if predicts_sample else x - sigma * out, clip, limit)
 
         return denoise
+
+    @functools.lru_cache(maxsize=4096)  # noqa: B019 - one model per policy, few sigmas
+    def _step_inputs(self, sigma: float, dtype: torch.dtype, device: torch.device
+                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """What one sigma's evaluation needs, computed once per (sigma, dtype, device) and
+        exactly as before: the fractional timestep, sigma and sqrt(1 + sigma^2) in `dtype`."""
+        s64 = torch.tensor(sigma, dtype=torch.float64)
+        t = self.sigma_to_t(s64).to(dtype).to(device)
+        s = s64.to(dtype).to(device)
+        return t, s, torch.sqrt(1 + s**2)
 
     # -- training ---------------------------------------------------------------------------
     def loss(self, net: Net, x0: torch.Tensor, cond: torch.Tensor,
@@ -210,7 +226,8 @@ class VENoiseModel:
 
     def _karras(self, n: int) -> torch.Tensor:
         c = self.cfg
-        ramp = torch.linspace(0, 1, n, dtype=torch.float64) if n > 1 else torch.zeros(1, dtype=torch.float64)
+        ramp = torch.linspace(0, 1, n, dtype=torch.float64) if n > 1 else \
+            torch.zeros(1, dtype=torch.float64)
         inv_rho = 1.0 / c.rho
         sig = (c.sigma_max**inv_rho + ramp * (c.sigma_min**inv_rho - c.sigma_max**inv_rho)) ** c.rho
         return torch.cat([sig, sig.new_zeros(1)])
@@ -238,9 +255,21 @@ class VENoiseModel:
         clip = self.cfg.clip_sample
 
         def denoise(x: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:
-            return _clip(self._denoise(net, x, sigma.to(x.dtype), cond), clip)
+            if sigma.numel() != 1:      # per-row sigmas (distillation)
+                return _clip(self._denoise(net, x, sigma.to(x.dtype), cond), clip)
+            c_skip, c_out, c_in, c_noise = self._scalings(float(sigma), x.dtype, x.device)
+            out = net(c_in * x, c_noise.expand(x.shape[0]), cond)
+            return _clip(c_skip * x + c_out * out, clip)
 
         return denoise
+
+    @functools.lru_cache(maxsize=4096)  # noqa: B019 - one model per policy, few sigmas
+    def _scalings(self, sigma: float, dtype: torch.dtype, device: torch.device
+                  ) -> tuple[torch.Tensor, ...]:
+        """The preconditioning of one sampling sigma in `dtype`, computed once, exactly as
+        `_denoise` computes it per call."""
+        s = torch.tensor(sigma, dtype=torch.float64).to(dtype).to(device)
+        return self.preconditioning(s)
 
     def loss(self, net: Net, x0: torch.Tensor, cond: torch.Tensor,
              generator: torch.Generator | None = None) -> torch.Tensor:

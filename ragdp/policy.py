@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -21,6 +22,8 @@ from .kb import KnowledgeBase
 from .noise import NoiseModel
 from .normalize import Normalizer
 from .quat import QuaternionCanonicalizer
+from .runtime.base import Backend
+from .runtime.eager import EagerBackend
 from .sampling import RowNoise, SamplingError, SamplingPlan, make_plan, run_plan, samplers_for
 from .unet import ConditionalUnet1D
 
@@ -54,13 +57,28 @@ class Policy:
                  device: torch.device | str = "cpu",
                  quat: QuaternionCanonicalizer | None = None, fingerprint: str = ""):
         self.spec, self.observation, self.horizons = spec, observation, horizons
-        self.fingerprint = fingerprint  # ragdp.bundle.policy_fingerprint, "" when not loaded from one
+        # ragdp.bundle.policy_fingerprint, "" when not loaded from a bundle
+        self.fingerprint = fingerprint
         self.action_dim, self.task = action_dim, task
         self.obs_norm, self.action_norm, self.quat = obs_norm, action_norm, quat
         self.device = torch.device(device)
         self.net = net.to(self.device).eval()
         self.noise_model: NoiseModel = spec.noise_model()
         self.kb = kb
+        # what runs the network: eager torch until use_backend picks another (ragdp.runtime)
+        self.backend: Backend = EagerBackend(self.net)
+
+    def use_backend(self, kind: str = "auto", cache_dir: str | Path | None = None,
+                    **options) -> dict:
+        """Run the network on `kind` (ragdp.runtime: eager, torch, compile, onnxruntime,
+        openvino, auto), built once now (exports cached in `cache_dir`) and checked against
+        eager; a backend that cannot be built falls back to eager with one log line. Returns
+        the backend's description."""
+        from .runtime import make_backend
+        self.backend = make_backend(self.net, kind, horizon=self.horizons.horizon,
+                                    cache_dir=cache_dir, fingerprint=self.fingerprint or None,
+                                    **options)
+        return self.backend.describe()
 
     @property
     def name(self) -> str:
@@ -151,8 +169,9 @@ class Policy:
             cond = np.clip(self.obs_norm.normalize(obs), -OBS_CLIP, OBS_CLIP)
         cond = torch.as_tensor(cond.reshape(B, -1), device=self.device)
         shape = (self.horizons.horizon, self.action_dim)
-        noise = RowNoise(seeds, shape, device=self.device)
-        out = run_plan(plan, self.noise_model, self.noise_model.denoiser(self.net, cond), noise,
+        noise = RowNoise(seeds, shape, device=self.device, draws=plan.noise_draws)
+        net = self.backend.bind(cond)
+        out = run_plan(plan, self.noise_model, self.noise_model.denoiser(net, cond), noise,
                        retrieved, None if found is None else torch.as_tensor(found))
         chunks = self.action_norm.unnormalize(out.x.float().cpu().numpy())
         t2 = time.perf_counter()

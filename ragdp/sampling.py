@@ -82,6 +82,15 @@ class SamplingPlan:
         return self.start != "prior"
 
     @property
+    def noise_draws(self) -> int:
+        """Standard-normal samples `run_plan` draws: the start, and an ancestral solver's fresh
+        noise before every step but the last."""
+        if self.start == "retrieved-only":
+            return 0
+        n = len(self.sigmas) - 1
+        return 1 + (max(0, n - 1) if BASE_SAMPLERS[self.base].solver == "ancestral" else 0)
+
+    @property
     def expected_nfe(self) -> int:
         n = len(self.sigmas) - 1
         if self.start == "retrieved-only":
@@ -147,16 +156,31 @@ def make_plan(model: NoiseModel, sampler: str, num_steps: int | None = None,
 
 class RowNoise:
     """Standard-normal noise where every batch row draws from its own seeded generator, so a
-    request gives the same result whether it runs alone or inside a batch."""
+    request gives the same result whether it runs alone or inside a batch.
+
+    With `draws` (how many samples a plan will ask for, `SamplingPlan.noise_draws`), every
+    row's draws are made in one call up front, so that an ancestral (DDPM) step costs what a
+    deterministic one does. torch's CPU normal generator fills blocks of 16 values, so one draw
+    of k samples equals k successive draws exactly when a sample has a multiple of 16 values
+    (every T_p = 16 chunk); other shapes draw one sample at a time, as before."""
 
     def __init__(self, seeds: Sequence[int], shape: Sequence[int], dtype=torch.float32,
-                 device: torch.device | str = "cpu"):
+                 device: torch.device | str = "cpu", draws: int = 0):
         self.generators = [torch.Generator(device="cpu").manual_seed(int(s)) for s in seeds]
         self.shape = tuple(shape)
         self.dtype = dtype
         self.device = device
+        self._ahead: torch.Tensor | None = None     # (draws, B, *shape)
+        self._next = 0
+        if draws > 1 and math.prod(self.shape) % 16 == 0:
+            rows = [torch.randn((draws, *self.shape), generator=g, dtype=self.dtype)
+                    for g in self.generators]
+            self._ahead = torch.stack(rows, dim=1).to(self.device)
 
     def __call__(self) -> torch.Tensor:
+        if self._ahead is not None and self._next < len(self._ahead):
+            self._next += 1
+            return self._ahead[self._next - 1]
         rows = [torch.randn(self.shape, generator=g, dtype=self.dtype) for g in self.generators]
         return torch.stack(rows).to(self.device)
 

@@ -211,7 +211,8 @@ class Trainer:
             vobs, vact = data.normalized_windows("valid")
             g = torch.Generator().manual_seed(1234)
             idx = torch.randperm(len(vobs), generator=g)[:cfg.val_windows]
-            self.val = (torch.as_tensor(vobs.reshape(len(vobs), -1)[idx.numpy()], device=self.device),
+            self.val = (torch.as_tensor(vobs.reshape(len(vobs), -1)[idx.numpy()],
+                                        device=self.device),
                         torch.as_tensor(vact[idx.numpy()], device=self.device))
         self.batch_rng = torch.Generator().manual_seed(cfg.seed + 1)
         self.noise_rng = torch.Generator(device=self.device).manual_seed(cfg.seed + 2)
@@ -258,7 +259,8 @@ class Trainer:
     def save_checkpoint(self, extra: dict) -> None:
         ckpt = self.out / "checkpoint"
         tmp = Path(tempfile.mkdtemp(prefix=".checkpoint.", dir=self.out))
-        save_file({k: v.contiguous() for k, v in self.net.state_dict().items()}, str(tmp / "model.safetensors"))
+        save_file({k: v.contiguous() for k, v in self.net.state_dict().items()},
+                  str(tmp / "model.safetensors"))
         save_file({k: v.contiguous() for k, v in self.ema.items()}, str(tmp / "ema.safetensors"))
         opt_tensors, opt_meta = _flatten_optimizer(self.opt)
         save_file(opt_tensors, str(tmp / "optimizer.safetensors"))
@@ -276,13 +278,15 @@ class Trainer:
     def load_checkpoint(self) -> dict:
         ckpt = self.out / "checkpoint"
         state = json.loads((ckpt / "state.json").read_text())
-        self.net.load_state_dict(load_file(str(ckpt / "model.safetensors"), device=str(self.device)))
+        self.net.load_state_dict(load_file(str(ckpt / "model.safetensors"),
+                                           device=str(self.device)))
         self.ema = load_file(str(ckpt / "ema.safetensors"), device=str(self.device))
-        _restore_optimizer(self.opt, load_file(str(ckpt / "optimizer.safetensors")), state["optimizer"])
+        _restore_optimizer(self.opt, load_file(str(ckpt / "optimizer.safetensors")),
+                           state["optimizer"])
         rng = load_file(str(ckpt / "rng.safetensors"))
         self.batch_rng.set_state(rng["batch"])
-        self.noise_rng.set_state(rng["noise"].to(self.noise_rng.device) if self.device.type != "cuda"
-                                 else rng["noise"])
+        self.noise_rng.set_state(rng["noise"].to(self.noise_rng.device)
+                                 if self.device.type != "cuda" else rng["noise"])
         self.step = int(state["step"])
         return state
 
@@ -354,7 +358,8 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True,
     log = open(out / "log.jsonl", "a")
     bar = tqdm(total=cfg.steps, initial=trainer.step, disable=not progress, dynamic_ncols=True,
                desc=f"{cfg.model}/{cfg.preset}", unit="step")
-    running, val, t_last, s_last = state.get("loss"), state.get("val_loss"), time.perf_counter(), trainer.step
+    running, val, t_last, s_last = (state.get("loss"), state.get("val_loss"),
+                                    time.perf_counter(), trainer.step)
     elapsed = float(state.get("elapsed_s", 0.0))
     t_start = time.perf_counter()
     last = min(cfg.steps, stop_at_step or cfg.steps)

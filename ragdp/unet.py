@@ -81,7 +81,8 @@ class SinusoidalEmbedding(nn.Module):
 
 
 def _step_mlp(e: int) -> nn.Sequential:
-    return nn.Sequential(SinusoidalEmbedding(e), nn.Linear(e, 4 * e), nn.Mish(), nn.Linear(4 * e, e))
+    return nn.Sequential(SinusoidalEmbedding(e), nn.Linear(e, 4 * e), nn.Mish(),
+                         nn.Linear(4 * e, e))
 
 
 class ConvBlock(nn.Sequential):
@@ -104,7 +105,8 @@ class FiLMResidualBlock(nn.Module):
         self.conv1 = ConvBlock(c_in, c_out, kernel_size, n_groups)
         self.conv2 = ConvBlock(c_out, c_out, kernel_size, n_groups)
         self.predict_scale = predict_scale
-        self.film = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, c_out * (2 if predict_scale else 1)))
+        self.film = nn.Sequential(nn.Mish(),
+                                  nn.Linear(cond_dim, c_out * (2 if predict_scale else 1)))
         self.skip = nn.Conv1d(c_in, c_out, 1) if c_in != c_out else nn.Identity()
 
     def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:

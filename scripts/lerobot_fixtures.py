@@ -277,7 +277,8 @@ def record(name: str, dims: dict, options: dict, stats: dict, g: torch.Generator
     arrays["episode.actions"] = torch.stack(executed)
 
     base.mkdir(parents=True, exist_ok=True)
-    save_file({k: v.clone().contiguous().float() if v.is_floating_point() else v.clone().contiguous()
+    save_file({k: v.clone().contiguous().float() if v.is_floating_point()
+               else v.clone().contiguous()
                for k, v in arrays.items()}, str(base / "reference.safetensors"))
     meta = {"lerobot": lerobot.__version__, "torch": torch.__version__,
             "scheduler": cfg.noise_scheduler_type,

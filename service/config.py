@@ -40,9 +40,9 @@ class Settings(BaseModel):
     api_key: str | None = None
     max_batch: int = Field(16, ge=1, le=1024)        # requests merged into one forward pass
     max_wait_ms: float = Field(2.0, ge=0, le=1000)   # how long the oldest request waits for company
-    queue_size: int = Field(64, ge=1)               # waiting requests before 503 / RESOURCE_EXHAUSTED
+    queue_size: int = Field(64, ge=1)                # waiting requests before 503
     workers: int = Field(1, ge=1, le=64)             # inference threads
-    torch_threads: int = Field(1, ge=1, le=256)      # torch intra-op threads (1 is fastest for small nets)
+    torch_threads: int = Field(1, ge=1, le=256)      # intra-op threads (1: fastest here)
     max_body_bytes: int = Field(1 << 20, ge=1024)    # HTTP body and gRPC message limit
     max_nfe: int = Field(200, ge=1)                  # network evaluations one request may cost
     # HTTP connection limits: a client that sends nothing, or headers or a body too slowly,
@@ -52,6 +52,11 @@ class Settings(BaseModel):
     keep_alive_s: float = Field(5.0, gt=0)
     max_connections: int = Field(1024, ge=1)
     device: str = "cpu"
+    # what runs the networks (ragdp.runtime): auto measures the built engines per batch bucket
+    # at start-up and keeps the fastest; exports and the measured table are cached in cache_dir
+    backend: str = "auto"
+    precision: str = "f32"
+    cache_dir: Path | None = None
     log_level: str = "info"
     shutdown_grace_s: float = Field(5.0, ge=0)
 
@@ -60,9 +65,34 @@ class Settings(BaseModel):
     def _empty_key_is_none(cls, v: str | None) -> str | None:
         return v or None
 
+    @field_validator("backend")
+    @classmethod
+    def _known_backend(cls, v: str) -> str:
+        from ragdp.runtime import KINDS
+        if v not in KINDS:
+            raise ValueError(f"unknown backend {v!r}; choose one of {', '.join(KINDS)}")
+        return v
+
+    @field_validator("precision")
+    @classmethod
+    def _known_precision(cls, v: str) -> str:
+        from ragdp.runtime import PRECISIONS
+        if v not in PRECISIONS:
+            raise ValueError(f"unknown precision {v!r}; choose one of {', '.join(PRECISIONS)}")
+        return v
+
     @property
     def bundle_refs(self) -> list[BundleRef]:
         return self.bundles or [BundleRef(path=DEFAULT_BUNDLE)]
+
+    @property
+    def cache_path(self) -> Path:
+        """Where backend exports and measurements are cached (RAGDP_CACHE_DIR, else the user's
+        cache directory)."""
+        if self.cache_dir is not None:
+            return self.cache_dir
+        base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+        return Path(base) / "ragdp"
 
 
 _ENV_FIELDS = {name: f"{ENV_PREFIX}{name.upper()}" for name in Settings.model_fields}
@@ -103,6 +133,11 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--max-nfe", type=int,
                     help="network evaluations one request may cost (default 200)")
     ap.add_argument("--device", help="torch device (default cpu)")
+    ap.add_argument("--backend", help="network engine: auto (default), eager, torch, compile, "
+                                      "onnxruntime, openvino")
+    ap.add_argument("--precision", help="f32 (default) or bf16 (OpenVINO only)")
+    ap.add_argument("--cache-dir", type=Path, help="where backend exports are cached "
+                                                   "(default ~/.cache/ragdp)")
     ap.add_argument("--log-level", help="debug, info, warning, error (default info)")
     # no --api-key flag on purpose: a key on the command line shows in `ps`; use RAGDP_API_KEY
     return ap

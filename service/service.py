@@ -9,15 +9,17 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import os
 import secrets
+import tempfile
 import time
 from collections.abc import Callable
 from concurrent.futures import Future
-
-import torch
+from pathlib import Path
 
 from proto.contract import ActRequest, ActResponse, PolicyInfo, Retrieval, Timing
 from ragdp.sampling import SAMPLER_NAMES
+from ragdp.threads import set_threads
 
 from .config import Settings
 from .errors import Code, ServiceError
@@ -33,6 +35,20 @@ def new_request_id() -> str:
     return secrets.token_hex(8)
 
 
+def writable_cache(path: Path) -> Path:
+    """`path`, or a fresh temporary directory (with a log line) when it cannot be written."""
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        probe = path / f".probe-{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+        return path
+    except OSError as e:
+        tmp = Path(tempfile.mkdtemp(prefix="ragdp-cache-"))
+        log.warning("cache directory %s is not writable (%s): using %s", path, e, tmp)
+        return tmp
+
+
 class PolicyService:
     def __init__(self, settings: Settings, loader: Loader | None = None,
                  metrics: Metrics | None = None):
@@ -40,8 +56,11 @@ class PolicyService:
         self.loader = loader or bundle_loader(settings.bundle_refs, settings.device)
         self.metrics = metrics or Metrics()
         self.registry = Registry()
+        # torch's OpenMP thread count is per thread: each inference thread sets its own (left
+        # at the default, its torch ops ran on every core against the backend: 3x slower)
         self.runtime = Runtime(settings.max_batch, settings.max_wait_ms / 1e3,
-                               settings.queue_size, settings.workers, hooks=self.metrics)
+                               settings.queue_size, settings.workers, hooks=self.metrics,
+                               thread_init=lambda: set_threads(settings.torch_threads))
         self.state = "loading"           # loading -> ready | failed; -> stopping
         self.error: str | None = None
         self._ready_listeners: list[Callable[[bool], object]] = []
@@ -76,11 +95,18 @@ class PolicyService:
         log.info("ready: %s", ", ".join(self.registry.names()))
 
     def _load_sync(self) -> None:
-        torch.set_num_threads(self.settings.torch_threads)
+        set_threads(self.settings.torch_threads)
         entries = self.loader()
         if not entries:
             raise RuntimeError("no policies to serve")
+        s = self.settings
+        buckets = tuple(b for b in (1, 2, 4, 8, 16, 32, 64) if b < s.max_batch) + (s.max_batch,)
+        cache = writable_cache(s.cache_path) if s.backend != "eager" else None
         for e in entries:
+            if s.backend != "eager":
+                d = e.policy.use_backend(s.backend, cache_dir=cache, precision=s.precision,
+                                         threads=s.torch_threads, buckets=buckets)
+                log.info("backend %s: %s", e.name, d.get("table") or d["kind"])
             log.info("warm-up %s: %.1f ms", e.name, warm_up(e))
         self.registry.add(entries)
         self.metrics.policies.set(len(self.registry))

@@ -10,6 +10,9 @@ from pathlib import Path
 import pytest
 
 os.environ.setdefault("MUJOCO_GL", "disable")
+# Servers started by the tests (in process and as subprocesses) run the eager reference; the
+# other backends have their own tests (test_backends.py, test_service_backends.py).
+os.environ.setdefault("RAGDP_BACKEND", "eager")
 ROOT = Path(__file__).resolve().parents[1]
 
 

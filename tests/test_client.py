@@ -58,7 +58,8 @@ def server(tiny_bundle):
 
 
 def rollout(*args, check=True, **kw):
-    return subprocess.run([sys.executable, "-m", "client.rollout", "--no-progress", *map(str, args)],
+    return subprocess.run([sys.executable, "-m", "client.rollout", "--no-progress",
+                           *map(str, args)],
                           cwd=ROOT, capture_output=True, text=True, timeout=600, check=check, **kw)
 
 
@@ -96,7 +97,8 @@ def test_rollout_is_reproducible_for_the_same_seeds(server, tmp_path):
         rollout("--task", "square_ph", "--server", server.http, "--policy", "square_ph-ddpm",
                 "--sampler", "ddpm", "--num-steps", 10, "--episodes", 2, "--num-envs", envs,
                 "--horizon", 16, "--out", out)
-        return {r["seed"]: r["score"] for r in map(json.loads, out.with_suffix(".jsonl").read_text().splitlines())}
+        return {r["seed"]: r["score"]
+                for r in map(json.loads, out.with_suffix(".jsonl").read_text().splitlines())}
     assert run("a", 1) == run("b", 2)
 
 
@@ -136,7 +138,8 @@ def test_bad_request_fails_fast_with_a_message(server, tmp_path):
     assert not (tmp_path / "x.jsonl").exists()
     r = rollout("--task", "square_ph", "--server", server.http, "--policy", "nope", check=False)
     assert r.returncode == 2 and "no policy 'nope'" in r.stderr
-    r = rollout("--task", "pusht", "--server", server.http, "--policy", "square_ph-ddpm", check=False)
+    r = rollout("--task", "pusht", "--server", server.http, "--policy", "square_ph-ddpm",
+                check=False)
     assert r.returncode == 2 and "task 'pusht' provides" in r.stderr
     r = rollout("--task", "square_ph", "--server", "http://127.0.0.1:1", "--retry-budget", 0,
                 check=False)
@@ -159,7 +162,8 @@ def test_server_killed_mid_run_records_errors_then_resume_completes(tiny_bundle,
     args = ["--task", "square_ph", "--server", srv.http, "--policy", "square_ph-edm",
             "--sampler", "dpmpp", "--num-steps", 2, "--episodes", 4, "--num-envs", 1,
             "--horizon", 120, "--timeout", 2, "--retry-budget", 1, "--out", out]
-    proc = subprocess.Popen([sys.executable, "-m", "client.rollout", "--no-progress", *map(str, args)],
+    proc = subprocess.Popen([sys.executable, "-m", "client.rollout", "--no-progress",
+                             *map(str, args)],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             preexec_fn=interruptible)
     jsonl = out.with_suffix(".jsonl")
@@ -174,7 +178,8 @@ def test_server_killed_mid_run_records_errors_then_resume_completes(tiny_bundle,
     errored = [r for r in map(json.loads, jsonl.read_text().splitlines()) if r["error"]]
     assert all(("Connect" in r["error"] or "UNAVAILABLE" in r["error"] or "Timeout" in r["error"])
                and not r["success"] for r in errored)
-    finished_before = {r["seed"] for r in map(json.loads, jsonl.read_text().splitlines()) if not r["error"]}
+    finished_before = {r["seed"] for r in map(json.loads, jsonl.read_text().splitlines())
+                       if not r["error"]}
     srv = ServerProcess(tiny_bundle, srv.http_port, srv.grpc_port)
     try:
         rollout(*args, "--resume")
@@ -251,7 +256,8 @@ def test_sweep_runs_a_custom_grid_resumes_and_writes_table_and_plots(server, tmp
     grid.write_text(
         "- {name: base, policy: edm, sampler: dpmpp, num_steps: 4}\n"
         "- {name: fast, policy: edm, sampler: dpmpp, num_steps: 2, reference: base}\n"
-        "- {name: rag, policy: square_ph-edm, sampler: ragdp-ve, leap_ratio: 0.95, reference: base}\n")
+        "- {name: rag, policy: square_ph-edm, sampler: ragdp-ve, leap_ratio: 0.95, "
+        "reference: base}\n")
     out = tmp_path / "sweep"
     args = [sys.executable, "-m", "client.sweep", "--no-progress", "--task", "square_ph",
             "--grid", grid, "--server", server.http, "--episodes", 2, "--num-envs", 2,

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from google.protobuf.descriptor import FieldDescriptor as FD
+from pydantic import ValidationError
 
 from proto import contract as c
 from proto.ragdp.v1 import policy_pb2 as pb
@@ -98,7 +99,7 @@ def test_http_request_types_are_strict():
     assert model.model_validate_json('{"observation": [[0, 1]], "leap_ratio": 1}').leap_ratio == 1
     for bad in ('"num_steps": true', '"num_steps": "7"', '"leap_ratio": "0.5"',
                 '"seed": 1.5', '"return_chunk": 1', '"sampeler": "x"'):
-        with pytest.raises(Exception):
+        with pytest.raises(ValidationError):
             model.model_validate_json(f'{{"observation": {obs}, {bad}}}')
 
 

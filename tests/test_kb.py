@@ -35,7 +35,8 @@ def test_keys_are_zscored_flattened_windows():
     kb, obs, _ = random_kb()
     mean = obs.reshape(-1, 5).mean(0)
     std = obs.reshape(-1, 5).std(0)
-    np.testing.assert_allclose(kb.keys[7], ((obs[7] - mean) / std).reshape(-1), rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(kb.keys[7], ((obs[7] - mean) / std).reshape(-1),
+                               rtol=1e-4, atol=1e-5)
 
 
 def test_retrieve_returns_the_chunk_and_origin_of_the_nearest_window():

@@ -42,7 +42,8 @@ def test_unet_config_round_trips_and_unknown_preset_is_refused():
 def test_vp_schedule_matches_diffusers_squaredcos_cap_v2():
     ours = VPNoiseModel(VPConfig())
     ref = DDPMScheduler(num_train_timesteps=100, beta_schedule="squaredcos_cap_v2")
-    torch.testing.assert_close(ours.alphas_cumprod.float(), ref.alphas_cumprod, rtol=1e-5, atol=1e-7)
+    torch.testing.assert_close(ours.alphas_cumprod.float(), ref.alphas_cumprod,
+                               rtol=1e-5, atol=1e-7)
     assert ours.max_steps == 100
     # sigma_to_t inverts the grid and interpolates between it
     t = ours.sigma_to_t(ours.train_sigmas)

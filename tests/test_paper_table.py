@@ -1,4 +1,5 @@
-"""bench.paper_table over sweep folders: recovery = success / the base's, incomplete runs left out."""
+"""bench.paper_table over sweep folders: recovery = success / the base's, incomplete runs left
+out."""
 
 import json
 

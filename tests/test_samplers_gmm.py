@@ -66,7 +66,8 @@ def test_few_steps_dpmpp_beats_ddim_beats_ddpm():
     exact samples against exact samples, is ~0.007 here)."""
     target = GMM.sample(N, torch.Generator().manual_seed(123))
     net = vp_epsilon_net(GMM, VP)
-    dist = {s: sliced_wasserstein(_sample(VP, net, s, 5), target) for s in ("ddpm", "ddim", "dpmpp")}
+    dist = {s: sliced_wasserstein(_sample(VP, net, s, 5), target)
+            for s in ("ddpm", "ddim", "dpmpp")}
     assert dist["dpmpp"] < dist["ddim"] < dist["ddpm"], dist
     # and every solver gets closer with more steps
     for s in dist:

@@ -16,7 +16,8 @@ from ragdp.sampling import RowNoise, make_plan, run_plan
 
 SHAPE = (16, 2)  # an action-chunk-like sample
 GMM = GaussianMixture(weights=[0.3, 0.7],
-                      means=torch.stack([torch.full(SHAPE, -0.4), torch.linspace(-0.5, 0.6, 32).reshape(SHAPE)]),
+                      means=torch.stack([torch.full(SHAPE, -0.4),
+                                         torch.linspace(-0.5, 0.6, 32).reshape(SHAPE)]),
                       stds=[0.15, 0.2])
 # diffusers keeps its schedule in float32, so trajectories agree to float32 precision.
 VP_KW = dict(num_train_timesteps=100, beta_schedule="squaredcos_cap_v2",

@@ -114,7 +114,8 @@ def test_stream_act_session(grpc_stub, wins):
      "num_steps must be in"),
     (pb.ActRequest(policy=EDM, flat=pb.Tensor(shape=[2, 23], data=[float("inf")] * 46)),
      "NaN and infinity are not allowed"),
-    (pb.ActRequest(policy=EDM, keyed=pb.KeyedObservation(keys={"x": pb.Tensor(shape=[2, 1], data=[0, 0])})),
+    (pb.ActRequest(policy=EDM,
+                   keyed=pb.KeyedObservation(keys={"x": pb.Tensor(shape=[2, 1], data=[0, 0])})),
      "unknown key(s) ['x']"),
 ])
 def test_invalid_argument(grpc_stub, req, words):

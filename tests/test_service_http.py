@@ -91,7 +91,10 @@ def _err(resp, status: int, *words: str) -> None:
 def test_bad_inputs(client, window):
     obs = flat(window).tolist()
     keyed = {k: v.tolist() for k, v in window.items()}
-    post = lambda body: client.post("/act", json=body)
+
+    def post(body):
+        return client.post("/act", json=body)
+
     _err(post({"observation": obs}), 422, "policy", "required", "no default policy", EDM)
     _err(post({"policy": "nope", "observation": obs}), 422, "unknown policy 'nope'", DDPM)
     _err(post({"policy": EDM, "observation": obs, "sampler": "magic"}), 422,

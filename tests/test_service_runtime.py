@@ -27,8 +27,8 @@ SLOW = {"policy": EDM, "sampler": "euler", "num_steps": 800}     # ~0.1-0.3 s on
 
 def metric(text: str, name: str, **labels) -> float:
     sel = ",".join(f'{k}="{v}"' for k, v in sorted(labels.items()))
-    m = re.search(rf"^{re.escape(name)}{{{re.escape(sel)}}} (\S+)$", text, re.MULTILINE) if labels else \
-        re.search(rf"^{re.escape(name)} (\S+)$", text, re.MULTILINE)
+    m = re.search(rf"^{re.escape(name)}{{{re.escape(sel)}}} (\S+)$", text, re.MULTILINE) \
+        if labels else re.search(rf"^{re.escape(name)} (\S+)$", text, re.MULTILINE)
     return float(m.group(1)) if m else 0.0
 
 

@@ -42,7 +42,7 @@ def free_port() -> int:
 def settings(bundle: Path, bundles_extra: tuple[Path, ...] = (), **kw) -> Settings:
     base = dict(bundles=[BundleRef(path=b) for b in (bundle, *bundles_extra)], host="127.0.0.1",
                 http_port=0, grpc_port=0,
-                max_wait_ms=0.0, log_level="warning", max_nfe=1000)
+                max_wait_ms=0.0, log_level="warning", max_nfe=1000, backend="eager")
     return Settings(**{**base, **kw})
 
 

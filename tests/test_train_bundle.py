@@ -178,7 +178,8 @@ def test_bundle_files_are_readable_by_other_users(tiny_bundle):
         assert p.stat().st_mode & 0o004, p   # world-readable (umask 022 in tests)
 
 
-def test_float16_weights_halve_the_files_and_barely_move_the_actions(trained, square_demos, tmp_path):
+def test_float16_weights_halve_the_files_and_barely_move_the_actions(trained, square_demos,
+                                                                     tmp_path):
     from ragdp.bundle import merge_bundles
     half = merge_bundles(tmp_path / "half", [trained["edm"]], weights_dtype="float16")
     full_size = (trained["edm"] / "edm.safetensors").stat().st_size

@@ -159,7 +159,8 @@ def _model_config(raw: dict, where: Path) -> dict:
     if unknown:
         raise ConversionError(
             f"{where}: option {unknown[0]!r} is unknown to this converter (written for LeRobot "
-            f"0.4's DiffusionConfig{'; also ' + ', '.join(map(repr, unknown[1:])) if unknown[1:] else ''}); "
+            "0.4's DiffusionConfig"
+            f"{'; also ' + ', '.join(map(repr, unknown[1:])) if unknown[1:] else ''}); "
             "it could change the network, so the checkpoint is refused")
     cfg = {**MODEL_DEFAULTS, **{k: v for k, v in raw.items() if k in MODEL_DEFAULTS}}
     checks = [("noise_scheduler_type", SCHEDULERS), ("beta_schedule", BETA_SCHEDULES),

@@ -66,8 +66,8 @@ def build(bundle: str, data: str, filter: str | None = None, extend: bool = Fals
     quat = manifest_quat(manifest)
     if quat is not None:
         demos.obs = [quat.apply(o) for o in demos.obs]
-    embed = Normalizer.fit(np.concatenate(demos.obs), "zscore") if refit_embedding or current is None \
-        else current.embed
+    embed = Normalizer.fit(np.concatenate(demos.obs), "zscore") \
+        if refit_embedding or current is None else current.embed
     w = demos.windows(manifest.horizons)
     tag = data if extend else None
     names = [f"{tag}:{n}" for n in demos.names] if tag else list(demos.names)

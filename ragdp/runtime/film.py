@@ -69,8 +69,10 @@ class FilmSplit:
         uniform = _uniform(step) and (target is None or _uniform(target))
         if not uniform:
             batch = max(step.numel(), target.numel() if target is not None else 1)
-            return self._step_film(_rows(step, batch), None if target is None else _rows(target, batch))
-        key = (float(step.reshape(-1)[0]),) + (() if target is None else (float(target.reshape(-1)[0]),))
+            return self._step_film(_rows(step, batch),
+                                   None if target is None else _rows(target, batch))
+        key = (float(step.reshape(-1)[0]),) + \
+            (() if target is None else (float(target.reshape(-1)[0]),))
         with self._lock:
             hit = self._cache.get(key)
             if hit is not None:

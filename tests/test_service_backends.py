@@ -1,0 +1,28 @@
+"""The server on its default backend (`auto`: per batch bucket the fastest engine that builds
+and matches eager), against the eager reference: the same answers, to float tolerance."""
+
+from __future__ import annotations
+
+import numpy as np
+from test_service_support import flat, running, windows
+
+from proto import contract as c
+from ragdp_client import HttpTransport
+
+
+def test_auto_backend_serves_the_eager_answers(tiny_bundle, square_demos, tmp_path):
+    obs = [flat(w) for w in windows(square_demos, 3)]
+    answers = {}
+    for backend in ("eager", "auto"):
+        with running(tiny_bundle, backend=backend, cache_dir=tmp_path / "cache") as srv:
+            client = HttpTransport(srv.http_url)
+            answers[backend] = [
+                client.act(c.ActRequest(observation=o, policy=p, sampler=s, seed=i))
+                for i, o in enumerate(obs)
+                for p, s in (("square_ph-edm", "ragdp-ve"), ("square_ph-edm", "dpmpp"),
+                             ("square_ph-ddpm", "ddim"), ("square_ph-ddpm", "ddpm"))]
+            client.close()
+    assert any((tmp_path / "cache").iterdir())             # exports / measurements cached
+    for a, b in zip(answers["eager"], answers["auto"]):
+        assert (a.sampler, a.nfe, a.retrieval) == (b.sampler, b.nfe, b.retrieval)
+        np.testing.assert_allclose(a.actions, b.actions, atol=1e-4)
