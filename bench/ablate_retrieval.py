@@ -1,7 +1,10 @@
 """Ablations of RAGDP's start: the retrieved chunk replaced by zeros (`--chunk zeros`: the same
-sigmas, solver and seeds, so what remains is RAGDP-VE's coarse schedule), and RAGDP-VE's start
-noise scale (`--start-noise 1`: chunk + N(0, I), as the Consistency Policy code starts EDM
-sampling, instead of chunk + sigma_max N(0, I)).
+sigmas, solver and seeds, so what remains is the schedule), or by a chunk that carries no
+information about the situation (`--chunk scrambled`: the entry at the same place of the next
+demonstration, time-reversed), and RAGDP-VE's start noise scale (`--start-noise 1`: chunk +
+N(0, I), as the Consistency Policy code starts EDM sampling, instead of chunk + sigma_max
+N(0, I)). Every retrieving sampler, ragdp-sde / ragdp-warm / ragdp-auto included (a warm start
+still uses the session's previous chunk: only what the knowledge base supplies changes).
 
     python -m bench.ablate_retrieval --bundle models/square_ph --task square_ph --policy edm \
         --sampler ragdp-ve --leap-ratio 0.95 --chunk zeros --episodes 50 \
@@ -43,11 +46,37 @@ class ZeroChunks:
         return dataclasses.replace(r, chunks=np.zeros_like(r.chunks))
 
 
-def _make(zero_chunks: bool, start_noise: float | None, *args) -> InProcessPolicy:
+class ScrambledChunks(ZeroChunks):
+    """A knowledge base whose retrievals carry another demonstration's chunk, time-reversed:
+    the entry at the same relative place of the next demonstration."""
+
+    def __init__(self, kb):
+        super().__init__(kb)
+        import numpy as np
+        demo, step = kb.origins[:, 0], kb.origins[:, 1]
+        demos = np.unique(demo)
+        nxt = {d: demos[(i + 1) % len(demos)] for i, d in enumerate(demos)}
+        by_demo = {d: np.flatnonzero(demo == d) for d in demos}
+        self.other = np.empty(len(demo), np.int64)
+        for i, (d, st) in enumerate(zip(demo, step)):
+            rows = by_demo[nxt[d]]
+            self.other[i] = rows[min(len(rows) - 1, int(st * len(rows) / len(by_demo[d])))]
+
+    def retrieve(self, obs, k: int = 1):
+        import numpy as np
+        r = self.kb.retrieve(obs, k=k)
+        safe = np.where(r.found, r.ids, 0)
+        chunks = self.kb.values[self.other[safe]][..., ::-1, :].copy()
+        return dataclasses.replace(r, chunks=np.where(r.found[..., None, None], chunks, 0.0))
+
+
+def _make(chunk: str, start_noise: float | None, *args) -> InProcessPolicy:
     from ragdp.sampling import make_plan
     p = InProcessPolicy(*args)
-    if zero_chunks:
+    if chunk == "zeros":
         p.policy.kb = ZeroChunks(p.policy.kb)
+    elif chunk == "scrambled":
+        p.policy.kb = ScrambledChunks(p.policy.kb)
     if start_noise is not None:
         q = p.plan
         p.plan = make_plan(p.policy.noise_model, q.sampler, q.num_steps, q.leap_ratio, q.base,
@@ -61,31 +90,37 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--bundle", required=True)
     ap.add_argument("--task", required=True)
     ap.add_argument("--policy", default=None)
-    ap.add_argument("--sampler", default="ragdp-ve", choices=["ragdp-ve", "ragdp-vp"])
+    ap.add_argument("--sampler", default="ragdp-ve",
+                    choices=["ragdp-ve", "ragdp-vp", "ragdp-sde", "ragdp-warm", "ragdp-auto"])
     ap.add_argument("--num-steps", type=int, default=None)
-    ap.add_argument("--leap-ratio", type=float, required=True)
+    ap.add_argument("--leap-ratio", type=float, default=None)
+    ap.add_argument("--start-sigma", type=float, default=None)
+    ap.add_argument("--retrieval-k", type=int, default=None)
     ap.add_argument("--base", default=None)
     ap.add_argument("--episodes", type=int, default=50)
     ap.add_argument("--seed", type=int, default=EVAL_SEED_START)
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--chunk", choices=["retrieved", "zeros"], default="zeros")
+    ap.add_argument("--chunk", choices=["retrieved", "zeros", "scrambled"], default="zeros")
     ap.add_argument("--start-noise", type=float, default=None,
                     help="RAGDP-VE's start noise scale (default sigma_max)")
     ap.add_argument("--out", type=Path, required=True)
     args = ap.parse_args(argv)
     info = describe(args.bundle, args.policy)
-    factory = functools.partial(_make, args.chunk == "zeros", args.start_noise, args.bundle,
+    factory = functools.partial(_make, args.chunk, args.start_noise, args.bundle,
                                 info["policy"], args.sampler, args.num_steps, args.leap_ratio,
-                                args.base)
+                                args.base, args.start_sigma, args.retrieval_k)
     try:
         summary = evaluate(args.task, args.bundle, info, factory,
                            list(range(args.seed, args.seed + args.episodes)),
-                           {"sampler": args.sampler, "leap_ratio": args.leap_ratio,
-                            "chunk": args.chunk, "start_noise": args.start_noise},
+                           {"sampler": args.sampler, "num_steps": args.num_steps,
+                            "leap_ratio": args.leap_ratio, "start_sigma": args.start_sigma,
+                            "retrieval_k": args.retrieval_k, "chunk": args.chunk,
+                            "start_noise": args.start_noise},
                            workers=args.workers, out=args.out, resume=True, progress=False)
     except WorkerSetupError as e:
         raise SystemExit(f"python -m bench.ablate_retrieval: {e}") from None
-    print(f"{args.sampler} r={args.leap_ratio} chunk {args.chunk} start noise "
+    print(f"{args.sampler} steps={args.num_steps} r={args.leap_ratio} start_sigma="
+          f"{args.start_sigma} chunk {args.chunk} start noise "
           f"{args.start_noise or 'sigma_max'}: {summary['successes']}/"
           f"{summary['episodes']} {summary['ci95']}", file=sys.stderr)
     print(json.dumps({k: v for k, v in summary.items() if k != "seeds"}))

@@ -27,7 +27,9 @@ from __future__ import annotations
 
 import argparse
 import io
+import json
 import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -45,6 +47,7 @@ from bench.common import machine, write_json
 from ragdp.bundle import load_bundle
 from ragdp.policy import Policy
 from ragdp.runtime import make_backend
+from ragdp.threads import set_threads
 
 DEFAULT_BACKENDS = ("eager", "torch", "compile", "onnxruntime", "openvino", "openvino-bf16",
                     "auto")
@@ -275,8 +278,117 @@ def section_wrapper(bench: Bench) -> dict:
     return out
 
 
+def _act_ms(policy: Policy, plan, obs: np.ndarray, calls: int) -> float:
+    seeds = list(range(len(obs)))
+    for _ in range(3):
+        policy.act(obs, plan, seeds)
+    ms = []
+    for _ in range(calls):
+        t = time.perf_counter()
+        policy.act(obs, plan, seeds)
+        ms.append((time.perf_counter() - t) * 1e3)
+    return statistics.median(ms)
+
+
+def act_requests(policy: Policy) -> list[tuple[str, dict]]:
+    """The requests timed end to end: the policy's default, and each offered sampler at the
+    step counts the paper grid uses."""
+    kind = policy.noise_model.kind
+    if kind == "vp":
+        return [("ddpm-100", {"sampler": "ddpm", "num_steps": 100}),
+                ("ddim-10", {"sampler": "ddim", "num_steps": 10}),
+                ("dpmpp-10", {"sampler": "dpmpp", "num_steps": 10}),
+                ("ragdp-vp-0.9", {"sampler": "ragdp-vp", "leap_ratio": 0.9})]
+    return [("dpmpp-40", {"sampler": "dpmpp", "num_steps": 40}),
+            ("dpmpp-4", {"sampler": "dpmpp", "num_steps": 4}),
+            ("heun-10", {"sampler": "heun", "num_steps": 10}),
+            ("ragdp-ve-0.875", {"sampler": "ragdp-ve", "leap_ratio": 0.875}),
+            ("ragdp-ve-0.95", {"sampler": "ragdp-ve", "leap_ratio": 0.95})]
+
+
+def _windows(policy: Policy, n: int) -> np.ndarray:
+    """n raw observation windows from the knowledge base's keys (retrieval does real work)."""
+    kb = policy.kb
+    idx = np.linspace(0, len(kb) - 1, n).round().astype(int)
+    keys = kb.keys[idx].reshape(n, policy.horizons.n_obs_steps, -1)
+    return np.asarray(kb.embed.unnormalize(keys), dtype=np.float32)
+
+
+def section_policy_act(bench: Bench) -> dict:
+    """`Policy.act` end to end (retrieval, denoising, un-normalising) per request, at batch 1
+    and 16, on eager and on the fastest backend built (auto if it was asked for)."""
+    p = bench.policy
+    fast = next((n for n in ("auto", "openvino", "onnxruntime", "torch") if n in bench.backends),
+                None)
+    engines = {"eager": make_backend(p.net, "eager")}
+    if fast:
+        engines[fast] = bench.backends[fast]
+    calls = max(10, bench.args.rounds)
+    obs = {B: _windows(p, B) for B in (1, 16)}
+    rows = []
+    saved = p.backend
+    try:
+        for name, req in act_requests(p):
+            plan = p.plan(**req)
+            for engine, backend in engines.items():
+                p.backend = backend
+                ms = {B: _act_ms(p, plan, obs[B], calls if B == 1 else max(5, calls // 3))
+                      for B in (1, 16)}
+                rows.append({"request": name, "backend": engine, "nfe": plan.expected_nfe,
+                             "batch1_ms": ms[1], "batch16_ms": ms[16],
+                             "batch16_rows_per_s_over_batch1": (16 / ms[16]) / (1 / ms[1])})
+    finally:
+        p.backend = saved
+    default = next((r for r in rows if r["request"] == "ragdp-ve-0.875" and r["backend"] == fast),
+                   None)
+    out = {"rows": rows, "fastest_backend": fast}
+    if default:
+        out["targets"] = {
+            "ragdp_ve_0.875_batch1_ms": default["batch1_ms"],
+            "ragdp_ve_0.875_batch1_target_met": default["batch1_ms"] <= 10.0,
+            "batch16_gain": default["batch16_rows_per_s_over_batch1"],
+            "batch16_gain_target_met": default["batch16_rows_per_s_over_batch1"] >= 6.0}
+    return out
+
+
+def section_lerobot(bench: Bench) -> dict:
+    """ms per denoising step of LeRobot's DiffusionPolicy against ragdp's Policy.act (DDIM,
+    10 steps, batch 1) on the same 4.26 M-parameter network, in this run. LeRobot runs in its
+    own venv (scripts/lerobot_venv.sh; it needs another torch), here as a subprocess."""
+    py = bench.args.lerobot_python
+    if not py.exists():
+        return {"skipped": f"{py} not found: create it with bash scripts/lerobot_venv.sh"}
+    steps = 10
+    try:
+        r = subprocess.run([str(py), str(Path(__file__).with_name("lerobot_peer.py")),
+                            "--steps", str(steps), "--calls", str(max(10, bench.args.rounds)),
+                            "--threads", "1"], capture_output=True, text=True, timeout=900,
+                           check=True)
+        peer = json.loads(r.stdout.strip().splitlines()[-1])
+    except (subprocess.SubprocessError, OSError, ValueError) as e:
+        return {"skipped": f"the LeRobot run failed: {type(e).__name__}: {e}"}
+    ours = load_bundle(bench.args.bundle, policies=["ddpm"]).policies["ddpm"]
+    out = {"lerobot": peer, "steps": steps}
+    for name in ("eager", next((n for n in ("auto", "openvino") if n in bench.backends), None)):
+        if name is None:
+            continue
+        ours.backend = make_backend(ours.net, "eager") if name == "eager" else make_backend(
+            ours.net, bench.backends[name].kind if name != "auto" else "auto",
+            horizon=ours.horizons.horizon, cache_dir=bench.cache_dir,
+            fingerprint=ours.fingerprint, buckets=(1,))
+        ms = _act_ms(ours, ours.plan("ddim", steps), _windows(ours, 1),
+                     max(10, bench.args.rounds))
+        out[f"ragdp_{name}_ms_per_step"] = ms / steps
+        out[f"speedup_{name}"] = peer["median_ms_per_step"] / (ms / steps)
+    best = max(v for k, v in out.items() if k.startswith("speedup_"))
+    out["target_3x_met"] = best >= 3.0
+    return out
+
+
 SECTIONS: list[tuple[str, Callable[[Bench], dict]]] = [
     ("forward", section_forward),
+    ("policy_act", section_policy_act),
+    ("lerobot", section_lerobot),
 ]
 
 
@@ -293,8 +405,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cache-dir", type=Path, default=None,
                     help="runtime cache (default: a temporary directory)")
     ap.add_argument("--out", type=Path, default=Path("bench/results/runtime.json"))
+    ap.add_argument("--lerobot-python", type=Path,
+                    default=Path(__file__).resolve().parents[1] / ".venv-lerobot/bin/python",
+                    help="the LeRobot venv's Python (skipped with a reason when missing)")
     args = ap.parse_args(argv)
-    torch.set_num_threads(1)
+    set_threads(1)
     policy = load_bundle(args.bundle, policies=[args.policy]).policies[args.policy]
     batches = sorted(set(args.batches))
     cache_dir = args.cache_dir or Path(tempfile.mkdtemp(prefix="ragdp-runtime-"))
@@ -328,6 +443,19 @@ def _print(results: dict) -> None:
                         for k, v in s.items() if k != "best_f32"))
     if "note" in f["summary"]:
         print(f["summary"]["note"])
+    for r in results.get("policy_act", {}).get("rows", []):
+        print(f"Policy.act {r['request']:<15} {r['backend']:<9} NFE {r['nfe']:>3}: batch 1 "
+              f"{r['batch1_ms']:7.2f} ms, batch 16 {r['batch16_ms']:7.2f} ms "
+              f"({r['batch16_rows_per_s_over_batch1']:.1f}x rows/s)")
+    for k, v in results.get("policy_act", {}).get("targets", {}).items():
+        print(f"  {k}: {v}")
+    le = results.get("lerobot", {})
+    if "skipped" in le:
+        print(f"LeRobot comparison skipped: {le['skipped']}")
+    elif le:
+        print(f"LeRobot DiffusionPolicy {le['lerobot']['median_ms_per_step']:.2f} ms/step; "
+              + ", ".join(f"{k} {v:.2f}" for k, v in le.items()
+                          if k.startswith(("ragdp_", "speedup_"))))
     for B, w in results.get("denoiser_wrapper", {}).items():
         print(f"denoiser wrapper at batch {B} ({w['backend']}): +{w['wrapper_ms']:.3f} ms "
               f"over a {w['forward_ms']:.3f} ms forward")

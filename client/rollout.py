@@ -24,6 +24,7 @@ import dataclasses
 import functools
 import os
 import sys
+import uuid
 from pathlib import Path
 from typing import Any
 
@@ -45,6 +46,8 @@ class Request:
     num_steps: int | None = None
     leap_ratio: float | None = None
     base: str | None = None
+    start_sigma: float | None = None
+    retrieval_k: int | None = None
 
 
 class RemoteAct:
@@ -55,13 +58,17 @@ class RemoteAct:
         self.transport = connect(server, api_key, timeout_s, RetryPolicy(budget_s=budget_s))
         self.request = request
         self.episode_seed, self.calls = 0, 0
+        self.session = ""
 
     def begin_episode(self, seed: int) -> None:
+        """A new episode: its own warm-start session, reset at its first call."""
         self.episode_seed, self.calls = seed, 0
+        self.session = f"rollout-{uuid.uuid4().hex[:12]}-{seed}"
 
     def __call__(self, obs) -> Chunk:
         r = self.transport.act(ActRequest(observation=obs,
                                           seed=call_seed(self.episode_seed, self.calls),
+                                          session=self.session, reset=self.calls == 0,
                                           **dataclasses.asdict(self.request)))
         self.calls += 1
         info = {k: v for k, v in to_json(r).items() if k not in ("actions", "chunk", "policy")}
@@ -116,9 +123,17 @@ def resolve(policy: PolicyInfo, request: Request) -> Request:
         raise ConfigError(f"--leap-ratio applies to ragdp samplers only, not {sampler!r}")
     if request.base is not None and not ragdp and request.base != sampler:
         raise ConfigError("--base applies to ragdp samplers only")
+    if request.start_sigma is not None and d.start_sigma is None:
+        raise ConfigError(f"--start-sigma does not apply to {sampler!r}")
+    if request.retrieval_k is not None and not ragdp:
+        raise ConfigError(f"--retrieval-k does not apply to {sampler!r}")
     return Request(policy=name, sampler=sampler, num_steps=num_steps,
                    leap_ratio=(d.leap_ratio if leap is None else leap) if ragdp else 0.0,
-                   base=(request.base or d.base) if ragdp else sampler)
+                   base=(request.base or d.base) if ragdp else sampler,
+                   start_sigma=request.start_sigma if request.start_sigma is not None
+                   else d.start_sigma,
+                   retrieval_k=request.retrieval_k if request.retrieval_k is not None
+                   else d.retrieval_k)
 
 
 def format_summary(s: dict[str, Any]) -> str:
@@ -175,7 +190,7 @@ def plan_run(task: str, server: str, request: Request, api_key: str | None = Non
 def rollout(task: str, server: str, request: Request, episodes: int, seed: int, num_envs: int,
             out: Path | None, resume: bool = False, api_key: str | None = None,
             timeout_s: float = 30.0, budget_s: float = 20.0, horizon: int | None = None,
-            progress: bool = True) -> dict[str, Any]:
+            progress: bool = True, ray: str | None = None) -> dict[str, Any]:
     """Run a rollout and return (and write) its summary. KeyboardInterrupt carries the partial
     summary in its args."""
     policy, request = plan_run(task, server, request, api_key, timeout_s, budget_s)
@@ -194,7 +209,7 @@ def rollout(task: str, server: str, request: Request, episodes: int, seed: int, 
         records = run_episodes(task, seeds, factory, n_obs_steps=policy.n_obs_steps,
                                n_action_steps=policy.n_action_steps, workers=num_envs,
                                horizon=horizon, jsonl=jsonl, resume=resume, progress=progress,
-                               desc=f"{task} {policy.name} {request.sampler}")
+                               desc=f"{task} {policy.name} {request.sampler}", ray=ray)
     except KeyboardInterrupt:
         interrupted = True
         records = read_records(jsonl) if jsonl else []
@@ -212,6 +227,10 @@ def add_server_args(ap: argparse.ArgumentParser, timeout: float = 30.0) -> None:
     ap.add_argument("--retry-budget", type=float, default=20.0,
                     help="seconds to keep retrying transient failures of a call (default 20)")
     ap.add_argument("--api-key", default=os.environ.get("RAGDP_API_KEY"))
+    ap.add_argument("--ray", nargs="?", const=os.environ.get("RAY_ADDRESS", "local"),
+                    default=None, metavar="local|auto|ADDRESS",
+                    help="run the episodes as Ray tasks on a cluster (bare --ray: RAY_ADDRESS, "
+                         "else a local one); --num-envs of them at once")
 
 
 @cli("python -m client.rollout")
@@ -225,6 +244,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--leap-ratio", type=float, default=None)
     ap.add_argument("--num-steps", type=int, default=None)
     ap.add_argument("--base", default=None, help="base solver of a ragdp sampler")
+    ap.add_argument("--start-sigma", type=float, default=None,
+                    help="ragdp-sde / ragdp-warm: the start noise level")
+    ap.add_argument("--retrieval-k", type=int, default=None,
+                    help="ragdp samplers: nearest chunks averaged into the start")
     ap.add_argument("--episodes", type=int, default=50)
     ap.add_argument("--seed", type=int, default=EVAL_SEED_START)
     ap.add_argument("--num-envs", type=int, default=4)
@@ -234,7 +257,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
     request = Request(policy=args.policy, sampler=args.sampler, num_steps=args.num_steps,
-                      leap_ratio=args.leap_ratio, base=args.base)
+                      leap_ratio=args.leap_ratio, base=args.base, start_sigma=args.start_sigma,
+                      retrieval_k=args.retrieval_k)
     out = args.out
     if out is None:
         parts = (args.task, args.policy or "default", args.sampler or "default",
@@ -244,7 +268,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         s = rollout(args.task, args.server, request, args.episodes, args.seed, args.num_envs,
                     out, args.resume, args.api_key, args.timeout, args.retry_budget,
-                    args.horizon, not args.no_progress)
+                    args.horizon, not args.no_progress, args.ray)
     except KeyboardInterrupt as e:
         s = e.args[0] if e.args and isinstance(e.args[0], dict) else None
         if s:

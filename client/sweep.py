@@ -196,7 +196,7 @@ def write_plots(rows: list[dict], out: Path, task: str) -> None:
 def run_grid(task: str, configs: list[dict], out: Path, *, server: str, episodes: int,
              seed: int, num_envs: int, horizon: int | None = None, api_key: str | None = None,
              timeout_s: float = 60.0, budget_s: float = 20.0,
-             progress: bool = True) -> list[dict[str, Any]]:
+             progress: bool = True, ray: str | None = None) -> list[dict[str, Any]]:
     """Run every configuration (reusing finished rows of the same configuration), then write
     the table and the plots into `out`; returns the rows."""
     out.mkdir(parents=True, exist_ok=True)
@@ -205,7 +205,8 @@ def run_grid(task: str, configs: list[dict], out: Path, *, server: str, episodes
     for i, c in enumerate(configs, 1):
         path = out / f"{c['name']}.json"
         request = Request(policy=c["policy"], sampler=c["sampler"], num_steps=c.get("num_steps"),
-                          leap_ratio=c.get("leap_ratio"), base=c.get("base"))
+                          leap_ratio=c.get("leap_ratio"), base=c.get("base"),
+                          start_sigma=c.get("start_sigma"), retrieval_k=c.get("retrieval_k"))
         if path.exists():
             prev = json.loads(path.read_text())
             policy, resolved = plan_run(task, server, request, api_key, timeout_s, budget_s)
@@ -222,7 +223,8 @@ def run_grid(task: str, configs: list[dict], out: Path, *, server: str, episodes
         try:
             results[c["name"]] = rollout(task, server, request, episodes, seed, num_envs, path,
                                          resume=True, api_key=api_key, timeout_s=timeout_s,
-                                         budget_s=budget_s, horizon=horizon, progress=progress)
+                                         budget_s=budget_s, horizon=horizon, progress=progress,
+                                         ray=ray)
         except KeyboardInterrupt:
             print(f"interrupted in {c['name']}: rerun the same command to resume",
                   file=sys.stderr)
@@ -254,7 +256,7 @@ def main(argv: list[str] | None = None) -> int:
     rows = run_grid(args.task, configs, out, server=args.server, episodes=args.episodes,
                     seed=args.seed, num_envs=args.num_envs, horizon=args.horizon,
                     api_key=args.api_key, timeout_s=args.timeout, budget_s=args.retry_budget,
-                    progress=not args.no_progress)
+                    progress=not args.no_progress, ray=args.ray)
     print((out / "table.md").read_text())
     print(f"sweep results in {out}", file=sys.stderr)
     if any(r["errors"] for r in rows):

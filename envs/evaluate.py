@@ -35,7 +35,11 @@ class InProcessPolicy:
 
     def __init__(self, bundle: str, policy: str | None, sampler: str | None,
                  num_steps: int | None, leap_ratio: float | None, base: str | None,
-                 threads: int = 1):
+                 start_sigma: float | None = None, retrieval_k: int | None = None,
+                 backend: str = "auto", threads: int = 1):
+        import tempfile
+        from pathlib import Path
+
         from ragdp.bundle import load_bundle
         from ragdp.threads import set_threads
         set_threads(threads)
@@ -44,18 +48,26 @@ class InProcessPolicy:
         if policy is None:
             raise ConfigError(f"{bundle} holds {sorted(b.policies)}: choose one with --policy")
         self.policy = b.policies[policy]
-        self.plan = self.policy.plan(sampler, num_steps, leap_ratio, base)
-        self.episode_seed, self.calls = 0, 0
+        self.plan = self.policy.plan(sampler, num_steps, leap_ratio, base, start_sigma,
+                                     retrieval_k)
+        if backend != "eager":
+            self.policy.use_backend(backend, cache_dir=Path(tempfile.gettempdir()) / "ragdp-cache",
+                                    buckets=(1,))
+        self.episode_seed, self.calls, self.previous = 0, 0, None
 
     def begin_episode(self, seed: int) -> None:
-        self.episode_seed, self.calls = seed, 0
+        """A new episode: new per-call seeds, and no warm start from the last one."""
+        self.episode_seed, self.calls, self.previous = seed, 0, None
 
     def __call__(self, obs):
-        r = self.policy.act(obs[None], self.plan, [call_seed(self.episode_seed, self.calls)])
+        r = self.policy.act(obs[None], self.plan, [call_seed(self.episode_seed, self.calls)],
+                            previous=[self.previous] if self.plan.warm else None)
         self.calls += 1
         if r.errors:
             raise RuntimeError(r.errors[0])
-        return Chunk(r.actions[0], {"nfe": r.nfe, "start": r.starts[0],
+        self.previous = r.previous[0] if r.previous else None
+        return Chunk(r.actions[0], {"nfe": r.nfes[0] if r.nfes else r.nfe,
+                                    "start": r.starts[0],
                                     "retrieve_ms": r.retrieve_ms, "denoise_ms": r.denoise_ms})
 
 
@@ -117,6 +129,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--num-steps", type=int, default=None)
     ap.add_argument("--leap-ratio", type=float, default=None)
     ap.add_argument("--base", default=None, help="base solver of a ragdp sampler")
+    ap.add_argument("--start-sigma", type=float, default=None,
+                    help="ragdp-sde / ragdp-warm: the sigma the start chunk is noised to")
+    ap.add_argument("--retrieval-k", type=int, default=None,
+                    help="neighbours averaged into the start chunk (default 1)")
+    ap.add_argument("--backend", default="auto", help="network engine (default auto)")
     ap.add_argument("--episodes", type=int, default=20)
     ap.add_argument("--seed", type=int, default=EVAL_SEED_START)
     ap.add_argument("--workers", type=int, default=2)
@@ -127,11 +144,13 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     info = describe(args.bundle, args.policy)
     factory = functools.partial(_make_policy, args.bundle, info["policy"], args.sampler,
-                                args.num_steps, args.leap_ratio, args.base)
+                                args.num_steps, args.leap_ratio, args.base, args.start_sigma,
+                                args.retrieval_k, args.backend)
     summary = evaluate(args.task, args.bundle, info, factory,
                        list(range(args.seed, args.seed + args.episodes)),
                        {"sampler": args.sampler, "num_steps": args.num_steps,
-                        "leap_ratio": args.leap_ratio, "base": args.base},
+                        "leap_ratio": args.leap_ratio, "base": args.base,
+                        "start_sigma": args.start_sigma, "retrieval_k": args.retrieval_k},
                        workers=args.workers, horizon=args.horizon, out=args.out,
                        resume=args.resume, progress=not args.no_progress)
     lo, hi = summary["ci95"]

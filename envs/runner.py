@@ -10,6 +10,7 @@ is recorded with `error` set, never as a success.
 
 from __future__ import annotations
 
+import functools
 import json
 import multiprocessing as mp
 import os
@@ -36,6 +37,12 @@ class WorkerSetupError(ConfigError):
 
 def _init_worker(task: str, make_act: Callable[[], ActFn]) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)   # the parent handles Ctrl-C
+    setup_worker(task, make_act)
+
+
+def setup_worker(task: str, make_act: Callable[[], ActFn]) -> None:
+    """Build this process's environment and act-function (a local worker's, or a Ray task's:
+    envs.ray_pool)."""
     try:
         from .tasks import make_env
         _WORKER["env"] = make_env(task)
@@ -119,9 +126,12 @@ class RecordSink:
 def run_episodes(task: str, seeds: list[int], make_act: Callable[[], ActFn], *,
                  n_obs_steps: int, n_action_steps: int, workers: int = 1,
                  horizon: int | None = None, jsonl: Path | None = None, resume: bool = False,
-                 progress: bool = True, desc: str = "episodes") -> list[EpisodeRecord]:
+                 progress: bool = True, desc: str = "episodes",
+                 ray: str | None = None) -> list[EpisodeRecord]:
     """Run an episode per seed; returns the records (earlier ones first when resuming).
-    KeyboardInterrupt stops new episodes, keeps the finished ones, and re-raises."""
+    `workers` episodes run at once: in local worker processes, or with `ray` (local, auto or
+    a cluster's HOST:PORT) as Ray tasks on the cluster (envs.ray_pool). KeyboardInterrupt
+    stops new episodes, keeps the finished ones, and re-raises."""
     done: list[EpisodeRecord] = []
     if jsonl is not None:
         jsonl.parent.mkdir(parents=True, exist_ok=True)
@@ -134,16 +144,22 @@ def run_episodes(task: str, seeds: list[int], make_act: Callable[[], ActFn], *,
     bar = tqdm(total=len(seeds), initial=len(finished), desc=desc, disable=not progress,
                dynamic_ncols=True)
     sink = RecordSink(jsonl, done) if jsonl is not None else None
-    ctx = mp.get_context("spawn")
-    pool = ProcessPoolExecutor(max_workers=max(1, min(workers, len(todo) or 1)), mp_context=ctx,
-                               initializer=_init_worker, initargs=(task, make_act))
+    if ray is not None:
+        from .ray_pool import RayExecutor
+        pool: Any = RayExecutor(ray, task, make_act)
+        submit, in_flight = pool.submit, workers
+    else:
+        ctx = mp.get_context("spawn")
+        pool = ProcessPoolExecutor(max_workers=max(1, min(workers, len(todo) or 1)),
+                                   mp_context=ctx, initializer=_init_worker,
+                                   initargs=(task, make_act))
+        submit, in_flight = functools.partial(pool.submit, _run_one), 2 * workers
     pending: set[Future] = set()
     queue = list(todo)
     try:
         while queue or pending:
-            while queue and len(pending) < 2 * workers:
-                pending.add(pool.submit(_run_one, queue.pop(0), n_obs_steps, n_action_steps,
-                                        horizon))
+            while queue and len(pending) < in_flight:
+                pending.add(submit(queue.pop(0), n_obs_steps, n_action_steps, horizon))
             finished_now, pending = wait(pending, return_when=FIRST_COMPLETED)
             for fut in finished_now:
                 result = fut.result()
@@ -165,6 +181,8 @@ def run_episodes(task: str, seeds: list[int], make_act: Callable[[], ActFn], *,
         # minutes on a long horizon. Their results would be dropped anyway.
         for proc in list((getattr(pool, "_processes", None) or {}).values()):
             proc.terminate()
+        if ray is not None:
+            pool.terminate()
         raise
     finally:
         pool.shutdown(wait=False, cancel_futures=True)
@@ -181,7 +199,8 @@ class ResumeMismatch(ConfigError):
 
 
 # What makes two runs' episodes the same experiment; a summary's header records them all.
-RUN_KEYS = ("task", "policy", "sampler", "num_steps", "leap_ratio", "base", "horizon")
+RUN_KEYS = ("task", "policy", "sampler", "num_steps", "leap_ratio", "base", "horizon",
+            "start_sigma", "retrieval_k")
 
 
 def check_same_run(path: Path, prev: dict, header: dict) -> None:

@@ -27,8 +27,19 @@ Observation = Matrix | dict[str, Matrix]
 """The last T_o observations: one T_o x obs_dim matrix in the policy's key order, or one
 T_o x dim matrix per observation key."""
 
+Frame = str | list[list[list[int]]]
+"""One camera frame: C x H x W integers in [0, 255] (channel first, as LeRobot's image
+features), or over HTTP a base64 PNG or JPEG string (optionally a `data:image/...;base64,` URL)."""
+
+ImageWindow = list[Frame]
+"""The last T_o frames of one camera, oldest first. In Python objects also a uint8 numpy array
+(T_o, C, H, W); on gRPC a `Tensor8` of that shape (raw uint8 pixels, never PNG/JPEG)."""
+
 SEED_LIMIT = 1 << 64            # seeds are uint64
 API_VERSION = "ragdp.v1"
+# The server's default image limits (RAGDP_MAX_IMAGE_PIXELS, RAGDP_MAX_IMAGE_BYTES)
+MAX_IMAGE_PIXELS = 1 << 20      # H x W of one frame
+MAX_IMAGE_BYTES = 1 << 20       # one base64 frame's PNG / JPEG bytes (after base64 decoding)
 
 
 def meta(doc: str, **extra: Any) -> dict[str, Any]:
@@ -47,6 +58,13 @@ class ActRequest:
         "The last T_o observations: a list of T_o flat vectors in the policy's observation key "
         "order, or an object keyed by observation name with T_o rows each (gRPC: the oneof "
         "`flat` or `keyed`)."))
+    images: dict[str, ImageWindow] | None = opt(
+        "Image policies (`image_shapes` in the listing): per camera the last T_o frames, oldest "
+        "first, each C x H x W in [0, 255]: on HTTP a list of T_o frames, each a nested list of "
+        "integers or a base64 PNG / JPEG string; on gRPC a uint8 `Tensor8` (T_o, C, H, W). A "
+        f"frame may have at most {MAX_IMAGE_PIXELS} pixels and a PNG / JPEG at most "
+        f"{MAX_IMAGE_BYTES} bytes (server defaults, RAGDP_MAX_IMAGE_PIXELS and "
+        "RAGDP_MAX_IMAGE_BYTES); the whole request stays under the body limit.")
     policy: str | None = opt("The policy to run (`name` in the listing). Default: the server's "
                              "default policy (`is_default` in the listing).", min_length=1)
     sampler: str | None = opt("Default: the policy's default request (`defaults`).",
@@ -59,6 +77,16 @@ class ActRequest:
                            "when absent. Equal seeds give equal actions.", ge=0, lt=SEED_LIMIT)
     return_chunk: bool = field(default=False, metadata=meta(
         "Also return the full T_p-step chunk."))
+    start_sigma: float | None = opt("ragdp-sde / ragdp-warm: the noise level the start chunk "
+                                    "is noised to before the last num_steps steps.", gt=0.0)
+    retrieval_k: int | None = opt("ragdp samplers: how many nearest chunks are averaged "
+                                  "(weighted by distance) into the start chunk.", ge=1)
+    session: str | None = opt(
+        "ragdp-warm: the robot's session id (any string up to 128 characters). The server "
+        "keeps its last chunk (bounded, expiring) to warm-start the next call; gRPC StreamAct "
+        "is a session by itself.", min_length=1)
+    reset: bool = field(default=False, metadata=meta(
+        "A new episode in this session: start without the previous chunk."))
     timeout_ms: float | None = opt(
         "Deadline in ms from arrival: a request still queued when it passes is dropped, not "
         "computed (504). Also accepted as the X-Request-Timeout-Ms header; gRPC uses the call's "
@@ -91,8 +119,9 @@ class ActResponse:
     num_steps: int = field(metadata=meta("T of the schedule used."))
     leap_ratio: float = field(metadata=meta("The leap ratio used (0 for plain samplers)."))
     start: str = field(metadata=meta(
-        "Where the denoising started: `prior` (noise), `retrieved` (a noised retrieved chunk) "
-        "or `retrieved-only` (the retrieved chunk itself, no network evaluation)."))
+        "Where the denoising started: `prior` (noise), `retrieved` (a noised retrieved chunk), "
+        "`retrieved-only` (the retrieved chunk itself, no network evaluation) or `warm` (the "
+        "session's previous chunk, shifted)."))
     timing_ms: Timing = field(metadata=meta("Where the time went inside the server."))
     batch_size: int = field(metadata=meta("How many requests ran in the same batch."))
     request_id: str = field(metadata=meta("The request's id (also the X-Request-Id header); "
@@ -109,6 +138,8 @@ class SamplerDefaults:
     leap_ratio: float = field(metadata=meta("Its default leap ratio (0 for plain samplers)."))
     base: str = field(metadata=meta("The solver it runs."))
     nfe: int = field(metadata=meta("Network evaluations this request costs."))
+    start_sigma: float | None = opt("Its start noise level (ragdp-sde, ragdp-warm).")
+    retrieval_k: int | None = opt("Neighbours averaged into its start chunk (ragdp samplers).")
 
 
 @dataclass
@@ -143,6 +174,9 @@ class PolicyInfo:
         "sha256 over the weights, knowledge base, normalisers and settings that decide the "
         "actions (not the name or defaults): equal fingerprints, same actions for the same "
         "request and seed."))
+    image_shapes: dict[str, list[int]] = field(default_factory=dict, metadata=meta(
+        "Image policies: per camera key the frame shape [C, H, W] that `images` must send "
+        "(empty for state-only policies)."))
 
 
 @dataclass

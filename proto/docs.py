@@ -31,6 +31,8 @@ def type_name(kind: Kind) -> str:
         name = "matrix (float32 rows; gRPC Tensor)"
     elif kind.name == "observation":
         name = "matrix or {key: matrix}"
+    elif kind.name == "image":
+        name = "image window"
     elif kind.name == "message":
         name = f"object {kind.inner.__name__}"
     elif kind.name == "list":
@@ -70,7 +72,15 @@ def render() -> str:
              "list of rows of numbers, on gRPC a `Tensor {repeated int64 shape; repeated float "
              "data}` (row-major). Types are strict over HTTP: `true`, `\"7\"` or `\"0.5\"` are "
              "not numbers; unknown fields are refused. Optional fields left out (or null) take "
-             "the server's default.", ""]
+             "the server's default.", "",
+             "An *image window* is the last T_o frames of one camera, oldest first, each "
+             "C x H x W (channel first, the policy's `image_shapes`) with values in [0, 255]: "
+             "on HTTP a list of T_o frames, each a nested list of integers (C lists of H rows of "
+             "W) or a base64 PNG / JPEG string (optionally a `data:image/png;base64,` URL; "
+             "RGB for C = 3, grey for C = 1); on gRPC a `Tensor8 {repeated int64 shape; bytes "
+             "data}` of shape (T_o, C, H, W), raw uint8 pixels. A frame over the server's pixel "
+             "limit, a PNG / JPEG over its byte limit, a frame that does not decode or does not "
+             "have the policy's shape is refused with `invalid_argument`.", ""]
     for title, cls in SECTIONS:
         lines += [f"## {title}", "", *field_table(cls), ""]
     lines += ["## Error codes", "",

@@ -2,8 +2,10 @@
 
 - `to_message(obj, cls)` / `from_message(msg, cls)`: gRPC (protobuf messages of
   ragdp/v1/policy.proto); a `Matrix` is a `Tensor`, an `Observation` the oneof `flat`/`keyed`,
-  an unset optional field is an absent one.
-- `to_json(obj)` / `from_json(data, cls)`: HTTP (JSON-ready dicts; a `Matrix` is a list of rows).
+  an `ImageWindow` a `Tensor8` (uint8, (T_o, C, H, W)), a map of lists a map of messages with
+  one repeated field (`Shape`), an unset optional field is an absent one.
+- `to_json(obj)` / `from_json(data, cls)`: HTTP (JSON-ready dicts; a `Matrix` is a list of rows,
+  an `ImageWindow` a list of T_o frames, each C x H x W integers or a base64 PNG / JPEG string).
 
 Decoded matrices are float32 numpy arrays on both paths, so one answer decodes to equal objects
 whichever transport carried it. Needs numpy and protobuf only.
@@ -32,7 +34,7 @@ class WireError(ValueError):
 # -- field kinds ------------------------------------------------------------------------------
 @dataclasses.dataclass(frozen=True)
 class Kind:
-    name: str              # scalar, matrix, observation, message, list, map
+    name: str              # scalar, matrix, observation, image, message, list, map
     optional: bool
     inner: Any = None      # the scalar type, the dataclass, or the element's Kind
 
@@ -49,6 +51,8 @@ def _kind(tp: Any) -> Kind:
         return Kind("matrix", optional)
     if tp == c.Observation:
         return Kind("observation", optional)
+    if tp == c.ImageWindow:
+        return Kind("image", optional)
     if dataclasses.is_dataclass(tp):
         return Kind("message", optional, tp)
     if origin is list:
@@ -99,6 +103,55 @@ def tensor_to_array(t, what: str) -> np.ndarray:
     return np.asarray(t.data, dtype=np.float32).reshape(shape)
 
 
+def image_window(v: Any, what: str) -> np.ndarray:
+    """An image window given as an array or a list of frames as one uint8 array (T_o, C, H, W);
+    base64 frames cannot be (they travel over HTTP only, as they are)."""
+    if isinstance(v, (list, tuple)) and any(isinstance(f, str) for f in v):
+        raise WireError(f"{what}: a base64 PNG / JPEG frame travels over HTTP only; gRPC "
+                        "carries raw uint8 pixels (send the decoded (T_o, C, H, W) array)")
+    try:
+        a = np.asarray(v)
+    except ValueError as e:
+        raise WireError(f"{what}: not an array of frames ({e})") from None
+    if a.dtype != np.uint8:
+        if a.dtype.kind not in "iu" or (a.size and (a.min() < 0 or a.max() > 255)):
+            raise WireError(f"{what}: pixels must be uint8 (integers in [0, 255]), got "
+                            f"{a.dtype}" + (f" from {a.min()} to {a.max()}"
+                                            if a.size and a.dtype.kind in "iuf" else ""))
+        a = a.astype(np.uint8)
+    if a.ndim != 4:
+        raise WireError(f"{what}: an image window is (T_o, C, H, W), got shape {list(a.shape)}")
+    return a
+
+
+def image_to_tensor8(v: Any, what: str = "images"):
+    a = np.ascontiguousarray(image_window(v, what))
+    return _pb().Tensor8(shape=list(a.shape), data=a.tobytes())
+
+
+def tensor8_to_array(t, what: str) -> np.ndarray:
+    """A `Tensor8` as a read-only uint8 (T_o, C, H, W) array (no copy)."""
+    shape = tuple(int(s) for s in t.shape)
+    if len(shape) != 4 or any(s < 0 for s in shape):
+        raise WireError(f"{what}: an image window is (T_o, C, H, W), got shape {list(shape)}")
+    if math.prod(shape) != len(t.data):
+        raise WireError(f"{what}: shape {list(shape)} needs {math.prod(shape)} bytes, got "
+                        f"{len(t.data)}")
+    return np.frombuffer(t.data, dtype=np.uint8).reshape(shape)
+
+
+def _frames_json(v: Any, what: str) -> list:
+    if isinstance(v, (list, tuple)) and any(isinstance(f, str) for f in v):
+        return [f if isinstance(f, str) else image_window([f], what)[0].tolist() for f in v]
+    return image_window(v, what).tolist()
+
+
+def _repeated_field(msg: Any) -> str:
+    """The one repeated field of a message that carries a list as a map value (Shape)."""
+    (f,) = msg.DESCRIPTOR.fields
+    return f.name
+
+
 def _scalar_out(kind: Kind, v: Any) -> Any:
     return kind.inner(v) if kind.inner is not float else float(v)
 
@@ -106,6 +159,8 @@ def _scalar_out(kind: Kind, v: Any) -> Any:
 def _to_pb(kind: Kind, v: Any, field_type=None) -> Any:
     if kind.name == "matrix":
         return array_to_tensor(v)
+    if kind.name == "image":
+        return image_to_tensor8(v)
     if kind.name == "message":
         return to_message(v, getattr(_pb(), _message_name(kind.inner)))
     if kind.name == "scalar":
@@ -145,6 +200,12 @@ def to_message(obj: Any, msg_cls: Any = None) -> Any:
             for key, x in v.items():
                 if kind.inner.name == "scalar":
                     target[key] = _scalar_out(kind.inner, x)
+                elif kind.inner.name == "list":
+                    holder = target[key]
+                    getattr(holder, _repeated_field(holder)).extend(
+                        _scalar_out(kind.inner.inner, e) for e in x)
+                elif kind.inner.name == "image":
+                    target[key].CopyFrom(image_to_tensor8(x, f"{name}[{key!r}]"))
                 else:
                     target[key].CopyFrom(_to_pb(kind.inner, x))
         else:
@@ -155,6 +216,10 @@ def to_message(obj: Any, msg_cls: Any = None) -> Any:
 def _from_pb(kind: Kind, v: Any, what: str) -> Any:
     if kind.name == "matrix":
         return tensor_to_array(v, what)
+    if kind.name == "image":
+        return tensor8_to_array(v, what)
+    if kind.name == "list":
+        return [kind.inner.inner(e) for e in getattr(v, _repeated_field(v))]
     if kind.name == "message":
         return from_message(v, kind.inner, what)
     return kind.inner(v)
@@ -176,6 +241,12 @@ def from_message(msg: Any, cls: type, what: str = "") -> Any:
             elif not kind.optional:
                 raise WireError(f"{path}: required (set `flat` or `keyed`)")
             continue
+        if kind.name == "map":          # no presence: an optional map is unset when empty
+            v = getattr(msg, name)
+            if v or not kind.optional:
+                values[name] = {k: _from_pb(kind.inner, x, f"{path}[{k!r}]")
+                                for k, x in v.items()}
+            continue
         if kind.optional or kind.name in ("matrix", "message"):
             if not msg.HasField(name):
                 if kind.optional:
@@ -184,8 +255,6 @@ def from_message(msg: Any, cls: type, what: str = "") -> Any:
         v = getattr(msg, name)
         if kind.name == "list":
             values[name] = [_from_pb(kind.inner, x, f"{path}[{i}]") for i, x in enumerate(v)]
-        elif kind.name == "map":
-            values[name] = {k: _from_pb(kind.inner, x, f"{path}[{k!r}]") for k, x in v.items()}
         else:
             values[name] = _from_pb(kind, v, path)
     return cls(**values)
@@ -197,6 +266,8 @@ def _json_value(kind: Kind, v: Any) -> Any:
         return None
     if kind.name == "matrix":
         return np.asarray(v, dtype=np.float32).tolist()
+    if kind.name == "image":
+        return _frames_json(v, "images")
     if kind.name == "observation":
         if isinstance(v, dict):
             return {k: np.asarray(m, dtype=np.float32).tolist() for k, m in v.items()}
@@ -234,6 +305,10 @@ def _from_json_value(kind: Kind, v: Any, what: str) -> Any:
         if isinstance(v, dict):
             return {k: np.asarray(m, dtype=np.float32) for k, m in v.items()}
         return np.asarray(v, dtype=np.float32)
+    if kind.name == "image":            # base64 frames stay strings (decoded by the server)
+        if isinstance(v, list) and any(isinstance(f, str) for f in v):
+            return [f if isinstance(f, str) else image_window([f], what)[0] for f in v]
+        return image_window(v, what)
     if kind.name == "message":
         return from_json(v, kind.inner, what)
     if kind.name == "list":

@@ -3,7 +3,7 @@
     bundle.json            manifest: format and version, task, observation keys and dims,
                            horizons, normalisers, the policies (network preset and config, noise
                            model, default sampler, provenance) and the sha256 of every file
-    <policy>.safetensors   EMA weights of each policy
+    <policy>.safetensors   EMA weights of each policy (an image policy's encoder under `encoder.`)
     kb/                    the knowledge base built from the training demonstrations, shared
                            by the bundle's policies (they share data, windows and normalisers)
 
@@ -30,7 +30,7 @@ from pydantic import Field, ValidationError, model_validator
 from safetensors.torch import load_file, save_file
 
 from . import __version__
-from .config import DataSpec, Frozen, Horizons, ObservationSpec, PolicySpec
+from .config import DataSpec, Frozen, Horizons, ImageSpec, ObservationSpec, PolicySpec
 from .digest import (
     KB_DIR,
     MANIFEST,
@@ -47,9 +47,11 @@ from .normalize import Normalizer
 from .policy import Policy
 from .quat import QuaternionCanonicalizer
 from .unet import ConditionalUnet1D
+from .vision import ImageConditioning, conditioning
 
 FORMAT = "ragdp.bundle"
 VERSION = 1
+ENCODER = "encoder."            # an image policy's encoder weights, in its safetensors
 
 
 class BundleError(ConfigError):
@@ -61,6 +63,9 @@ class Manifest(Frozen):
     version: int = Field(ge=1)
     task: str
     observation: ObservationSpec
+    # image policies: camera key -> frame shape and per-channel normaliser, in the order the
+    # policies' encoders concatenate their features; None for state-only bundles
+    images: dict[str, ImageSpec] | None = None
     action_dim: int = Field(ge=1)
     horizons: Horizons
     data: DataSpec
@@ -79,6 +84,35 @@ class Manifest(Frozen):
         names = [p.name for p in self.policies]
         if self.default_policy is not None and self.default_policy not in names:
             raise ValueError(f"default_policy {self.default_policy!r} is not one of {names}")
+        return self
+
+    @model_validator(mode="after")
+    def _images_fit_the_encoders(self):
+        images, keys = self.images, self.observation.keys
+        if images is not None and (not images or set(images) & set(keys)):
+            raise ValueError(f"images {list(images)} must be non-empty and apart from the "
+                             f"observation keys {keys}")
+        for p in self.policies:
+            enc = p.encoder
+            if (enc is None) != (images is None):
+                raise ValueError(f"policy {p.name!r}: an image encoder exactly when the bundle "
+                                 f"has images (images: {None if images is None else list(images)}"
+                                 f", encoder: {enc is not None})")
+            if enc is None:
+                continue
+            if enc.cameras != list(images):
+                raise ValueError(f"policy {p.name!r}: encoder cameras {enc.cameras} are not the "
+                                 f"bundle's images {list(images)}")
+            if len({images[k].shape for k in enc.cameras}) != 1:
+                raise ValueError(f"policy {p.name!r}: its cameras differ in shape")
+            if keys[:len(enc.before)] != enc.before:
+                raise ValueError(f"policy {p.name!r}: encoder.before {enc.before} is not a "
+                                 f"prefix of the observation keys {keys}")
+            cond = self.horizons.n_obs_steps * (self.observation.dim + enc.feature_dim)
+            if p.unet_config().cond_dim != cond:
+                raise ValueError(f"policy {p.name!r}: the network's cond_dim "
+                                 f"{p.unet_config().cond_dim} is not n_obs_steps x (obs_dim + "
+                                 f"image features) = {cond}")
         return self
 
     @property
@@ -111,8 +145,10 @@ def save_bundle(path: str | Path, *, task: str, observation: ObservationSpec, ac
                 action_norm: Normalizer, policies: list[tuple[PolicySpec, dict]],
                 kb: KnowledgeBase | None, quat: QuaternionCanonicalizer | None = None,
                 dataset: dict | None = None,
-                kb_sources: list[dict] | None = None, default_policy: str | None = None) -> Path:
-    """Write a bundle atomically. `policies`: (spec, EMA state dict) pairs."""
+                kb_sources: list[dict] | None = None, default_policy: str | None = None,
+                images: dict[str, ImageSpec] | None = None) -> Path:
+    """Write a bundle atomically. `policies`: (spec, EMA state dict) pairs; an image policy's
+    state dict holds its encoder's weights under `encoder.`."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     with _staged(path) as tmp:
@@ -128,7 +164,7 @@ def save_bundle(path: str | Path, *, task: str, observation: ObservationSpec, ac
             for name, digest in kb.save(tmp / KB_DIR).items():
                 files[f"{KB_DIR}/{name}"] = digest
         manifest = Manifest(
-            format=FORMAT, version=VERSION, task=task, observation=observation,
+            format=FORMAT, version=VERSION, task=task, observation=observation, images=images,
             action_dim=action_dim, horizons=horizons, data=data,
             normalizers={"obs": obs_norm.to_dict(), "action": action_norm.to_dict(),
                          **({"quaternions": quat.to_dict()} if quat is not None else {})},
@@ -235,28 +271,43 @@ def load_bundle(path: str | Path, device: str | torch.device = "cpu",
         if policies is not None and spec.name not in policies:
             continue
         net = ConditionalUnet1D(spec.unet_config())
+        encoder = None
         try:
             state = {k: v.float() if v.is_floating_point() else v
                      for k, v in load_file(str(path / spec.weights)).items()}
+            enc_state = {k[len(ENCODER):]: state.pop(k) for k in list(state)
+                         if k.startswith(ENCODER)}
             net.load_state_dict(state, strict=True)
-        except (RuntimeError, OSError) as e:
+            if spec.encoder is not None or enc_state:
+                encoder = _encoder(manifest, spec)
+                encoder.load_state_dict(enc_state, strict=True)
+        except (RuntimeError, OSError, ValueError) as e:
             raise BundleError(f"{path / spec.weights}: weights do not fit policy "
                               f"{spec.name!r}: {str(e).splitlines()[0]}") from None
         built[spec.name] = Policy(spec, manifest.observation, manifest.horizons,
                                   manifest.action_dim, obs_norm, action_norm, net, kb,
                                   manifest.task, device, quat,
-                                  fingerprint=policy_fingerprint(manifest, spec))
+                                  fingerprint=policy_fingerprint(manifest, spec),
+                                  images=manifest.images, encoder=encoder)
     if policies is not None and set(policies) - set(built):
         raise BundleError(f"{path}: no policy named {sorted(set(policies) - set(built))}; "
                           f"it has {[p.name for p in manifest.policies]}")
     return Bundle(path, manifest, built, kb)
 
 
+def _encoder(manifest: Manifest, spec: PolicySpec) -> ImageConditioning:
+    if spec.encoder is None:
+        raise ValueError(f"encoder weights ({ENCODER}*) but no encoder in the manifest")
+    return conditioning(spec.encoder, manifest.images[spec.encoder.cameras[0]].shape)
+
+
 def policy_fingerprint(manifest: Manifest, spec: PolicySpec) -> str:
     """sha256 over what decides a policy's actions for a request: its weights file, network and
     noise settings, the knowledge base files, normalisers, observation layout and horizons (not
-    its name, defaults or provenance). Results recorded with one fingerprint are comparable
-    (and resumable) only with the same fingerprint."""
+    its name, defaults or provenance); for image policies also the images' shapes and
+    normalisers and the encoder's settings (its weights are in the weights file). Results
+    recorded with one fingerprint are comparable (and resumable) only with the same fingerprint.
+    """
     return fingerprint(manifest.model_dump(mode="json"), spec.model_dump(mode="json"))
 
 
@@ -280,7 +331,8 @@ def merge_bundles(out: str | Path, sources: list[str | Path],
     for p, m in loaded:
         verify_files(p, m)
     first_path, first = loaded[0]
-    shared = ("task", "observation", "action_dim", "horizons", "data", "normalizers", "has_kb")
+    shared = ("task", "observation", "images", "action_dim", "horizons", "data", "normalizers",
+              "has_kb")
     for p, m in loaded[1:]:
         for field in shared:
             if getattr(m, field) != getattr(first, field):
@@ -302,7 +354,7 @@ def merge_bundles(out: str | Path, sources: list[str | Path],
                        obs_norm=Normalizer.from_dict(first.normalizers["obs"]),
                        action_norm=Normalizer.from_dict(first.normalizers["action"]),
                        policies=policies, kb=kb, quat=manifest_quat(first), dataset=first.dataset,
-                       kb_sources=first.kb_sources,
+                       kb_sources=first.kb_sources, images=first.images,
                        default_policy=next((m.default_policy for _, m in loaded
                                             if m.default_policy in chosen), None))
 

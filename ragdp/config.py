@@ -8,6 +8,7 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from .noise import NoiseModel, noise_model_from_dict
+from .normalize import Normalizer
 from .sampling import samplers_for
 from .unet import UNetConfig
 from .windows import WindowSpec
@@ -61,6 +62,47 @@ class SamplerDefaults(Frozen):
     sampler: str
     num_steps: int = Field(ge=1)
     leap_ratio: float = Field(0.0, ge=0.0, lt=1.0)
+    # ragdp-sde / ragdp-warm defaults (None: ragdp.sampling's); retrieval_k for any ragdp sampler
+    start_sigma: float | None = Field(None, gt=0.0)
+    retrieval_k: int | None = Field(None, ge=1)
+
+
+class ImageSpec(Frozen):
+    """One camera observation: frames of shape (C, H, W), uint8 (scaled to [0, 1] by / 255) or
+    float in [0, 1], normalised per channel, (x - offset[c]) * scale[c], before the encoder."""
+
+    shape: tuple[int, int, int]             # (C, H, W), as LeRobot's VISUAL features
+    normalizer: dict                        # ragdp.normalize.Normalizer.to_dict(), C values
+
+    @model_validator(mode="after")
+    def _fits(self):
+        if any(s <= 0 for s in self.shape):
+            raise ValueError(f"image shape {self.shape} must be positive")
+        n = Normalizer.from_dict(self.normalizer)
+        if n.dim != self.shape[0]:
+            raise ValueError(f"image normaliser has {n.dim} channels, the shape {self.shape}")
+        return self
+
+
+class EncoderSpec(Frozen):
+    """A policy's image encoder: LeRobot's DiffusionRgbEncoder (ragdp.vision: ResNet-18 trunk,
+    spatial softmax, Linear + ReLU), its weights under `encoder.` in the policy's safetensors.
+    The condition of one observation step is [the `before` observation keys, every camera's
+    features in `cameras` order, the other observation keys], as LeRobot builds it."""
+
+    kind: Literal["lerobot-rgb"] = "lerobot-rgb"
+    cameras: list[str] = Field(min_length=1)
+    resize_shape: tuple[int, int] | None = None
+    crop_shape: tuple[int, int] | None = None
+    group_norm: bool = True
+    num_keypoints: int = Field(32, ge=1)
+    separate_encoders: bool = False         # one encoder per camera (else one shared)
+    before: list[str] = Field(default_factory=list)
+
+    @property
+    def feature_dim(self) -> int:
+        """Features of all cameras in one observation step."""
+        return len(self.cameras) * 2 * self.num_keypoints
 
 
 class PolicySpec(Frozen):
@@ -74,6 +116,7 @@ class PolicySpec(Frozen):
     weights: str = Field(pattern=r"^[A-Za-z0-9_.-]+\.safetensors$")
     weights_dtype: Literal["float32", "float16"] = "float32"   # on disk; loaded as float32
     provenance: dict = Field(default_factory=dict)
+    encoder: EncoderSpec | None = None      # image policies only
 
     @model_validator(mode="after")
     def _consistent(self):

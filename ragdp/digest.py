@@ -93,12 +93,18 @@ def fingerprint(manifest: dict[str, Any], spec: dict[str, Any]) -> str:
     """sha256 over what decides a policy's actions for a request, from the JSON form of the
     manifest and of the policy's entry in it (`spec`): its weights file digest, network and noise
     settings, the knowledge base files, normalisers, observation layout and horizons (not its
-    name, defaults or provenance).
-    Results recorded with one fingerprint are comparable (and resumable) only with the same."""
+    name, defaults or provenance); with images, also their shapes and normalisers and the
+    policy's encoder settings. Results recorded with one fingerprint are comparable (and
+    resumable) only with the same."""
     files = manifest.get("files", {})
     kb = {k: v for k, v in sorted(files.items()) if k.startswith(f"{KB_DIR}/")}
     ident = {"weights": files.get(spec["weights"]), "network": spec["network"],
              "noise": spec["noise"], "knowledge_base": kb, "normalizers": manifest["normalizers"],
              "observation": manifest["observation"], "horizons": manifest["horizons"],
              "action_dim": manifest["action_dim"]}
+    # image policies only, so that the fingerprints of state-only bundles stay what they were
+    if manifest.get("images"):
+        ident["images"] = manifest["images"]
+    if spec.get("encoder"):
+        ident["encoder"] = spec["encoder"]
     return hashlib.sha256(json.dumps(ident, sort_keys=True).encode()).hexdigest()

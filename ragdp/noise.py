@@ -224,13 +224,28 @@ class VENoiseModel:
                              f"model, got {n}")
         return self._karras(n)
 
-    def _karras(self, n: int) -> torch.Tensor:
+    def _karras(self, n: int, sigma_hi: float | None = None) -> torch.Tensor:
         c = self.cfg
+        hi = c.sigma_max if sigma_hi is None else sigma_hi
         ramp = torch.linspace(0, 1, n, dtype=torch.float64) if n > 1 else \
             torch.zeros(1, dtype=torch.float64)
         inv_rho = 1.0 / c.rho
-        sig = (c.sigma_max**inv_rho + ramp * (c.sigma_min**inv_rho - c.sigma_max**inv_rho)) ** c.rho
+        sig = (hi**inv_rho + ramp * (c.sigma_min**inv_rho - hi**inv_rho)) ** c.rho
         return torch.cat([sig, sig.new_zeros(1)])
+
+    def schedule_from(self, n: int, sigma_hi: float) -> torch.Tensor:
+        """An n-step run that starts part-way down the noise range (SDEdit on a VE model):
+        n + 1 Karras sigmas from `sigma_hi` to sigma_min whose last is replaced by 0, so that
+        every step moves (a plain n-step Karras ramp would spend its last evaluation at
+        sigma_min, where the sample no longer changes: n = 1 is sigma_hi -> 0, n = 2 goes
+        through the ramp's midpoint)."""
+        if not 1 <= n <= self.cfg.max_steps:
+            raise ValueError(f"num_steps must be in [1, {self.cfg.max_steps}], got {n}")
+        if not self.cfg.sigma_min < sigma_hi <= self.cfg.sigma_max:
+            raise ValueError(f"start_sigma must be in ({self.cfg.sigma_min}, "
+                             f"{self.cfg.sigma_max}], got {sigma_hi}")
+        return torch.cat([self._karras(n + 1, sigma_hi)[:-2],
+                          torch.zeros(1, dtype=torch.float64)])
 
     def preconditioning(self, sigma: torch.Tensor) -> tuple[torch.Tensor, ...]:
         sd = self.cfg.sigma_data

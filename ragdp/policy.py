@@ -4,28 +4,41 @@ call that turns raw observation windows into executable actions.
 `Policy.plan(...)` validates a sampling request once; `Policy.act(obs, plan, seeds)` runs a
 batch (every row its own seed, and for RAGDP its own retrieved chunk) and returns
 un-normalised actions ready to execute, the full chunks, the NFE, the retrieval result and
-where the time went.
+where the time went. An image policy (a LeRobot one, ragdp.vision) also takes the camera
+windows, `act(..., images={key: (B, T_o, C, H, W)})`, and conditions on their encoded features;
+its knowledge base is keyed by the state observations alone.
 """
 
 from __future__ import annotations
 
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from .config import Horizons, ObservationSpec, PolicySpec
+from .config import Horizons, ImageSpec, ObservationSpec, PolicySpec
 from .errors import ConfigError
 from .kb import KnowledgeBase
+from .kb.store import embed_windows
 from .noise import NoiseModel
 from .normalize import Normalizer
 from .quat import QuaternionCanonicalizer
 from .runtime.base import Backend
 from .runtime.eager import EagerBackend
-from .sampling import RowNoise, SamplingError, SamplingPlan, make_plan, run_plan, samplers_for
+from .sampling import (
+    PARTIAL_SAMPLERS,
+    RowNoise,
+    SamplingError,
+    SamplingPlan,
+    make_plan,
+    run_plan,
+    samplers_for,
+)
 from .unet import ConditionalUnet1D
+from .warm import Previous, agreement, cross_demo_limits, guess, jump_limit
 
 
 class ObservationError(ConfigError):
@@ -46,8 +59,10 @@ class ActResult:
     retrieve_ms: float
     denoise_ms: float
     retrieval: list[dict | None] | None   # per row {distance, demo, step}; None: not retrieving
-    starts: list[str]              # per row: "prior", "retrieved" or "retrieved-only"
+    starts: list[str]              # per row: "prior", "retrieved", "retrieved-only" or "warm"
     errors: dict[int, str]         # rows that have no answer, with the reason
+    previous: list[Previous] | None = None   # per row, what a warm start of its next call uses
+    nfes: list[int] | None = None  # per row (ragdp-auto rows differ); `nfe` is the largest
 
 
 class Policy:
@@ -55,7 +70,9 @@ class Policy:
                  action_dim: int, obs_norm: Normalizer, action_norm: Normalizer,
                  net: ConditionalUnet1D, kb: KnowledgeBase | None, task: str,
                  device: torch.device | str = "cpu",
-                 quat: QuaternionCanonicalizer | None = None, fingerprint: str = ""):
+                 quat: QuaternionCanonicalizer | None = None, fingerprint: str = "",
+                 images: Mapping[str, ImageSpec] | None = None,
+                 encoder: torch.nn.Module | None = None):
         self.spec, self.observation, self.horizons = spec, observation, horizons
         # ragdp.bundle.policy_fingerprint, "" when not loaded from a bundle
         self.fingerprint = fingerprint
@@ -65,8 +82,25 @@ class Policy:
         self.net = net.to(self.device).eval()
         self.noise_model: NoiseModel = spec.noise_model()
         self.kb = kb
+        # image policies: camera key -> frame shape and normaliser, and the encoder
+        # (ragdp.vision.ImageConditioning) that turns them and the state into the condition
+        self.images = dict(images or {})
+        if bool(self.images) != (encoder is not None) or (spec.encoder is None) != (
+                encoder is None):
+            raise ConfigError(f"policy {spec.name!r}: images {list(self.images)}, an encoder "
+                              "spec and an encoder module go together")
+        self.encoder = None if encoder is None else encoder.to(self.device).eval()
+        self._before = sum(observation.dims[k] for k in spec.encoder.before) \
+            if spec.encoder is not None else 0
+        self._image_affine = {k: tuple(torch.as_tensor(v, device=self.device).view(-1, 1, 1)
+                                       for v in (n.offset, n.scale))
+                              for k, s in self.images.items()
+                              for n in [Normalizer.from_dict(s.normalizer)]}
         # what runs the network: eager torch until use_backend picks another (ragdp.runtime)
         self.backend: Backend = EagerBackend(self.net)
+        self._plans: dict[tuple, SamplingPlan] = {}
+        self._jump_limit: float | None = None
+        self._limits: tuple[float, float] | None = None
 
     def use_backend(self, kind: str = "auto", cache_dir: str | Path | None = None,
                     **options) -> dict:
@@ -95,6 +129,7 @@ class Policy:
             "policy": self.name, "task": self.task, "model": self.noise_model.kind,
             "observation_keys": list(self.observation.keys),
             "observation_dims": dict(self.observation.dims),
+            "image_shapes": {k: list(s.shape) for k, s in self.images.items()},
             "obs_dim": self.observation.dim, "action_dim": self.action_dim,
             "n_obs_steps": self.horizons.n_obs_steps, "horizon": self.horizons.horizon,
             "n_action_steps": self.horizons.n_action_steps,
@@ -107,19 +142,41 @@ class Policy:
 
     # -- requests -----------------------------------------------------------------------------
     def plan(self, sampler: str | None = None, num_steps: int | None = None,
-             leap_ratio: float | None = None, base: str | None = None) -> SamplingPlan:
+             leap_ratio: float | None = None, base: str | None = None,
+             start_sigma: float | None = None, retrieval_k: int | None = None
+             ) -> SamplingPlan:
         d = self.spec.defaults
         sampler = sampler or d.sampler
+        partial = sampler in PARTIAL_SAMPLERS
         if sampler.startswith("ragdp"):
             if self.kb is None:
                 raise SamplingError(f"policy {self.name!r} has no knowledge base; "
                                     f"{sampler!r} needs one")
-            if leap_ratio is None:
+            if leap_ratio is None and not partial:
                 leap_ratio = d.leap_ratio
-        if num_steps is None:
+        if sampler == d.sampler:
+            start_sigma = d.start_sigma if start_sigma is None else start_sigma
+            retrieval_k = d.retrieval_k if retrieval_k is None else retrieval_k
+        if num_steps is None and not (partial and sampler != d.sampler):
             num_steps = d.num_steps if sampler in (d.sampler, "ragdp-vp", "ragdp-ve") \
                 else self.noise_model.cfg.default_steps
-        return make_plan(self.noise_model, sampler, num_steps, leap_ratio, base)
+        key = (sampler, num_steps, leap_ratio, base, start_sigma, retrieval_k)
+        plan = self._plans.get(key)
+        if plan is None:                        # plans are immutable: one per request kind
+            plan = make_plan(self.noise_model, sampler, num_steps, leap_ratio, base,
+                             start_sigma=start_sigma, retrieval_k=retrieval_k)
+            if len(self._plans) < 512:
+                self._plans[key] = plan
+        return plan
+
+    @property
+    def jump_limit(self) -> float:
+        """How far (embedded) an observation window may move between two calls and still be
+        the same episode, for warm starts (ragdp.warm)."""
+        if self._jump_limit is None:
+            self._jump_limit = jump_limit(self.kb.keys, self.kb.origins,
+                                          self.horizons.n_action_steps) if self.kb else 0.0
+        return self._jump_limit
 
     def check_obs(self, obs: np.ndarray) -> np.ndarray:
         """Validate a batch of raw observation windows (B, T_o, obs_dim)."""
@@ -137,22 +194,92 @@ class Policy:
                                    f"is {obs[b, t, i]}: NaN and infinity are not allowed")
         return obs
 
+    def check_images(self, images: Mapping[str, np.ndarray] | None,
+                     batch: int) -> torch.Tensor | None:
+        """Validate a batch of camera windows {key: (B, T_o, C, H, W)}, uint8 (scaled by
+        1 / 255) or float in [0, 1]; returns them normalised, (B, T_o, cameras, C, H, W), or None
+        for a policy without images."""
+        if not self.images:
+            if images:
+                raise ObservationError(f"images: policy {self.name!r} observes no images, got "
+                                       f"{sorted(images)}")
+            return None
+        T = self.horizons.n_obs_steps
+        if images is None:
+            raise ObservationError(f"images: required: policy {self.name!r} observes the "
+                                   f"cameras {list(self.images)}, {T} frames each")
+        unknown = sorted(set(images) - set(self.images))
+        missing = [k for k in self.images if k not in images]
+        if unknown or missing:
+            raise ObservationError(f"images: unknown {unknown}, missing {missing}; policy "
+                                   f"{self.name!r} observes the cameras {list(self.images)}")
+        frames = []
+        for key, spec in self.images.items():
+            a = np.asarray(images[key])
+            want = (batch, T, *spec.shape)
+            if a.shape != want:
+                raise ObservationError(f"images[{key!r}] must be {T} frames of C x H x W = "
+                                       f"{' x '.join(map(str, spec.shape))} (batch shape "
+                                       f"{want}), got shape {a.shape}")
+            if a.dtype == np.uint8:
+                x = torch.from_numpy(np.ascontiguousarray(a)).to(self.device).float() / 255
+            elif a.dtype.kind == "f":
+                if not (np.isfinite(a).all() and a.min() >= 0 and a.max() <= 1):
+                    raise ObservationError(f"images[{key!r}]: float frames must be in [0, 1]")
+                x = torch.as_tensor(a, dtype=torch.float32, device=self.device)
+            else:
+                raise ObservationError(f"images[{key!r}]: dtype {a.dtype} is neither uint8 nor "
+                                       "float in [0, 1]")
+            offset, scale = self._image_affine[key]
+            frames.append((x - offset) * scale)
+        return torch.stack(frames, dim=2)
+
+    @torch.inference_mode()
+    def condition(self, obs: np.ndarray,
+                  images: Mapping[str, np.ndarray] | None = None) -> torch.Tensor:
+        """The U-Net's global condition (B, cond_dim) of raw observation windows (and camera
+        windows), as `act` computes it."""
+        obs = self.check_obs(obs)
+        pixels = self.check_images(images, len(obs))
+        return self._condition(self.quat.apply(obs) if self.quat is not None else obs, pixels)
+
+    def _condition(self, obs: np.ndarray, pixels: torch.Tensor | None) -> torch.Tensor:
+        B = len(obs)
+        with np.errstate(over="ignore", invalid="ignore"):
+            normed = np.clip(self.obs_norm.normalize(obs), -OBS_CLIP, OBS_CLIP)
+        if self.encoder is None:
+            return torch.as_tensor(normed.reshape(B, -1), device=self.device)
+        # LeRobot's order per step: the `before` keys (its state), the cameras, the rest
+        normed = torch.as_tensor(normed, device=self.device)
+        k = self._before
+        rest = normed[..., k:] if k < normed.shape[-1] else None
+        return self.encoder(normed[..., :k], pixels, rest)
+
     # -- inference ----------------------------------------------------------------------------
     @torch.inference_mode()
-    def act(self, obs: np.ndarray, plan: SamplingPlan, seeds: list[int]) -> ActResult:
+    def act(self, obs: np.ndarray, plan: SamplingPlan, seeds: list[int],
+            previous: list[Previous | None] | None = None,
+            images: Mapping[str, np.ndarray] | None = None) -> ActResult:
+        """Actions for a batch of raw observation windows (B, T_o, obs_dim), every row with its
+        own seed. `previous` (warm plans): per row the session's previous call, or None.
+        `images` (image policies only): {camera key: (B, T_o, C, H, W)}, uint8 or float in
+        [0, 1]."""
         obs = self.check_obs(obs)
+        pixels = self.check_images(images, len(obs))
         if self.quat is not None:
             obs = self.quat.apply(obs)
         B = len(obs)
         if len(seeds) != B:
             raise ValueError(f"{len(seeds)} seeds for {B} observations")
         t0 = time.perf_counter()
-        retrieved, retrieval, found = None, None, None
+        retrieved, retrieval, found, keys = None, None, None, None
         starts, errors = [plan.start] * B, {}
         if plan.needs_retrieval:
-            r = self.kb.retrieve(obs, k=1)
+            r = self.kb.retrieve(obs, k=plan.retrieval_k)
+            keys = r.keys
             found = r.found[:, 0]
-            retrieved = torch.as_tensor(r.chunks[:, 0], device=self.device)
+            start = blend(r.chunks, r.distances, r.found) if plan.retrieval_k > 1 \
+                else r.chunks[:, 0]
             retrieval = [{"distance": float(r.distances[i, 0]),
                           "demo": self.kb.demo_names[r.demo[i, 0]], "step": int(r.step[i, 0])}
                          if found[i] else None for i in range(B)]
@@ -164,23 +291,92 @@ class Policy:
                                       "observation, and this leap ratio returns the retrieved "
                                       "chunk itself; use a smaller leap_ratio")
                 starts[i] = "prior"
+            easy = np.zeros(B, bool)
+            if plan.warm and previous is not None:
+                T_a = self.horizons.n_action_steps
+                for i, prev in enumerate(previous):
+                    if prev is not None and self.continues(prev, keys[i]):
+                        if plan.tiers:
+                            easy[i] = (agreement(prev.chunk, start[i], T_a)
+                                       <= self.agreement_limit
+                                       and r.distances[i, 0] <= self.distance_limit)
+                        start[i] = guess(prev.chunk, start[i], T_a)
+                        found[i], starts[i] = True, "warm"
+            retrieved = torch.as_tensor(start, device=self.device)
         t1 = time.perf_counter()
-        with np.errstate(over="ignore", invalid="ignore"):
-            cond = np.clip(self.obs_norm.normalize(obs), -OBS_CLIP, OBS_CLIP)
-        cond = torch.as_tensor(cond.reshape(B, -1), device=self.device)
+        cond = self._condition(obs, pixels)
+        found_t = None if found is None else torch.as_tensor(found)
+        if plan.tiers:                  # ragdp-auto: each row on its tier's plan
+            x = np.empty((B, self.horizons.horizon, self.action_dim), np.float32)
+            nfes = [0] * B
+            for tier, sub in zip((easy, ~easy), plan.tiers):
+                rows = np.flatnonzero(tier)
+                if len(rows):
+                    x[rows], n = self._denoise(sub, cond[rows], [seeds[i] for i in rows],
+                                               retrieved[rows], found_t[rows])
+                    for i in rows:
+                        nfes[i] = n
+        else:
+            x, n = self._denoise(plan, cond, seeds, retrieved, found_t)
+            nfes = [n] * B
+        chunks = self.action_norm.unnormalize(x)
+        t2 = time.perf_counter()
+        if keys is None:
+            keys = embed_windows(self.kb.embed, obs) if self.kb is not None else None
+        nexts = None if keys is None else [Previous(x[i], keys[i]) for i in range(B)]
+        return ActResult(actions=chunks[:, self.horizons.window.action_slice], chunks=chunks,
+                         nfe=max(nfes), retrieve_ms=(t1 - t0) * 1e3, denoise_ms=(t2 - t1) * 1e3,
+                         retrieval=retrieval, starts=starts, errors=errors, previous=nexts,
+                         nfes=nfes)
+
+    def _denoise(self, plan: SamplingPlan, cond: torch.Tensor, seeds: list[int],
+                 retrieved: torch.Tensor | None, found: torch.Tensor | None
+                 ) -> tuple[np.ndarray, int]:
         shape = (self.horizons.horizon, self.action_dim)
         noise = RowNoise(seeds, shape, device=self.device, draws=plan.noise_draws)
         net = self.backend.bind(cond)
         out = run_plan(plan, self.noise_model, self.noise_model.denoiser(net, cond), noise,
-                       retrieved, None if found is None else torch.as_tensor(found))
-        chunks = self.action_norm.unnormalize(out.x.float().cpu().numpy())
-        t2 = time.perf_counter()
-        return ActResult(actions=chunks[:, self.horizons.window.action_slice], chunks=chunks,
-                         nfe=out.nfe, retrieve_ms=(t1 - t0) * 1e3, denoise_ms=(t2 - t1) * 1e3,
-                         retrieval=retrieval, starts=starts, errors=errors)
+                       retrieved, found)
+        return out.x.float().cpu().numpy(), out.nfe
+
+    @property
+    def agreement_limit(self) -> float:
+        """ragdp-auto: how well a warm start must agree with its retrieved chunk to take one
+        step (ragdp.warm.cross_demo_limits)."""
+        return self._auto_limits()[1]
+
+    @property
+    def distance_limit(self) -> float:
+        """ragdp-auto: how close to the knowledge base a query must be to take one step."""
+        return self._auto_limits()[0]
+
+    def _auto_limits(self) -> tuple[float, float]:
+        if self._limits is None:
+            kb = self.kb
+            self._limits = cross_demo_limits(kb.keys, kb.values, kb.origins, kb.search,
+                                             self.horizons.n_action_steps)
+        return self._limits
+
+    def continues(self, previous: Previous, key: np.ndarray) -> bool:
+        """Whether a window (embedded `key`) continues the episode of `previous`."""
+        return bool(np.linalg.norm(key - previous.key) <= self.jump_limit)
+
+
+def blend(chunks: np.ndarray, distances: np.ndarray, found: np.ndarray) -> np.ndarray:
+    """The k retrieved chunks of each row (B, k, T, A) as one start chunk: their mean weighted
+    by exp(-(d - d_min)), so that a much closer neighbour dominates and equally close ones
+    average; neighbours the index did not find get no weight."""
+    d = np.where(found, distances, np.inf)
+    w = np.exp(-(d - d.min(axis=1, keepdims=True)))
+    w = np.where(found, w, 0.0)
+    w = w / np.maximum(w.sum(axis=1, keepdims=True), 1e-12)
+    return np.einsum("bk,bkta->bta", w, chunks).astype(np.float32)
 
 
 def plan_summary(plan: SamplingPlan) -> dict:
     """A resolved request as the listing shows it (contract SamplerDefaults)."""
+    partial = plan.sampler in PARTIAL_SAMPLERS
     return {"sampler": plan.sampler, "num_steps": plan.num_steps, "leap_ratio": plan.leap_ratio,
-            "base": plan.base, "nfe": plan.expected_nfe}
+            "base": plan.base, "nfe": plan.expected_nfe,
+            "start_sigma": plan.start_sigma if partial else None,
+            "retrieval_k": plan.retrieval_k if plan.needs_retrieval else None}

@@ -14,6 +14,20 @@ every row carries its own seed and, for RAGDP, its own retrieved chunk.
   r = 0 is the plain sampler, tau* = 0 returns the retrieved chunk. Valid for VP and VE models.
 - `ragdp-ve` (Algorithm 2): start at sigma_max from the retrieved chunk plus sigma_max noise and
   take n = floor((1 - r) T) coarse steps across the full T-step sigma schedule. VE models only.
+
+Beyond the paper (VE models): starts that carry information, for 1-2 network evaluations.
+
+- `ragdp-sde`: SDEdit at the right noise level: the retrieved chunk (or the distance-weighted
+  mean of the k nearest, `retrieval_k`) plus `start_sigma` noise, then `num_steps` steps of a
+  fresh Karras ramp from start_sigma down (num_steps = NFE for first-order solvers). At
+  sigma_max this is RAGDP-VE's schedule; at a few tenths the chunk survives the noise.
+- `ragdp-warm`: temporal warm start: the same schedule, starting from the previous call's
+  chunk shifted by the T_a executed steps, its missing last T_a steps taken from the retrieved
+  chunk (`ragdp.warm`). A row without a usable previous chunk (first call, reset, a jump in the
+  observation) starts like `ragdp-sde`.
+- `ragdp-auto`: adaptive compute over ragdp-warm: a row whose warm start agrees with its
+  retrieved chunk, close to the knowledge base, gets 1 step from start_sigma; any other row
+  `num_steps` steps from a higher sigma (`ragdp.policy.Policy.tier`).
 """
 
 from __future__ import annotations
@@ -48,7 +62,16 @@ BASE_SAMPLERS: dict[str, SamplerInfo] = {
 RAGDP_SAMPLERS: dict[str, frozenset[str]] = {
     "ragdp-vp": frozenset({"vp", "ve"}),
     "ragdp-ve": frozenset({"ve"}),
+    "ragdp-sde": frozenset({"ve"}),
+    "ragdp-warm": frozenset({"ve"}),
+    "ragdp-auto": frozenset({"ve"}),
 }
+# samplers that start part-way down the noise range: their defaults and their bounds
+PARTIAL_SAMPLERS = ("ragdp-sde", "ragdp-warm", "ragdp-auto")
+DEFAULT_START_SIGMA = 1.0
+DEFAULT_PARTIAL_STEPS = 1
+AUTO_HARD_STEPS, AUTO_HARD_SIGMA = 2, 2.0    # ragdp-auto's hard rows (num_steps, sigma floor)
+MAX_RETRIEVAL_K = 64
 SAMPLER_NAMES = (*BASE_SAMPLERS, *RAGDP_SAMPLERS)
 _EPS = 1e-9  # so that (1 - 0.9) * 100 counts as 10 steps, not 9
 
@@ -76,6 +99,9 @@ class SamplingPlan:
     sigmas: torch.Tensor         # the sigmas actually run (decreasing, last is 0)
     start: Literal["prior", "retrieved", "retrieved-only"]
     start_sigma: float           # sigma of the start sample's noise
+    retrieval_k: int = 1         # neighbours averaged into the start chunk
+    warm: bool = False           # start from the session's previous chunk where there is one
+    tiers: tuple = ()            # ragdp-auto: (easy plan, hard plan), chosen per row
 
     @property
     def needs_retrieval(self) -> bool:
@@ -85,6 +111,8 @@ class SamplingPlan:
     def noise_draws(self) -> int:
         """Standard-normal samples `run_plan` draws: the start, and an ancestral solver's fresh
         noise before every step but the last."""
+        if self.tiers:
+            return max(t.noise_draws for t in self.tiers)
         if self.start == "retrieved-only":
             return 0
         n = len(self.sigmas) - 1
@@ -92,6 +120,9 @@ class SamplingPlan:
 
     @property
     def expected_nfe(self) -> int:
+        """Network evaluations of a row (ragdp-auto: of its costliest tier)."""
+        if self.tiers:
+            return max(t.expected_nfe for t in self.tiers)
         n = len(self.sigmas) - 1
         if self.start == "retrieved-only":
             return 0
@@ -102,10 +133,12 @@ class SamplingPlan:
 
 def make_plan(model: NoiseModel, sampler: str, num_steps: int | None = None,
               leap_ratio: float | None = None, base: str | None = None,
-              start_noise: float | None = None) -> SamplingPlan:
+              start_noise: float | None = None, start_sigma: float | None = None,
+              retrieval_k: int | None = None) -> SamplingPlan:
     """Validate a request against `model` and resolve it. Defaults come from the model config:
     its native step count, and its default base sampler for RAGDP. `start_noise` overrides
-    RAGDP-VE's start noise scale (default sigma_max, as in Algorithm 2)."""
+    RAGDP-VE's start noise scale (default sigma_max, as in Algorithm 2). `start_sigma` and
+    `retrieval_k` belong to ragdp-sde / ragdp-warm (k also to every retrieving sampler)."""
     kind = model.kind
     if sampler not in SAMPLER_NAMES:
         raise SamplingError(f"unknown sampler {sampler!r}; known: {', '.join(SAMPLER_NAMES)}")
@@ -122,8 +155,18 @@ def make_plan(model: NoiseModel, sampler: str, num_steps: int | None = None,
             raise SamplingError(f"leap_ratio applies to ragdp samplers only, not {sampler!r}")
         if base is not None and base != sampler:
             raise SamplingError("'base' applies to ragdp samplers only")
+        if start_sigma is not None or retrieval_k not in (None, 1):
+            raise SamplingError(f"start_sigma and retrieval_k do not apply to {sampler!r}")
         sigmas = model.schedule(T)
         return SamplingPlan(sampler, sampler, T, 0.0, sigmas, "prior", float(sigmas[0]))
+
+    k = 1 if retrieval_k is None else int(retrieval_k)
+    if not 1 <= k <= MAX_RETRIEVAL_K:
+        raise SamplingError(f"retrieval_k must be in [1, {MAX_RETRIEVAL_K}], got {retrieval_k}")
+    if sampler in PARTIAL_SAMPLERS:
+        return _partial_plan(model, sampler, num_steps, leap_ratio, base, start_sigma, k)
+    if start_sigma is not None:
+        raise SamplingError(f"start_sigma applies to {' and '.join(PARTIAL_SAMPLERS)} only")
 
     r = 0.0 if leap_ratio is None else float(leap_ratio)
     if not (0.0 <= r < 1.0) or math.isnan(r):
@@ -143,15 +186,44 @@ def make_plan(model: NoiseModel, sampler: str, num_steps: int | None = None,
             start = "retrieved-only"
         else:
             start = "prior" if start_index == 0 else "retrieved"
-        return SamplingPlan(sampler, base, T, r, sigmas, start, float(sigmas[0]))
+        return SamplingPlan(sampler, base, T, r, sigmas, start, float(sigmas[0]), k)
 
     # ragdp-ve: n coarse steps spread over the full schedule, always from sigma_max
     if n == 0:
-        return SamplingPlan(sampler, base, T, r, full[-1:], "retrieved-only", 0.0)
+        return SamplingPlan(sampler, base, T, r, full[-1:], "retrieved-only", 0.0, k)
     idx = torch.round(torch.linspace(0, T, n + 1, dtype=torch.float64)).long()
     sigmas = full[idx]
     scale = float(sigmas[0]) if start_noise is None else float(start_noise)
-    return SamplingPlan(sampler, base, T, r, sigmas, "retrieved", scale)
+    return SamplingPlan(sampler, base, T, r, sigmas, "retrieved", scale, k)
+
+
+def _partial_plan(model: NoiseModel, sampler: str, num_steps: int | None,
+                  leap_ratio: float | None, base: str | None, start_sigma: float | None,
+                  k: int) -> SamplingPlan:
+    """ragdp-sde / ragdp-warm: `num_steps` steps of a Karras ramp from start_sigma down."""
+    if leap_ratio not in (None, 0, 0.0):
+        raise SamplingError(f"{sampler!r} starts at start_sigma, not at a leap ratio")
+    auto = sampler == "ragdp-auto"
+    n = (AUTO_HARD_STEPS if auto else DEFAULT_PARTIAL_STEPS) if num_steps is None \
+        else int(num_steps)
+    s = DEFAULT_START_SIGMA if start_sigma is None else float(start_sigma)
+    hi = model.cfg.sigma_max
+    if not (model.cfg.sigma_min < s <= hi) or math.isnan(s):
+        raise SamplingError(f"start_sigma must be in ({model.cfg.sigma_min}, {hi}], got "
+                            f"{start_sigma}")
+    base = base or model.cfg.default_sampler
+    if base not in BASE_SAMPLERS or "ve" not in BASE_SAMPLERS[base].models:
+        raise SamplingError(f"base sampler {base!r} is not valid for {sampler!r}; valid: "
+                            f"{', '.join(b for b, i in BASE_SAMPLERS.items() if 've' in i.models)}")
+    if auto:
+        easy = _partial_plan(model, "ragdp-warm", 1, None, base, s, k)
+        hard = _partial_plan(model, "ragdp-warm", n, None, base,
+                             min(hi, max(s, AUTO_HARD_SIGMA)), k)
+        return SamplingPlan(sampler, base, n, 0.0, hard.sigmas, "retrieved", s, k, warm=True,
+                            tiers=(easy, hard))
+    sigmas = model.schedule_from(n, s)
+    return SamplingPlan(sampler, base, n, 0.0, sigmas, "retrieved", s, k,
+                        warm=sampler == "ragdp-warm")
 
 
 class RowNoise:

@@ -12,8 +12,9 @@ The conditioning of one observation step is [state, the features of every camera
 state], flattened over the n_obs_steps steps, as LeRobot's `_prepare_global_conditioning`.
 Module and parameter names follow LeRobot's state dict (`rgb_encoder.backbone.4.0.conv1.weight`
 ...), so its weights load as they are. torchvision is not used (its registry wheels do not load
-beside the project's CPU torch). Serving image policies also needs image observations in the
-bundle, the policy and the wire format, which do not exist yet.
+beside the project's CPU torch). In a bundle the encoder is a policy's `encoder`
+(ragdp.config.EncoderSpec, built by `conditioning`), its weights under `encoder.` in the policy's
+safetensors; `Policy.act` runs it on the request's image windows.
 """
 
 from __future__ import annotations
@@ -24,6 +25,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+from .config import EncoderSpec
 
 STAGES = ((64, 1), (128, 2), (256, 2), (512, 2))   # ResNet-18: channels, first stride; 2 blocks
 
@@ -134,6 +137,7 @@ class ImageConditioning(nn.Module):
 
     def __init__(self, cfg: EncoderConfig, num_cameras: int, separate_encoders: bool):
         super().__init__()
+        self.cfg = cfg
         self.num_cameras, self.separate = num_cameras, separate_encoders
         self.rgb_encoder = nn.ModuleList([RgbEncoder(cfg) for _ in range(num_cameras)]) \
             if separate_encoders else RgbEncoder(cfg)
@@ -154,6 +158,14 @@ class ImageConditioning(nn.Module):
         if env_state is not None:
             parts.append(env_state)
         return torch.cat(parts, dim=-1).flatten(start_dim=1)
+
+
+def conditioning(spec: EncoderSpec, image_shape: tuple[int, int, int]) -> ImageConditioning:
+    """The (untrained) conditioning module a bundle's encoder spec describes."""
+    cfg = EncoderConfig(image_shape=tuple(image_shape), resize_shape=spec.resize_shape,
+                        crop_shape=spec.crop_shape, group_norm=spec.group_norm,
+                        num_keypoints=spec.num_keypoints)
+    return ImageConditioning(cfg, len(spec.cameras), spec.separate_encoders)
 
 
 def conditioning_from_lerobot_config(config: dict) -> ImageConditioning:

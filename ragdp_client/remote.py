@@ -10,6 +10,7 @@ policy of the task that offers the asked `sampler`; only a real ambiguity is an 
 
 from __future__ import annotations
 
+import uuid
 from collections.abc import Mapping
 from typing import Any
 
@@ -67,33 +68,47 @@ class RemotePolicy:
     def __init__(self, server: str = "http://127.0.0.1:8000", *, task: str | None = None,
                  policy: str | None = None, sampler: str | None = None,
                  num_steps: int | None = None, leap_ratio: float | None = None,
-                 base: str | None = None, api_key: str | None = None, timeout_s: float = 30.0,
-                 retry: RetryPolicy = RetryPolicy(), transport: Transport | None = None):
+                 base: str | None = None, start_sigma: float | None = None,
+                 retrieval_k: int | None = None, api_key: str | None = None,
+                 timeout_s: float = 30.0, retry: RetryPolicy = RetryPolicy(),
+                 transport: Transport | None = None):
         self.transport = transport or connect(server, api_key, timeout_s, retry)
         self.info = select_policy(self.transport.policies(), task, policy, sampler)
         self.settings = {"sampler": sampler, "num_steps": num_steps, "leap_ratio": leap_ratio,
-                         "base": base}
+                         "base": base, "start_sigma": start_sigma, "retrieval_k": retrieval_k}
         self.last: ActResponse | None = None
+        self.reset()
+
+    def reset(self) -> None:
+        """A new episode: a fresh warm-start session (ragdp-warm), reset at the next call."""
+        self.session, self._reset = f"robot-{uuid.uuid4().hex}", True
 
     @property
     def name(self) -> str:
         return self.info.name
 
     def request(self, observation: Any, seed: int | None = None,
-                return_chunk: bool = False) -> ActResponse:
-        """One call; the whole response (actions, nfe, timing, retrieval, ...)."""
+                return_chunk: bool = False, images: Mapping[str, Any] | None = None
+                ) -> ActResponse:
+        """One call; the whole response (actions, nfe, timing, retrieval, ...). `images` (image
+        policies, `info.image_shapes`): per camera its last T_o frames, a uint8 array
+        (T_o, C, H, W); over HTTP a frame may also be a base64 PNG / JPEG string."""
         if isinstance(observation, Mapping):
             obs: Any = {k: np.asarray(v, dtype=np.float32) for k, v in observation.items()}
         else:
             obs = np.asarray(observation, dtype=np.float32)
         req = ActRequest(observation=obs, policy=self.info.name, seed=seed,
-                         return_chunk=return_chunk, **self.settings)
+                         return_chunk=return_chunk, session=self.session, reset=self._reset,
+                         images=dict(images) if images else None, **self.settings)
         self.last = self.transport.act(req)
+        self._reset = False
         return self.last
 
-    def act(self, observation: Any, seed: int | None = None) -> np.ndarray:
-        """The next T_a actions (float32, T_a x action_dim) for the last T_o observations."""
-        return self.request(observation, seed).actions
+    def act(self, observation: Any, seed: int | None = None,
+            images: Mapping[str, Any] | None = None) -> np.ndarray:
+        """The next T_a actions (float32, T_a x action_dim) for the last T_o observations (and
+        camera frames)."""
+        return self.request(observation, seed, images=images).actions
 
     def close(self) -> None:
         self.transport.close()

@@ -9,6 +9,8 @@ from pathlib import Path
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
+from proto.contract import MAX_IMAGE_BYTES, MAX_IMAGE_PIXELS
+
 ROOT = Path(__file__).resolve().parents[1]
 # The shipped default bundle, served when no bundle is named.
 DEFAULT_BUNDLE = ROOT / "models" / "square_ph"
@@ -39,12 +41,17 @@ class Settings(BaseModel):
     grpc_port: int = Field(50051, ge=0, le=65535)
     api_key: str | None = None
     max_batch: int = Field(16, ge=1, le=1024)        # requests merged into one forward pass
-    max_wait_ms: float = Field(2.0, ge=0, le=1000)   # how long the oldest request waits for company
+    max_wait_ms: float = Field(5.0, ge=0, le=1000)   # longest wait for expected company
     queue_size: int = Field(64, ge=1)                # waiting requests before 503
     workers: int = Field(1, ge=1, le=64)             # inference threads
     torch_threads: int = Field(1, ge=1, le=256)      # intra-op threads (1: fastest here)
     max_body_bytes: int = Field(1 << 20, ge=1024)    # HTTP body and gRPC message limit
     max_nfe: int = Field(200, ge=1)                  # network evaluations one request may cost
+    # image policies: pixels (H x W) of one camera frame, bytes of one base64 PNG / JPEG frame
+    max_image_pixels: int = Field(MAX_IMAGE_PIXELS, ge=1)
+    max_image_bytes: int = Field(MAX_IMAGE_BYTES, ge=1)
+    max_sessions: int = Field(4096, ge=1)            # warm-start sessions kept (LRU)
+    session_ttl_s: float = Field(60.0, gt=0)         # a session unused this long is forgotten
     # HTTP connection limits: a client that sends nothing, or headers or a body too slowly,
     # is disconnected (slowloris); an idle kept-alive connection is closed
     header_timeout_s: float = Field(10.0, gt=0)
@@ -125,7 +132,7 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--http-port", type=int, help="HTTP port (default 8000; 0 = any free)")
     ap.add_argument("--grpc-port", type=int, help="gRPC port (default 50051; 0 = any free)")
     ap.add_argument("--max-batch", type=int, help="max requests per batch (default 16)")
-    ap.add_argument("--max-wait-ms", type=float, help="max batching wait (default 2 ms)")
+    ap.add_argument("--max-wait-ms", type=float, help="max batching wait (default 5 ms)")
     ap.add_argument("--queue-size", type=int, help="max waiting requests (default 64)")
     ap.add_argument("--workers", type=int, help="inference threads (default 1)")
     ap.add_argument("--torch-threads", type=int, help="torch intra-op threads (default 1)")

@@ -26,13 +26,30 @@ SERVICE_NAME = pb.DESCRIPTOR.services_by_name["PolicyService"].full_name
 OPEN_SERVICES = (health.SERVICE_NAME,)
 
 
+INHERITED = ("policy", "sampler", "num_steps", "leap_ratio", "base", "start_sigma",
+             "retrieval_k", "session")
+
+
 def inherit(first: ActRequest, req: ActRequest, index: int) -> ActRequest:
     """A StreamAct request's unset fields from the session's first request."""
-    fields = {f: getattr(first, f) for f in ("policy", "sampler", "num_steps", "leap_ratio",
-                                             "base") if getattr(req, f) is None}
+    fields = {f: getattr(first, f) for f in INHERITED if getattr(req, f) is None}
     if req.seed is None and first.seed is not None:
         fields["seed"] = (first.seed + index) % SEED_LIMIT
     return dataclasses.replace(req, **fields)
+
+
+def stream_session(req: ActRequest) -> ActRequest:
+    """The first request of a StreamAct: the stream is a warm-start session of its own (a new
+    episode), unless the request names one."""
+    if req.session is not None:
+        return req
+    return dataclasses.replace(req, session=f"stream-{new_request_id()}", reset=True)
+
+
+def _caller(context) -> str | None:
+    md = {k.lower(): v for k, v in (context.invocation_metadata() or ())}
+    given = md.get("x-api-key") or md.get("authorization")
+    return given if isinstance(given, str) else None
 
 
 def _metadata_id(context) -> str:
@@ -54,7 +71,7 @@ class PolicyServicer(pb_grpc.PolicyServiceServicer):
         await context.abort(grpc.StatusCode[code.grpc_name], message)
 
     async def _act(self, msg: pb.ActRequest, context, first: ActRequest | None = None,
-                   index: int = 0) -> tuple[ActRequest, pb.ActResponse]:
+                   index: int = 0, stream: bool = False) -> tuple[ActRequest, pb.ActResponse]:
         rid = _metadata_id(context)
         req = None
         try:
@@ -65,7 +82,10 @@ class PolicyServicer(pb_grpc.PolicyServiceServicer):
                 raise ServiceError(Code.INVALID_ARGUMENT, str(e)) from None
             if first is not None:
                 req = inherit(first, req, index)
-            out = await self.service.act(req, "grpc", rid, context.time_remaining())
+            elif stream:
+                req = stream_session(req)
+            out = await self.service.act(req, "grpc", rid, context.time_remaining(),
+                                         caller=_caller(context))
             return req, to_message(out)
         except ServiceError as e:
             await self._abort(context, e.code, e.message, rid)
@@ -86,8 +106,8 @@ class PolicyServicer(pb_grpc.PolicyServiceServicer):
         first: ActRequest | None = None
         index = 0
         async for msg in request_iterator:
-            req, reply = await self._act(msg, context, first, index)
-            first = first or req
+            req, reply = await self._act(msg, context, first, index, stream=True)
+            first = first or dataclasses.replace(req, reset=False)
             yield reply
             index += 1
 

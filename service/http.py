@@ -232,8 +232,11 @@ def create_app(service: PolicyService) -> FastAPI:
             raise
         if req.timeout_ms is not None:
             timeout_ms = req.timeout_ms
+        caller = None
+        if service.settings.api_key:
+            caller = request.headers.get("x-api-key") or request.headers.get("authorization")
         work = asyncio.ensure_future(service.act(
-            req, "http", rid, None if timeout_ms is None else timeout_ms / 1e3))
+            req, "http", rid, None if timeout_ms is None else timeout_ms / 1e3, caller))
         gone = asyncio.ensure_future(_client_gone(request.receive))
         try:
             await asyncio.wait({work, gone}, return_when=asyncio.FIRST_COMPLETED)

@@ -81,8 +81,10 @@ def warm_up(entry: Entry) -> float:
     Returns its time in ms."""
     p = entry.policy
     obs = np.zeros((1, p.horizons.n_obs_steps, p.observation.dim), np.float32)
+    images = {k: np.zeros((1, p.horizons.n_obs_steps, *s.shape), np.uint8)
+              for k, s in p.images.items()} or None
     t = time.perf_counter()
-    p.act(obs, p.plan(), [0])
+    p.act(obs, p.plan(), [0], images=images)
     return (time.perf_counter() - t) * 1e3
 
 

@@ -1,6 +1,6 @@
 """The one request-validation path: a contract `ActRequest` (decoded by either transport)
-becomes a validated `Job` (policy, sampling plan, observation window, seed), or a
-`ServiceError` (INVALID_ARGUMENT) whose message says what is wrong and where."""
+becomes a validated `Job` (policy, sampling plan, observation window, camera windows, seed),
+or a `ServiceError` (INVALID_ARGUMENT) whose message says what is wrong and where."""
 
 from __future__ import annotations
 
@@ -16,9 +16,12 @@ import numpy as np
 from proto.contract import SEED_LIMIT, ActRequest
 from ragdp.policy import ObservationError, Policy
 from ragdp.sampling import SamplingError, SamplingPlan
+from ragdp.warm import Previous
 
 from .errors import invalid
+from .images import ImageLimits, image_windows
 from .registry import Entry, Registry
+from .sessions import MAX_SESSION_ID
 
 DRAWN_SEED_LIMIT = 1 << 32      # drawn seeds stay exact in JSON clients (doubles)
 
@@ -33,12 +36,25 @@ class Job:
     deadline: float | None              # time.monotonic() after which a queued job is dropped
     request_id: str = ""
     arrived: float = field(default_factory=time.monotonic)
+    session: str | None = None          # warm plans: the robot's session id
+    reset: bool = False                 # a new episode in that session
+    previous: Previous | None = None    # warm plans: the session's last chunk (set by the service)
+    images: dict[str, np.ndarray] | None = None   # image policies: camera -> (T_o, C, H, W) uint8
 
     @property
     def key(self) -> tuple:
         """Jobs with equal keys may share a batch."""
         p = self.plan
-        return (self.entry.name, p.sampler, p.base, p.num_steps, p.leap_ratio)
+        return (self.entry.name, p.sampler, p.base, p.num_steps, p.leap_ratio, p.start_sigma,
+                p.retrieval_k)
+
+    @staticmethod
+    def stack_images(jobs: list[Job]) -> dict[str, np.ndarray] | None:
+        """A batch's camera windows for Policy.act: per camera (B, T_o, C, H, W); None for a
+        policy without images (the jobs of a batch share their policy)."""
+        if jobs[0].images is None:
+            return None
+        return {k: np.stack([j.images[k] for j in jobs]) for k in jobs[0].images}
 
 
 def resolve_entry(registry: Registry, name: str | None) -> Entry:
@@ -105,21 +121,28 @@ def _nonempty(name: str, value: str | None) -> None:
 
 def prepare(registry: Registry, req: ActRequest, timeout_s: float | None = None,
             max_nfe: int | None = None, request_id: str = "",
-            now: float | None = None) -> Job:
-    """Validate `req`; `timeout_s` is the transport's deadline (relative to arrival)."""
-    for name in ("policy", "sampler", "base"):
+            now: float | None = None, limits: ImageLimits = ImageLimits()) -> Job:
+    """Validate `req`; `timeout_s` is the transport's deadline (relative to arrival), `limits`
+    the server's image limits (ImageLimits.of(settings))."""
+    for name in ("policy", "sampler", "base", "session"):
         _nonempty(name, getattr(req, name))
     entry = resolve_entry(registry, req.policy)
     if req.leap_ratio is not None and not math.isfinite(req.leap_ratio):
         raise invalid(f"leap_ratio must be in [0, 1), got {req.leap_ratio}")
+    if req.start_sigma is not None and not math.isfinite(req.start_sigma):
+        raise invalid(f"start_sigma must be a positive number, got {req.start_sigma}")
+    if req.session is not None and len(req.session) > MAX_SESSION_ID:
+        raise invalid(f"session: at most {MAX_SESSION_ID} characters")
     try:
-        plan = entry.policy.plan(req.sampler, req.num_steps, req.leap_ratio, req.base)
+        plan = entry.policy.plan(req.sampler, req.num_steps, req.leap_ratio, req.base,
+                                 req.start_sigma, req.retrieval_k)
     except SamplingError as e:
         raise invalid(f"policy {entry.name!r}: {e}") from None
     if max_nfe is not None and plan.expected_nfe > max_nfe:
         raise invalid(f"this request costs {plan.expected_nfe} network evaluations, over the "
                       f"server's cap of {max_nfe} (RAGDP_MAX_NFE); use fewer num_steps")
     obs = observation_window(entry.policy, req.observation)
+    images = image_windows(entry.policy, req.images, limits)
     if req.seed is None:
         seed = secrets.randbelow(DRAWN_SEED_LIMIT)
     elif not 0 <= req.seed < SEED_LIMIT:
@@ -133,4 +156,4 @@ def prepare(registry: Registry, req: ActRequest, timeout_s: float | None = None,
             raise invalid(f"timeout must be a positive number, got {timeout_s}")
         deadline = now + timeout_s
     return Job(entry, plan, obs, seed, bool(req.return_chunk), deadline, request_id,
-               arrived=now)
+               arrived=now, session=req.session, reset=bool(req.reset), images=images)

@@ -2,9 +2,14 @@
 merge concurrent requests sharing (policy, plan) into one batch.
 
 - `submit` never blocks: a full queue raises RESOURCE_EXHAUSTED at once.
-- A worker takes the oldest waiting job and waits up to `max_wait_s` (counted from that job's
-  arrival) for up to `max_batch` jobs with the same key, then runs them as one `Policy.act`.
-  Every row keeps its own seed, so a request's result does not depend on its batch.
+- A worker takes the oldest waiting job and the jobs with the same key, up to `max_batch`.
+  It waits for more only when the key's recent concurrency says more are coming: the most
+  requests of that key in flight at once (queued or running) in the last second or two. Then
+  it waits up to `max_wait_s` (from when it became free, or from the oldest job's arrival if
+  later) for that many. One client alone is never kept waiting for company that cannot come;
+  16 closed-loop clients, whose requests return a few ms apart after each batch, fill their
+  batches instead of splitting them. Every row keeps its own seed, so a request's result does
+  not depend on its batch.
 - Jobs whose deadline passed while queued are dropped with DEADLINE_EXCEEDED, and cancelled
   jobs (the client went away) are dropped without being computed. A job that started before
   its deadline runs to the end and is answered.
@@ -27,6 +32,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ragdp.warm import Previous
+
 from .errors import Code, ServiceError
 from .requests import Job
 
@@ -39,7 +46,8 @@ class JobResult:
     chunk: np.ndarray            # (T_p, A)
     nfe: int
     retrieval: dict | None       # {distance, demo, step} of this row
-    start: str                   # prior, retrieved, retrieved-only
+    start: str                   # prior, retrieved, retrieved-only, warm
+    previous: Previous | None    # what this row's next call can warm-start from
     queue_ms: float              # arrival -> batch start
     retrieve_ms: float           # of the whole batch
     denoise_ms: float            # of the whole batch
@@ -68,6 +76,8 @@ class Runtime:
         self.max_batch, self.max_wait_s, self.queue_size = max_batch, max_wait_s, queue_size
         self.hooks = hooks or RuntimeHooks()
         self._pending: deque[_Queued] = deque()
+        self._inflight: dict[tuple, int] = {}           # per key: submitted, not yet answered
+        self._peaks: dict[tuple, list] = {}             # per key: [window start, peak, last peak]
         self._cond = threading.Condition()
         self._closing = False
         self._thread_init = thread_init
@@ -118,10 +128,37 @@ class Runtime:
                                    f"the server is at capacity ({self.queue_size} requests "
                                    f"waiting); retry later")
             self._pending.append(item)
+            key = job.key
+            self._inflight[key] = n = self._inflight.get(key, 0) + 1
+            self._note_peak(key, n)
             self.hooks.queue_depth(len(self._pending))
             self._cond.notify_all()
-        fut.add_done_callback(lambda f: self._forget(item) if f.cancelled() else None)
+        fut.add_done_callback(lambda f: self._done(item, f))
         return fut
+
+    # -- how much company to expect -----------------------------------------------------------
+    PEAK_WINDOW_S = 1.0
+
+    def _note_peak(self, key: tuple, n: int) -> None:
+        now = time.monotonic()
+        w = self._peaks.setdefault(key, [now, 0, 0])
+        if now - w[0] > self.PEAK_WINDOW_S:
+            w[:] = [now, 0, w[1] if now - w[0] <= 2 * self.PEAK_WINDOW_S else 0]
+        w[1] = max(w[1], n)
+
+    def expected(self, key: tuple) -> int:
+        """Requests of `key` to expect in one batch: the most in flight at once lately."""
+        w = self._peaks.get(key)
+        if w is None or time.monotonic() - w[0] > 2 * self.PEAK_WINDOW_S:
+            return 1
+        return max(1, min(self.max_batch, max(w[1], w[2])))
+
+    def _done(self, item: _Queued, fut: Future) -> None:
+        with self._cond:
+            key = item.job.key
+            self._inflight[key] = max(0, self._inflight.get(key, 1) - 1)
+        if fut.cancelled():
+            self._forget(item)
 
     def _forget(self, item: _Queued) -> None:
         """A cancelled job leaves the queue at once, freeing its slot."""
@@ -136,17 +173,20 @@ class Runtime:
 
     # -- the worker ---------------------------------------------------------------------------
     def _next_batch(self) -> list[_Queued] | None:
+        free = time.monotonic()                  # this worker is free from now
         with self._cond:
             while True:
                 if not self._pending:
                     if self._closing:
                         return None
                     self._cond.wait()
+                    free = time.monotonic()
                     continue
                 head = self._pending[0]
                 same = [q for q in self._pending if q.job.key == head.job.key]
-                wait = head.job.arrived + self.max_wait_s - time.monotonic()
-                if len(same) >= self.max_batch or wait <= 0 or self._closing:
+                want = self.expected(head.job.key)
+                wait = max(head.job.arrived, free) + self.max_wait_s - time.monotonic()
+                if len(same) >= want or wait <= 0 or self._closing:
                     batch = same[:self.max_batch]
                     for q in batch:
                         self._pending.remove(q)
@@ -183,7 +223,9 @@ class Runtime:
         entry, plan = jobs[0].entry, jobs[0].plan
         t = time.perf_counter()
         try:
-            res = entry.policy.act(np.stack([j.obs for j in jobs]), plan, [j.seed for j in jobs])
+            res = entry.policy.act(np.stack([j.obs for j in jobs]), plan, [j.seed for j in jobs],
+                                   previous=[j.previous for j in jobs] if plan.warm else None,
+                                   images=Job.stack_images(jobs))
         except Exception as e:
             ids = ", ".join(j.request_id for j in jobs)
             log.exception("inference failed for %s (batch of %d: %s)", entry.name, len(jobs),
@@ -209,7 +251,9 @@ class Runtime:
                                    f"execute"))
                 continue
             q.future.set_result(JobResult(
-                actions=res.actions[i], chunk=res.chunks[i], nfe=res.nfe,
+                actions=res.actions[i], chunk=res.chunks[i],
+                nfe=res.nfes[i] if res.nfes else res.nfe,
                 retrieval=None if res.retrieval is None else res.retrieval[i],
-                start=res.starts[i], queue_ms=(start - q.job.arrived) * 1e3,
+                start=res.starts[i], previous=res.previous[i] if res.previous else None,
+                queue_ms=(start - q.job.arrived) * 1e3,
                 retrieve_ms=res.retrieve_ms, denoise_ms=res.denoise_ms, batch_size=len(jobs)))

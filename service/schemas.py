@@ -45,9 +45,11 @@ def model_for(cls: type, transport: str = "http") -> type[BaseModel]:
             continue
         required = f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
         bounds = {js: f.metadata[k] for k, js in BOUNDS.items() if k in f.metadata}
-        default = ... if required else f.default
+        default = {"default_factory": f.default_factory} \
+            if f.default_factory is not dataclasses.MISSING else \
+            {"default": ... if required else f.default}
         fields[f.name] = (_map_type(hints[f.name], transport),
-                          Field(default, description=f.metadata.get("doc"),
+                          Field(**default, description=f.metadata.get("doc"),
                                 json_schema_extra=bounds or None))
     return create_model(cls.__name__, __config__=ConfigDict(strict=True, extra="forbid"),
                         **fields)

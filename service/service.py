@@ -27,6 +27,7 @@ from .metrics import Metrics
 from .registry import Loader, Registry, bundle_loader, warm_up
 from .requests import prepare
 from .runtime import Runtime
+from .sessions import SessionStore
 
 log = logging.getLogger("service")
 
@@ -61,6 +62,7 @@ class PolicyService:
         self.runtime = Runtime(settings.max_batch, settings.max_wait_ms / 1e3,
                                settings.queue_size, settings.workers, hooks=self.metrics,
                                thread_init=lambda: set_threads(settings.torch_threads))
+        self.sessions = SessionStore(settings.max_sessions, settings.session_ttl_s)
         self.state = "loading"           # loading -> ready | failed; -> stopping
         self.error: str | None = None
         self._ready_listeners: list[Callable[[bool], object]] = []
@@ -100,7 +102,9 @@ class PolicyService:
         if not entries:
             raise RuntimeError("no policies to serve")
         s = self.settings
-        buckets = tuple(b for b in (1, 2, 4, 8, 16, 32, 64) if b < s.max_batch) + (s.max_batch,)
+        # static-shape engines (OpenVINO) compile one model per bucket, ~50-70 MB each here:
+        # every 4x, so that two bundles' four policies stay within 1 GiB
+        buckets = tuple(b for b in (1, 4, 16, 64, 256) if b < s.max_batch) + (s.max_batch,)
         cache = writable_cache(s.cache_path) if s.backend != "eager" else None
         for e in entries:
             if s.backend != "eager":
@@ -135,8 +139,9 @@ class PolicyService:
         self.metrics.request(*self._labels(req), transport, code.label)
 
     async def act(self, req: ActRequest, transport: str, request_id: str | None = None,
-                  timeout_s: float | None = None) -> ActResponse:
-        """Run one request. `timeout_s`: the transport's deadline, relative to now. Raises
+                  timeout_s: float | None = None, caller: str | None = None) -> ActResponse:
+        """Run one request. `timeout_s`: the transport's deadline, relative to now; `caller`:
+        who is asking (the API key, when the server has keys), so sessions stay apart. Raises
         ServiceError only."""
         t0 = time.perf_counter()
         rid = request_id or new_request_id()
@@ -148,8 +153,16 @@ class PolicyService:
                                    + (f" ({self.error})" if self.error else ""))
             job = prepare(self.registry, req, timeout_s, self.settings.max_nfe, rid)
             labels = (job.entry.name, job.plan.sampler)
+            session = None if job.session is None else \
+                SessionStore.key(job.session, job.entry.name, caller)
+            if session is not None and job.plan.warm:
+                if job.reset:
+                    self.sessions.drop(session)
+                job.previous = self.sessions.get(session)
             fut = self.runtime.submit(job)
             res = await self._result(fut, job.deadline)
+            if session is not None and res.previous is not None:
+                self.sessions.put(session, res.previous)
         except ServiceError as e:
             self.metrics.request(*(labels or self._labels(req)), transport, e.code.label)
             raise

@@ -258,7 +258,7 @@ def test_auto_picks_per_bucket_and_stores_its_table(policies, tmp_path):
     assert auto.kind == "auto" and sorted(auto.table) == list(buckets)
     assert set(auto.table.values()) <= set(auto.engines) <= {"openvino", "onnxruntime",
                                                              "torch", "eager"}
-    assert not d["from_cache"] and set(d["median_ms"]) == {"1", "4", "16"}
+    assert not d["from_cache"] and set(d["best_ms"]) == {"1", "4", "16"}
     for kind in ("onnxruntime", "openvino"):
         if importlib.util.find_spec(kind) is None:
             assert kind in d["skipped"]

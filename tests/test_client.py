@@ -292,3 +292,25 @@ def test_sweep_runs_a_custom_grid_resumes_and_writes_table_and_plots(server, tmp
         r = subprocess.run(changed, cwd=ROOT, capture_output=True, text=True, timeout=600)
         assert r.returncode == 2 and "another configuration" in r.stderr and words in r.stderr
     assert json.loads(fast.read_text()) == recorded
+
+
+def test_only_task_runs_the_bundles_declared_default(tiny_bundle, tmp_path):
+    """`python -m client.rollout --task square_ph` needs no --policy when the bundle declares
+    its default (the shipped ones do: EDM with RAGDP-VE)."""
+    import shutil
+    bundle = tmp_path / "with-default"
+    shutil.copytree(tiny_bundle, bundle)
+    subprocess.run([sys.executable, "-m", "ragdp.bundle", "defaults", str(bundle), "--policy",
+                    "edm", "--sampler", "ragdp-ve", "--leap-ratio", "0.875", "--make-default"],
+                   cwd=ROOT, check=True, capture_output=True, timeout=120)
+    srv = ServerProcess(bundle)
+    try:
+        out = tmp_path / "d.json"
+        r = rollout("--task", "square_ph", "--server", srv.http, "--episodes", 1,
+                    "--num-envs", 1, "--horizon", 8, "--out", out, check=False)
+        assert r.returncode == 0, r.stderr
+        s = json.loads(out.read_text())
+        assert (s["policy"], s["sampler"], s["leap_ratio"], s["nfe_per_call"]) == \
+            ("square_ph-edm", "ragdp-ve", 0.875, 5.0)
+    finally:
+        srv.kill()

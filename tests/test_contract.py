@@ -43,6 +43,14 @@ def _check_kind(kind, fd, where: str) -> None:
         assert fd.type in SCALARS[kind.inner], f"{where}: {kind.inner} vs proto type {fd.type}"
     elif kind.name == "matrix":
         assert fd.message_type.name == "Tensor", where
+    elif kind.name == "image":
+        assert fd.message_type.name == "Tensor8", where
+        assert [(f.name, f.type) for f in fd.message_type.fields] == \
+            [("shape", FD.TYPE_INT64), ("data", FD.TYPE_BYTES)], where
+    elif kind.name == "list":             # a map's list values: a message with one repeated field
+        (only,) = fd.message_type.fields
+        assert _is_repeated(only), where
+        _check_kind(kind.inner, only, where)
     elif kind.name == "message":
         assert fd.message_type.name == next(n for n, dc in c.MESSAGES.items()
                                             if dc is kind.inner), where
@@ -149,6 +157,58 @@ def test_both_encodings_round_trip_to_equal_objects():
                         c.ActResponse).retrieval is None
     with pytest.raises(WireError, match="observation: required"):
         from_message(pb.ActRequest(), c.ActRequest)
+
+
+def test_image_windows_round_trip_on_both_encodings():
+    """uint8 (T_o, C, H, W) windows: gRPC Tensor8 bytes, JSON nested integers; base64 frames
+    stay strings over JSON and are refused by the gRPC encoder (the client has no Pillow)."""
+    import json
+    rng = np.random.default_rng(1)
+    win = rng.integers(0, 256, (2, 3, 4, 5), dtype=np.uint8)
+    req = c.ActRequest(observation=np.zeros((2, 3), np.float32), images={"cam": win}, seed=1)
+    msg = to_message(req)
+    assert msg.images["cam"].data == win.tobytes() and list(msg.images["cam"].shape) == \
+        [2, 3, 4, 5]
+    back = from_message(msg, c.ActRequest).images["cam"]
+    assert back.dtype == np.uint8 and np.array_equal(back, win)
+    body = json.loads(json.dumps(to_json(req, drop_unset=True)))
+    assert body["images"]["cam"] == win.tolist()
+    assert np.array_equal(from_json(body, c.ActRequest).images["cam"], win)
+    # frames given one by one, as int lists: the same tensor
+    listed = c.ActRequest(observation=req.observation, images={"cam": [f.tolist() for f in win]})
+    assert to_message(listed).images["cam"] == msg.images["cam"]
+    assert from_message(to_message(c.ActRequest(observation=req.observation)),
+                        c.ActRequest).images is None
+    png = c.ActRequest(observation=req.observation, images={"cam": ["iVBORw0K", win[1]]})
+    assert to_json(png)["images"]["cam"] == ["iVBORw0K", win[1].tolist()]
+    with pytest.raises(WireError, match="HTTP only"):
+        to_message(png)
+    for bad, words in [(win.astype(np.float32) / 255, "uint8"), (win[0], r"\(T_o, C, H, W\)"),
+                       (win.astype(np.int32) + 200, r"in \[0, 255\]")]:
+        with pytest.raises(WireError, match=words):
+            to_message(c.ActRequest(observation=req.observation, images={"cam": bad}))
+    for shape, data, words in (([2, 3, 4], b"", r"\(T_o, C, H, W\)"),
+                               ([2, 3, 4, 5], b"\0" * 10, "needs 120 bytes")):
+        m = pb.ActRequest(flat=pb.Tensor(shape=[1, 1], data=[0.0]))
+        m.images["cam"].CopyFrom(pb.Tensor8(shape=shape, data=data))
+        with pytest.raises(WireError, match=words):
+            from_message(m, c.ActRequest)
+
+
+def test_image_shapes_travel_as_shape_messages():
+    info = c.PolicyInfo(
+        name="t-p", policy="p", task="t", bundle="b", model="vp", is_default=True,
+        observation_keys=["s"], observation_dims={"s": 2}, obs_dim=2, action_dim=2,
+        n_obs_steps=2, horizon=8, n_action_steps=4, samplers=["ddim"], max_steps=10, max_nfe=10,
+        defaults=c.SamplerDefaults("ddim", 10, 0.0, "ddim", 10),
+        sampler_defaults={}, knowledge_base_entries=0, fingerprint="f",
+        image_shapes={"cam": [3, 96, 96]})
+    msg = to_message(info)
+    assert list(msg.image_shapes["cam"].dims) == [3, 96, 96]
+    assert _equal(from_message(msg, c.PolicyInfo), info)
+    # an older server's listing without image_shapes still decodes (state-only policies)
+    old = {k: v for k, v in to_json(info).items() if k != "image_shapes"}
+    assert from_json(old, c.PolicyInfo).image_shapes == {}
 
 
 def test_tensor_decoding_refuses_impossible_shapes():

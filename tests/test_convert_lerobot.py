@@ -24,6 +24,7 @@ from ragdp.bundle import load_bundle
 from ragdp.convert import ConversionError, convert
 from ragdp.sampling import make_plan, run_plan
 
+ROOT = Path(__file__).resolve().parents[1]
 FIXTURES = Path(__file__).parent / "fixtures" / "lerobot"
 DATASET = FIXTURES / "pusht_v3"
 POLICIES = ["eps_cos_ddim", "sample_linear_ddpm", "pusht_ddpm", "eps_cos_ddim_clip"]
@@ -219,9 +220,10 @@ def test_a_missing_feature_is_refused(tmp_path):
         convert(ckpt, tmp_path / "out")
 
 
-def test_an_image_policy_is_refused_naming_its_image_feature(tmp_path):
-    with pytest.raises(ConversionError, match=r"image features \['observation.image'\]"):
+def test_an_image_policy_without_weights_is_refused_naming_the_file(tmp_path):
+    with pytest.raises(ConversionError, match="model.safetensors is missing"):
         convert(FIXTURES / "image_policy", tmp_path / "out")
+    assert not (tmp_path / "out").exists()
 
 
 def test_missing_statistics_are_refused_unless_the_dataset_gives_them(tmp_path):
@@ -340,9 +342,157 @@ def test_image_encoder_and_conditioning_match_lerobot(tmp_path, name):
     torch.testing.assert_close(x, ref["run.chunk_normalized"], rtol=0, atol=1e-4)
 
 
-def test_image_policies_are_read_but_not_converted_into_bundles(tmp_path):
+@pytest.fixture(scope="module")
+def image_bundles(tmp_path_factory) -> dict[str, Path]:
+    root = tmp_path_factory.mktemp("image_bundles")
+    return {name: convert(image_checkpoint(root, name), root / f"{name}_bundle")
+            for name in IMAGE_POLICIES}
+
+
+def lerobot_inputs(p, ref) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """The fixture's raw observation and camera windows in Policy.act's layout."""
+    obs = torch.cat([ref[f"raw.{k}"] for k in p.observation.keys], dim=-1).numpy()
+    return obs, {k: ref[f"raw.{k}"].numpy() for k in p.images}
+
+
+@pytest.mark.parametrize("name", IMAGE_POLICIES)
+def test_converted_image_policy_acts_as_lerobot(image_bundles, name):
+    """The bundle's policy conditions as LeRobot does (state, camera features, environment
+    state), a DDIM run from LeRobot's noise gives its chunks, and Policy.act (the server's
+    call) with seed s gives the chunk LeRobot's run drew from a generator seeded s."""
+    ref, meta = reference(name)
+    b = load_bundle(image_bundles[name])
+    p = b.policies["diffusion"]
+    assert list(p.images) == meta["cameras"] == p.spec.encoder.cameras
+    assert p.describe()["image_shapes"] == {k: list(ref[f"raw.{k}"].shape[2:])
+                                            for k in meta["cameras"]}
+    assert p.observation.keys[0] == "observation.state" and "observation.image" not in \
+        p.observation.keys          # knowledge-base keys: the state features only
+    obs, images = lerobot_inputs(p, ref)
+    cond = p.condition(obs, images)
+    torch.testing.assert_close(cond, ref["run.global_cond"], rtol=0, atol=1e-5)
+    plan = p.plan()
+    assert (plan.sampler, plan.num_steps) == ("ddim", meta["num_inference_steps"])
+    noise = SharedGeneratorNoise(meta["run_seed"], (len(obs), p.horizons.horizon, p.action_dim))
+    with torch.inference_mode():
+        x = run_plan(plan, p.noise_model, p.noise_model.denoiser(p.net, cond), noise).x
+    torch.testing.assert_close(x, ref["run.chunk_normalized"], rtol=0, atol=1e-4)
+    assert_actions_close(p, p.action_norm.unnormalize(x.numpy()), ref["run.chunk"].numpy())
+    # row 0 of LeRobot's batch drew the first sample of its generator: what seed s draws
+    r = p.act(obs[:1], plan, [meta["run_seed"]], images={k: v[:1] for k, v in images.items()})
+    chunk = ref["run.chunk"].numpy()[:1]
+    assert_actions_close(p, r.chunks, chunk)
+    assert_actions_close(p, r.actions, chunk[:, p.horizons.window.action_slice])
+
+
+def test_image_policy_takes_uint8_frames_and_refuses_bad_ones(image_bundles, tmp_path):
+    from ragdp.policy import ObservationError
+    ref, _ = reference("image_2cam_resize")
+    p = load_bundle(image_bundles["image_2cam_resize"]).policies["diffusion"]
+    obs, _ = lerobot_inputs(p, ref)
+    rng = np.random.default_rng(0)
+    u8 = {k: rng.integers(0, 256, (len(obs), 2, *s.shape), dtype=np.uint8)
+          for k, s in p.images.items()}
+    as_float = {k: (v.astype(np.float32) / 255) for k, v in u8.items()}
+    plan = p.plan()
+    a = p.act(obs, plan, [1, 2, 3], images=u8)
+    b = p.act(obs, plan, [1, 2, 3], images=as_float)
+    assert np.array_equal(a.chunks, b.chunks)         # uint8 is x / 255, exactly
+    c = p.act(obs[1:2], plan, [2], images={k: v[1:2] for k, v in u8.items()})
+    np.testing.assert_allclose(c.chunks[0], a.chunks[1], rtol=0, atol=1e-5)   # batch-free
+    left = "observation.images.left"
+    for bad, words in [(None, "images: required"), ({left: u8[left]}, "missing"),
+                       ({**u8, "cam": u8[left]}, "unknown"),
+                       ({**u8, left: u8[left][:, :, :, :8]}, "must be 2 frames of C x H x W"),
+                       ({**u8, left: as_float[left] * 2}, r"in \[0, 1\]"),
+                       ({**u8, left: u8[left].astype(np.int32)}, "neither uint8 nor float")]:
+        with pytest.raises(ObservationError, match=words):
+            p.act(obs, plan, [1, 2, 3], images=bad)
+    state_only = load_bundle(convert(FIXTURES / "eps_cos_ddim" / "checkpoint",
+                                     tmp_path / "state")).policies["diffusion"]
+    window = reference("eps_cos_ddim")[0]["episode.frames"].numpy()[:2][None]
+    with pytest.raises(ObservationError, match="observes no images"):
+        state_only.act(window, state_only.plan(), [0], images={left: u8[left][:1]})
+
+
+def test_image_bundle_manifest_holds_images_and_encoder(image_bundles):
+    """The manifest's images (shape, per-channel normaliser) and the policy's encoder go
+    together and fit the network; the encoder's weights are in the policy's safetensors
+    (checked by its digest)."""
+    from pydantic import ValidationError
+
+    from ragdp.bundle import Manifest, read_manifest
+    path = image_bundles["image_2cam_resize"]
+    m = read_manifest(path)
+    assert list(m.images) == ["observation.images.left", "observation.images.right"]
+    assert m.images["observation.images.left"].shape == (3, 36, 44)
+    enc = m.policies[0].encoder
+    assert (enc.resize_shape, enc.crop_shape, enc.separate_encoders, enc.num_keypoints,
+            enc.before) == ((32, 32), (28, 28), True, 4, ["observation.state"])
+    weights = load_file(str(path / m.policies[0].weights))
+    assert any(k.startswith("encoder.rgb_encoder.1.backbone.") for k in weights)
+    raw = m.model_dump(mode="json")
+    for change, words in [({"images": None}, "an image encoder exactly when"),
+                          ({"images": {k: raw["images"][k] for k in list(raw["images"])[:1]}},
+                           "are not the bundle's images")]:
+        with pytest.raises(ValidationError, match=words):
+            Manifest.model_validate({**raw, **change})
+    spec = {**raw["policies"][0], "encoder": {**raw["policies"][0]["encoder"],
+                                              "num_keypoints": 8}}
+    with pytest.raises(ValidationError, match="cond_dim"):
+        Manifest.model_validate({**raw, "policies": [spec]})
+
+
+def test_fingerprints_cover_images_only_when_present(image_bundles):
+    """A state-only manifest fingerprints as before images existed (no `images` or `encoder`
+    in what is hashed); an image policy's changes with its image normaliser and encoder."""
+    import hashlib
+
+    from ragdp.bundle import policy_fingerprint, read_manifest
+    from ragdp.digest import fingerprint
+    m = read_manifest(ROOT / "models" / "pusht")
+    d, spec = m.model_dump(mode="json"), m.policies[0].model_dump(mode="json")
+    assert d["images"] is None and spec["encoder"] is None
+    files = d["files"]
+    old = {"weights": files[spec["weights"]], "network": spec["network"], "noise": spec["noise"],
+           "knowledge_base": {k: v for k, v in sorted(files.items()) if k.startswith("kb/")},
+           "normalizers": d["normalizers"], "observation": d["observation"],
+           "horizons": d["horizons"], "action_dim": d["action_dim"]}
+    assert policy_fingerprint(m, m.policies[0]) == \
+        hashlib.sha256(json.dumps(old, sort_keys=True).encode()).hexdigest()
+    im = read_manifest(image_bundles["image_crop"])
+    d, spec = im.model_dump(mode="json"), im.policies[0].model_dump(mode="json")
+    base = fingerprint(d, spec)
+    key = "observation.image"
+    scaled = {**d["images"][key], "normalizer": {**d["images"][key]["normalizer"],
+                                                 "scale": [1.0, 1.0, 1.0]}}
+    assert fingerprint({**d, "images": {key: scaled}}, spec) != base
+    assert fingerprint(d, {**spec, "encoder": {**spec["encoder"], "crop_shape": [30, 40]}}) \
+        != base
+
+
+def test_cli_converts_an_image_policy_with_a_state_knowledge_base(tmp_path):
     ckpt = image_checkpoint(tmp_path, "image_crop")
-    with pytest.raises(ConversionError, match="image features"):
+    out = tmp_path / "bundle"
+    proc = subprocess.run([sys.executable, "-m", "ragdp.convert", "lerobot", "--checkpoint",
+                           str(ckpt), "--out", str(out), "--data", str(DATASET)],
+                          check=False, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    summary = json.loads(proc.stderr.strip().splitlines()[-1])
+    assert summary["image_shapes"] == {"observation.image": [3, 40, 48]}
+    p = load_bundle(out).policies["diffusion"]
+    assert p.kb.keys.shape[1] == p.horizons.n_obs_steps * 2     # observation.state only
+    assert "ragdp-vp" in p.samplers
+    ref, _ = reference("image_crop")
+    obs, images = lerobot_inputs(p, ref)
+    r = p.act(obs, p.plan("ragdp-vp", 10, 0.5), [0, 1, 2], images=images)
+    assert r.retrieval[0] is not None and r.nfe == 5 and np.isfinite(r.actions).all()
+
+
+def test_an_image_policy_with_another_backbone_is_refused(tmp_path):
+    ckpt = image_checkpoint(tmp_path, "image_crop")
+    _edit_config(ckpt, vision_backbone="resnet34")
+    with pytest.raises(ConversionError, match="vision_backbone 'resnet34' is not supported"):
         convert(ckpt, tmp_path / "out")
     assert not (tmp_path / "out").exists()
 

@@ -34,18 +34,23 @@ def test_policies_listing(client):
     edm = by_name[EDM]
     assert edm["model"] == "ve" and edm["policy"] == "edm" and edm["task"] == "square_ph"
     assert edm["observation_keys"] == KEYS and edm["obs_dim"] == 23 and edm["action_dim"] == 7
-    assert set(edm["samplers"]) == {"euler", "heun", "dpmpp", "ragdp-vp", "ragdp-ve"}
+    assert set(edm["samplers"]) == {"euler", "heun", "dpmpp", "ragdp-vp", "ragdp-ve", "ragdp-sde",
+                                   "ragdp-warm"}
     assert set(by_name[DDPM]["samplers"]) == {"ddpm", "ddim", "dpmpp", "ragdp-vp"}
     assert len(edm["fingerprint"]) == 64 and edm["fingerprint"] != by_name[DDPM]["fingerprint"]
 
 
 @pytest.mark.parametrize("policy,sampler", [
     (DDPM, "ddpm"), (DDPM, "ddim"), (DDPM, "dpmpp"), (DDPM, "ragdp-vp"),
-    (EDM, "euler"), (EDM, "heun"), (EDM, "dpmpp"), (EDM, "ragdp-vp"), (EDM, "ragdp-ve")])
+    (EDM, "euler"), (EDM, "heun"), (EDM, "dpmpp"), (EDM, "ragdp-vp"), (EDM, "ragdp-ve"),
+    (EDM, "ragdp-sde"), (EDM, "ragdp-warm")])
 def test_act_every_sampler_both_forms(client, window, policy, sampler):
-    steps = 10
+    partial = sampler in ("ragdp-sde", "ragdp-warm")
+    steps = 2 if partial else 10
     common = {"policy": policy, "sampler": sampler, "num_steps": steps, "seed": 7}
-    if sampler.startswith("ragdp"):
+    if partial:
+        common["start_sigma"] = 0.5
+    elif sampler.startswith("ragdp"):
         common["leap_ratio"] = 0.5
     keyed = client.post("/act", json={**common, "return_chunk": True,
                                       "observation": {k: v.tolist() for k, v in window.items()}})
@@ -61,7 +66,7 @@ def test_act_every_sampler_both_forms(client, window, policy, sampler):
     assert r["timing_ms"]["total"] >= r["timing_ms"]["denoise"] > 0
     if sampler.startswith("ragdp"):
         assert r["retrieval"]["demo"].startswith("demo_") and r["retrieval"]["distance"] >= 0
-        assert r["nfe"] < steps
+        assert r["nfe"] == steps if partial else r["nfe"] < steps
     else:
         assert r["retrieval"] is None
     flat_form = client.post("/act", json={**common, "observation": flat(window).tolist()})
@@ -202,7 +207,8 @@ def test_health_metrics_openapi(client, window):
         "#/components/schemas/ActRequest"
     props = schema["components"]["schemas"]["ActRequest"]["properties"]
     assert set(props) == {"observation", "policy", "sampler", "leap_ratio", "num_steps",
-                          "base", "seed", "return_chunk", "timeout_ms"}
+                          "base", "seed", "return_chunk", "timeout_ms", "start_sigma",
+                          "retrieval_k", "session", "reset", "images"}
     assert props["num_steps"]["minimum"] == 1 and props["leap_ratio"]["exclusiveMaximum"] == 1
     assert {"200", "400", "422", "500", "503", "504"} <= set(act["responses"])
     assert set(schema["paths"]["/metrics"]["get"]["responses"]["200"]["content"]) == \

@@ -43,14 +43,13 @@ def _ragdp_request(w, seed):
 
 
 def test_batching_across_transports_keeps_results(tiny_bundle, wins):
-    """Six concurrent requests with one plan (3 HTTP, 3 gRPC) run as one batch of 6, and each
-    row equals the same request computed alone."""
+    """Six concurrent requests with one plan (3 HTTP, 3 gRPC) run as one batch of 6 once the
+    runtime has seen that concurrency, and each row equals the same request computed alone."""
     seeds = [5, 6, 7, 8, 9, 10]
     with running(tiny_bundle, max_batch=8, max_wait_ms=400) as srv:
         channel, s = stub(srv.grpc_target)
-        barrier = threading.Barrier(6)
 
-        def call(i: int):
+        def call(i: int, barrier: threading.Barrier):
             body = _ragdp_request(wins[i], seeds[i])
             barrier.wait()
             if i % 2 == 0:
@@ -61,15 +60,19 @@ def test_batching_across_transports_keeps_results(tiny_bundle, wins):
                                     seed=seeds[i], return_chunk=True), timeout=30)
             return tensor_to_array(r.chunk, "chunk"), r.batch_size, r.retrieval.demo
 
-        with ThreadPoolExecutor(6) as ex:
-            batched = list(ex.map(call, range(6)))
+        def burst():
+            barrier = threading.Barrier(6)
+            with ThreadPoolExecutor(6) as ex:
+                return list(ex.map(call, range(6), [barrier] * 6))
+
+        burst()                                   # the runtime learns: 6 at once
+        before = httpx.get(f"{srv.http_url}/metrics").text
+        batched = burst()
         channel.close()
         text = httpx.get(f"{srv.http_url}/metrics").text
     assert [b for _, b, _ in batched] == [6] * 6
-    assert metric(text, "ragdp_batch_size_count", policy=DDPM) == 1
-    assert metric(text, "ragdp_batch_size_sum", policy=DDPM) == 6
-    assert metric(text, "ragdp_batch_size_bucket", policy=DDPM, le="4.0") == 0
-    assert metric(text, "ragdp_batch_size_bucket", policy=DDPM, le="8.0") == 1
+    for name, grew in (("ragdp_batch_size_count", 1), ("ragdp_batch_size_sum", 6)):
+        assert metric(text, name, policy=DDPM) - metric(before, name, policy=DDPM) == grew
 
     with running(tiny_bundle, max_batch=1) as srv:
         with httpx.Client(base_url=srv.http_url, timeout=30) as c:
@@ -80,6 +83,17 @@ def test_batching_across_transports_keeps_results(tiny_bundle, wins):
         np.testing.assert_allclose(chunk, np.array(a["chunk"]), rtol=1e-5, atol=1e-5)
     # different seeds give different rows: the seeds really are per row
     assert not np.allclose(batched[0][0], batched[2][0])
+
+
+def test_one_client_is_not_kept_waiting_for_company(tiny_bundle, wins):
+    """Batching waits only for the company recent concurrency predicts: a lone client's
+    requests start at once even with a long max wait."""
+    with running(tiny_bundle, max_batch=16, max_wait_ms=500) as srv, \
+            httpx.Client(base_url=srv.http_url, timeout=30) as c:
+        replies = [c.post("/act", json=_ragdp_request(wins[i % 6], i)).json()
+                   for i in range(8)]
+    assert all(r["batch_size"] == 1 for r in replies)
+    assert max(r["timing_ms"]["queue"] for r in replies) < 250     # never the 500 ms wait
 
 
 def test_overload_is_refused_at_once(tiny_bundle, wins):
@@ -101,10 +115,12 @@ def test_overload_is_refused_at_once(tiny_bundle, wins):
         assert len(ok) + len(refused) == 10
         assert ok and refused, [r.status_code for r, _ in results]
         assert len(ok) <= 6           # 1 running + 1 queued at any time
-        for r, dt in refused:
+        for r, _ in refused:
             assert r.json()["code"] == "resource_exhausted" and "capacity" in r.json()["detail"]
             assert r.headers["retry-after"] == "1"
-            assert dt < wall
+        # refused at once: every refusal came back before the first computed answer
+        first_ok = min(dt for r, dt in results if r.status_code == 200)
+        assert max(dt for _, dt in refused) < first_ok < wall
         assert all(len(r.json()["actions"]) == 8 for r in ok)
 
         channel, s = stub(srv.grpc_target)

@@ -4,11 +4,12 @@
         [--filter SPLIT] [--task NAME] [--name diffusion] [--index Flat]
 
 DIR is the directory LeRobot's save_pretrained wrote (config.json, model.safetensors and its
-policy_preprocessor / policy_postprocessor files); DATASET_DIR a LeRobotDataset directory
-(v2.x or v3.0) whose state features become the bundle's knowledge base (and whose
-meta/stats.json normalises a checkpoint that carries no statistics). The bundle is written
-atomically: on any error nothing is left behind. Exit status 0 on success, 2 with
-`error: ...` on a checkpoint or dataset that cannot be converted exactly.
+policy_preprocessor / policy_postprocessor files), of a state or an image (ResNet-18) policy;
+DATASET_DIR a LeRobotDataset directory (v2.x or v3.0) whose state features become the bundle's
+knowledge base, for image policies too (and whose meta/stats.json normalises a checkpoint that
+carries no statistics). The bundle is written atomically: on any error nothing is left behind.
+Exit status 0 on success, 2 with `error: ...` on a checkpoint or dataset that cannot be
+converted exactly.
 """
 
 from __future__ import annotations
@@ -46,6 +47,7 @@ def main(argv: list[str] | None = None) -> None:
                       "default_sampler": policy.spec.defaults.sampler,
                       "num_steps": policy.spec.defaults.num_steps,
                       "observation_dims": dict(policy.observation.dims),
+                      "image_shapes": {k: list(s.shape) for k, s in policy.images.items()},
                       "action_dim": policy.action_dim,
                       "knowledge_base_entries": len(policy.kb) if policy.kb else 0}),
           file=sys.stderr)

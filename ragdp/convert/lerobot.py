@@ -20,12 +20,17 @@ checks them against LeRobot's own outputs):
   feature type, LeRobot's eps), observations in LeRobot's conditioning order
   (observation.state, then observation.environment_state);
 - the horizons: n_obs_steps, horizon, n_action_steps; LeRobot executes chunk steps
-  n_obs_steps - 1 .. n_obs_steps - 2 + n_action_steps, as ragdp does.
+  n_obs_steps - 1 .. n_obs_steps - 2 + n_action_steps, as ragdp does;
+- image features (VISUAL): the bundle's `images` (shape (C, H, W), per-channel normaliser) and
+  the policy's encoder (ragdp.vision, LeRobot's DiffusionRgbEncoder: ResNet-18, spatial softmax,
+  resize / crop, shared or per-camera) with its weights under `encoder.`; the condition of a step
+  is [state, camera features, environment state] as LeRobot's. Knowledge-base keys stay the
+  state features.
 
 Refused, with a `ConversionError` naming the option: other policy types (ACT, VQ-BeT,
-transformer noise networks, ...), image features (the ResNet-18 encoder is not ported yet),
-other schedulers, beta schedules or prediction types, config options this converter does not
-know, missing normalisation statistics, weights that do not fit the network.
+transformer noise networks, ...), vision backbones other than resnet18, other schedulers, beta
+schedules or prediction types, config options this converter does not know, missing
+normalisation statistics, weights that do not fit the network or the image encoder.
 """
 
 from __future__ import annotations
@@ -40,14 +45,23 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file
 
-from ..bundle import save_bundle
-from ..config import DataSpec, Horizons, ObservationSpec, PolicySpec, SamplerDefaults
+from ..bundle import ENCODER, save_bundle
+from ..config import (
+    DataSpec,
+    EncoderSpec,
+    Horizons,
+    ImageSpec,
+    ObservationSpec,
+    PolicySpec,
+    SamplerDefaults,
+)
 from ..errors import ConfigError
 from ..kb import KnowledgeBase, sha256_file
 from ..lerobot_dataset import LeRobotDataset
 from ..noise import VPConfig, VPNoiseModel
 from ..normalize import Normalizer
 from ..unet import ConditionalUnet1D, UNetConfig
+from ..vision import ImageConditioning, from_lerobot
 from ..windows import WindowSpec
 
 STATE, ENV, ACTION = "observation.state", "observation.environment_state", "action"
@@ -68,8 +82,9 @@ MODEL_DEFAULTS: dict = {
     "prediction_type": "epsilon", "clip_sample": True, "clip_sample_range": 1.0,
     "num_inference_steps": None,
 }
-# Fields that do not change inference of a state-only policy: training, hub and device
-# settings, and the image encoder's options (image policies are refused on their features).
+# Fields that do not change inference, or that are not read here: training, hub and device
+# settings, and the image encoder's options (read by ragdp.vision.conditioning_from_lerobot_config,
+# which refuses the ones it cannot reproduce; crop_is_random only matters in training).
 IGNORED = {
     "type", "input_features", "output_features", "device", "use_amp", "use_peft",
     "push_to_hub", "repo_id", "private", "tags", "license", "pretrained_path",
@@ -123,6 +138,7 @@ class LeRobotCheckpoint:
     image_keys: list[str]           # camera features (read with allow_images only)
     raw_config: dict                # config.json as written
     weights: dict[str, torch.Tensor]  # model.safetensors as written
+    encoder: ImageConditioning | None = None   # image policies: the loaded image encoder
 
 
 # -- reading --------------------------------------------------------------------------------
@@ -208,11 +224,8 @@ def _features(raw: dict, where: Path, allow_images: bool = False
         dims[key] = int(np.prod(ft["shape"]))
     images = [k for k in inputs if types[k] == "VISUAL"]
     if images and not allow_images:
-        raise ConversionError(
-            f"{where}: image features {images} are not supported yet: the converter handles "
-            "state-only policies (observation.state and observation.environment_state); "
-            "LeRobot's ResNet-18 image encoder is ported (ragdp/vision.py) but bundles, the "
-            "policy and the wire format do not carry images yet (docs/byo-policy.md)")
+        raise ConversionError(f"{where}: image features {images} (this reader was asked for "
+                              "state-only policies: allow_images=False)")
     other = sorted(set(inputs) - set(OBS_KEYS) - set(images))
     if other:
         raise ConversionError(f"{where}: input feature {other[0]!r} is not supported (a "
@@ -370,10 +383,10 @@ def _unet_state(weights: dict[str, torch.Tensor], where: Path,
 
 
 def read_checkpoint(path: str | Path, data_stats: dict | None = None,
-                    allow_images: bool = False) -> LeRobotCheckpoint:
-    """Read and check a LeRobot DiffusionPolicy directory; nothing is written. With
-    `allow_images` an image policy is read too (its U-Net conditions on the image features of
-    ragdp.vision.from_lerobot; bundles cannot hold it yet)."""
+                    allow_images: bool = True) -> LeRobotCheckpoint:
+    """Read and check a LeRobot DiffusionPolicy directory; nothing is written. An image
+    policy's encoder is loaded too (ragdp.vision.from_lerobot, strictly); `allow_images=False`
+    refuses image policies."""
     path = Path(path)
     if not path.is_dir():
         raise ConversionError(f"{path} is not a directory (a LeRobot checkpoint is the "
@@ -405,6 +418,15 @@ def read_checkpoint(path: str | Path, data_stats: dict | None = None,
     except (RuntimeError, ValueError) as e:
         raise ConversionError(f"{path / WEIGHTS}: the weights do not fit the network its config "
                               f"describes: {str(e).splitlines()[0]}") from None
+    encoder = None
+    if images:
+        try:
+            encoder = from_lerobot(raw, weights)
+        except ValueError as e:
+            raise ConversionError(f"{path / CONFIG}: image encoder: {e}") from None
+        except RuntimeError as e:
+            raise ConversionError(f"{path / WEIGHTS}: the image encoder's weights do not fit "
+                                  f"its config: {str(e).splitlines()[0]}") from None
     sampler = SCHEDULERS[cfg["noise_scheduler_type"]]
     steps = cfg["num_inference_steps"] or cfg["num_train_timesteps"]
     noise = VPConfig(num_train_steps=cfg["num_train_timesteps"],
@@ -419,7 +441,7 @@ def read_checkpoint(path: str | Path, data_stats: dict | None = None,
     cfg["normalization_source"] = norm_source
     return LeRobotCheckpoint(path, cfg, keys, dims, action_dim, norms, state, unet, noise,
                              horizons, SamplerDefaults(sampler=sampler, num_steps=steps),
-                             files, rename, images, raw, weights)
+                             files, rename, images, raw, weights, encoder)
 
 
 # -- writing --------------------------------------------------------------------------------
@@ -469,16 +491,35 @@ def convert(checkpoint: str | Path, out: str | Path, data: str | Path | None = N
         "normalization": {k: n.mode for k, n in ckpt.norms.items()},
         "rename_map": ckpt.rename_map,
     }
+    images, encoder, state = image_parts(ckpt)
     spec = PolicySpec(name=name, preset="lerobot", network=ckpt.unet.to_dict(),
                       noise=VPNoiseModel(ckpt.noise).to_dict(), defaults=ckpt.defaults,
-                      weights=f"{name}.safetensors", provenance=provenance)
+                      weights=f"{name}.safetensors", provenance=provenance, encoder=encoder)
     spec_data = DataSpec(obs_normalization=obs_norm.mode, action_normalization=action_norm.mode,
                          canonical_quaternions=False)
     observation = ObservationSpec(keys=ckpt.obs_keys, dims=ckpt.dims)
     return save_bundle(out, task=task or _task_name(ckpt, dataset), observation=observation,
                        action_dim=ckpt.action_dim, horizons=ckpt.horizons, data=spec_data,
-                       obs_norm=obs_norm, action_norm=action_norm, policies=[(spec, ckpt.state)],
-                       kb=kb, dataset=info)
+                       obs_norm=obs_norm, action_norm=action_norm, policies=[(spec, state)],
+                       kb=kb, dataset=info, images=images)
+
+
+def image_parts(ckpt: LeRobotCheckpoint) -> tuple[dict[str, ImageSpec] | None,
+                                                   EncoderSpec | None, dict[str, torch.Tensor]]:
+    """The bundle's images, the policy's encoder spec and its whole state dict (the U-Net's,
+    and the encoder's under `encoder.`); (None, None, the U-Net's) for a state-only policy."""
+    if ckpt.encoder is None:
+        return None, None, ckpt.state
+    shape = tuple(ckpt.encoder.cfg.image_shape)
+    images = {k: ImageSpec(shape=shape, normalizer=_concat([ckpt.norms[k]]).to_dict())
+              for k in ckpt.image_keys}
+    cfg = ckpt.encoder.cfg
+    encoder = EncoderSpec(cameras=list(ckpt.image_keys), resize_shape=cfg.resize_shape,
+                          crop_shape=cfg.crop_shape, group_norm=cfg.group_norm,
+                          num_keypoints=cfg.num_keypoints,
+                          separate_encoders=ckpt.encoder.separate, before=[STATE])
+    state = {**ckpt.state, **{f"{ENCODER}{k}": v for k, v in ckpt.encoder.state_dict().items()}}
+    return images, encoder, state
 
 
 def notes(ckpt: LeRobotCheckpoint) -> list[str]:

@@ -44,6 +44,7 @@ class Retrieval:
     ids: np.ndarray        # (B, k) entry index
     demo: np.ndarray       # (B, k) demo index (see KnowledgeBase.demo_names)
     step: np.ndarray       # (B, k) step within that demo
+    keys: np.ndarray | None = None   # (B, key_dim) the queries, embedded
 
     @property
     def found(self) -> np.ndarray:
@@ -117,13 +118,14 @@ class KnowledgeBase:
         """Nearest expert chunks for raw observation windows (B, T_o, obs_dim). An approximate
         index may find fewer than k: those places have id -1, a zero chunk, demo and step -1
         and an infinite distance (`Retrieval.found` is False there), never another entry."""
-        dist, ids = self.search(embed_windows(self.embed, obs_windows), k)
+        keys = embed_windows(self.embed, obs_windows)
+        dist, ids = self.search(keys, k)
         found = ids >= 0
         safe = np.where(found, ids, 0)
         chunks = np.where(found[..., None, None], self.values[safe], 0.0).astype(np.float32)
         origins = np.where(found[..., None], self.origins[safe], -1)
         return Retrieval(chunks, np.where(found, dist, np.inf), ids, origins[..., 0],
-                         origins[..., 1])
+                         origins[..., 1], keys)
 
     # -- persistence --------------------------------------------------------------------------
     def save(self, directory: str | Path) -> dict[str, str]:

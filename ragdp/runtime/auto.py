@@ -13,7 +13,6 @@ import json
 import logging
 import os
 import platform
-import statistics
 import time
 from pathlib import Path
 
@@ -54,13 +53,16 @@ class AutoBackend(Backend):
         return {"kind": self.kind, "precision": self.precision,
                 "table": {str(b): k for b, k in self.table.items()},
                 "engines": {k: e.describe() for k, e in self.engines.items()},
-                "median_ms": {str(b): t for b, t in self.timings.items()},
+                "best_ms": {str(b): t for b, t in self.timings.items()},
                 "from_cache": self.from_cache, "skipped": self.skipped}
 
 
 def measure(engines: dict[str, Backend], buckets: tuple[int, ...], horizon: int,
-            rounds: int = 7, warmup: int = 2, seed: int = 0) -> dict[int, dict[str, float]]:
-    """Median ms of one forward per bucket and engine, over interleaved rounds."""
+            rounds: int = 12, warmup: int = 2, seed: int = 0, calls: int = 3
+            ) -> dict[int, dict[str, float]]:
+    """ms of one forward per bucket and engine: the fastest of interleaved rounds of `calls`
+    forwards each. A shared machine only ever adds time, so the best round is what the engine
+    can do; a median let a busy spell at start-up pick (and cache) the slower engine."""
     net = next(iter(engines.values())).net
     g = torch.Generator().manual_seed(seed)
     out: dict[int, dict[str, float]] = {}
@@ -73,11 +75,22 @@ def measure(engines: dict[str, Backend], buckets: tuple[int, ...], horizon: int,
         for i in range(warmup + rounds):
             for k, e in engines.items():
                 t = time.perf_counter()
-                e.forward(sample, step, ctxs[k])
+                for _ in range(calls):
+                    e.forward(sample, step, ctxs[k])
                 if i >= warmup:
-                    times[k].append((time.perf_counter() - t) * 1e3)
-        out[rows] = {k: statistics.median(v) for k, v in times.items()}
+                    times[k].append((time.perf_counter() - t) * 1e3 / calls)
+        out[rows] = {k: min(v) for k, v in times.items()}
     return out
+
+
+PREFER_MARGIN = 1.10
+
+
+def choose(timings: dict[str, float], order: list[str]) -> str:
+    """The first engine in `order` (the candidates' preference) within PREFER_MARGIN of the
+    fastest: a measured difference smaller than that is noise, not a reason to switch."""
+    best = min(timings.values())
+    return next(k for k in order if k in timings and timings[k] <= PREFER_MARGIN * best)
 
 
 def machine_key() -> dict:
@@ -99,12 +112,13 @@ def _table_path(cache_dir: Path, key: dict) -> Path:
 
 def build_auto(engines: dict[str, Backend], buckets: tuple[int, ...], horizon: int,
                cache_dir: str | Path | None, key: dict, remeasure: bool = False,
-               rounds: int = 7) -> AutoBackend:
+               rounds: int = 12) -> AutoBackend:
     """An AutoBackend over `engines`: its table from the cache when stored for `key` (plus
     the machine and the engines' versions), else measured now (and stored)."""
     if not engines:
         raise BackendError("auto: no backend could be built")
-    key = {**key, "machine": machine_key(), "buckets": list(buckets), "horizon": horizon,
+    key = {**key, "method": "best-of-rounds/1", "machine": machine_key(),
+           "buckets": list(buckets), "horizon": horizon,
            "engines": {k: {kk: vv for kk, vv in e.describe().items()
                            if kk not in ("onnx", "from_cache")} for k, e in engines.items()}}
     path = _table_path(Path(cache_dir), key) if cache_dir is not None else None
@@ -114,18 +128,18 @@ def build_auto(engines: dict[str, Backend], buckets: tuple[int, ...], horizon: i
             table = {int(b): k for b, k in stored["table"].items()}
             if stored.get("key") == key and set(table.values()) <= set(engines) \
                     and sorted(table) == sorted(buckets):
-                timings = {int(b): t for b, t in stored.get("median_ms", {}).items()}
+                timings = {int(b): t for b, t in stored.get("best_ms", {}).items()}
                 return AutoBackend(engines, table, timings, from_cache=True)
         except (OSError, ValueError, KeyError, TypeError):
             pass
     timings = measure(engines, buckets, horizon, rounds=rounds)
-    table = {b: min(t, key=t.get) for b, t in timings.items()}
+    table = {b: choose(t, list(engines)) for b, t in timings.items()}
     if path is not None:
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
             tmp = path.with_name(f".{path.name}.{os.getpid()}")
             tmp.write_text(json.dumps({"key": key, "table": {str(b): k for b, k in table.items()},
-                                       "median_ms": {str(b): t for b, t in timings.items()}},
+                                       "best_ms": {str(b): t for b, t in timings.items()}},
                                       indent=1))
             os.replace(tmp, path)
         except OSError as e:

@@ -10,9 +10,9 @@ one-machine Ray cluster in this process; `auto` joins the cluster started here w
 replica), gRPC the front on --grpc-port (the head node). The process stays in the foreground:
 SIGTERM or SIGINT removes the deployment (each replica answers what it holds) and exits 0.
 
-Exit status: 0 stopped; 1 the deployment failed to start (Serve's message says why); 2 bad
-settings, a missing bundle, Ray not installed, or no cluster at --address; 130 interrupted
-during start-up.
+Exit status: 0 stopped by SIGTERM or SIGINT (during start-up too: what was started is
+removed); 1 the deployment failed to start (Serve's message says why); 2 bad settings, a
+missing bundle, Ray not installed, or no cluster at --address.
 """
 
 from __future__ import annotations
@@ -74,12 +74,13 @@ def parse(argv: list[str] | None):
     return settings, Scaling(replicas, autoscale, opts.replica_cpus), opts
 
 
-def _wait_for_signal() -> None:
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    while not stop.wait(1.0):
-        pass
+def _bounded(fn, timeout_s: float) -> None:
+    t = threading.Thread(target=fn, name="ragdp-teardown", daemon=True)
+    t.start()
+    t.join(timeout_s)
+    if t.is_alive():
+        log.warning("teardown did not finish within %.0f s (is the Ray cluster gone?)",
+                    timeout_s)
 
 
 @cli("python -m service.ray")
@@ -95,30 +96,62 @@ def main(argv: list[str] | None = None) -> int:
         raise ConfigError("Ray Serve is not installed: pip install './[ray]' (python -m "
                           "service needs no Ray)") from None
     from .cluster import absolute, connect, deploy, undeploy, with_ports
-    connect(opts.address, opts.num_cpus)
-    settings = with_ports(absolute(settings))
+    # SIGTERM and SIGINT only set `stop`: the deployment starts in a thread, never interrupted
+    # inside Ray's calls. ray.init (here) installs its own SIGTERM handler (exit 15): ours go
+    # back in once it returns; a SIGTERM during ray.init itself ends it with SystemExit.
+    stop = threading.Event()
+
+    def handle_signals() -> None:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: stop.set())
+    handle_signals()
     local = opts.address == "local"
-    deployed = False
+    settings = with_ports(absolute(settings))
+    phase: dict = {"connected": False, "error": None}
     try:
+        connect(opts.address, opts.num_cpus)
+        phase["connected"] = True
+    except SystemExit:
+        stop.set()
+    handle_signals()
+
+    def start() -> None:
         try:
             deploy(settings, scaling)
-        except RuntimeError as e:
-            log.error("the deployment failed to start: %s", e)
+        except BaseException as e:  # noqa: BLE001 - handed to the main thread
+            phase["error"] = e
+
+    starter = threading.Thread(target=start, name="ragdp-start", daemon=True)
+    if not stop.is_set():
+        starter.start()
+    while starter.is_alive() and not stop.is_set():
+        starter.join(0.2)
+    try:
+        err = phase["error"]
+        if isinstance(err, RuntimeError) and not stop.is_set():
+            log.error("the deployment failed to start: %s", err)
             return 1
-        deployed = True
-        n = f"{scaling.autoscale[0]}-{scaling.autoscale[1]}" if scaling.autoscale \
-            else str(scaling.replicas)
-        log.info("ready: %s replica(s); HTTP on %s:%d (Serve's proxy), gRPC on %s:%d",
-                 n, settings.host, settings.http_port, settings.host, settings.grpc_port)
-        _wait_for_signal()
+        if err is not None and not stop.is_set():
+            raise err
+        if not stop.is_set():
+            n = f"{scaling.autoscale[0]}-{scaling.autoscale[1]}" if scaling.autoscale \
+                else str(scaling.replicas)
+            log.info("ready: %s replica(s); HTTP on %s:%d (Serve's proxy), gRPC on %s:%d",
+                     n, settings.host, settings.http_port, settings.host, settings.grpc_port)
+            while not stop.wait(1.0):
+                pass
         log.info("stopping")
         return 0
     finally:
-        if deployed or local:
-            undeploy(stop_serve=local)
+        # whatever was deployed (a failed or half-done start too) is removed; bounded: when
+        # the cluster died under us (a SIGTERM sent to the whole process group reaches a local
+        # cluster's raylet too), Serve's calls would wait for it forever
+        grace = settings.shutdown_grace_s
+        if phase["connected"]:
+            _bounded(lambda: undeploy(stop_serve=local, timeout_s=grace + 20), grace + 40)
         if local:
             import ray
-            ray.shutdown()
+            _bounded(ray.shutdown, 30)
 
 
 if __name__ == "__main__":

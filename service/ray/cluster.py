@@ -37,9 +37,11 @@ def connect(address: str, num_cpus: int | None = None) -> None:
 
 
 def absolute(settings: Settings) -> Settings:
-    """Bundle paths made absolute: replicas run in other processes (and directories)."""
+    """Bundle and cache paths made absolute: replicas run in other processes (and
+    directories)."""
     refs = [BundleRef(path=r.path.resolve(), name=r.name) for r in settings.bundle_refs]
-    return settings.model_copy(update={"bundles": refs})
+    cache = settings.cache_dir.resolve() if settings.cache_dir is not None else None
+    return settings.model_copy(update={"bundles": refs, "cache_dir": cache})
 
 
 def _free_port(host: str) -> int:
@@ -74,13 +76,17 @@ def deploy(settings: Settings, scaling: Scaling) -> None:
     serve.run(front_app(settings, scaling.min_replicas), name=GRPC_APP, route_prefix=None)
 
 
-def undeploy(stop_serve: bool) -> None:
-    """Remove both applications (each replica answers what it holds first)."""
+def undeploy(stop_serve: bool, timeout_s: float = 60) -> None:
+    """Remove both applications at once (each replica answers what it holds first)."""
     from ray import serve
-    for name in (GRPC_APP, APP):
-        try:
-            serve.delete(name)
-        except Exception as e:  # noqa: BLE001 - best effort on the way out
-            log.warning("could not delete %s: %s", name, e)
-    if stop_serve:
-        serve.shutdown()
+    try:
+        for name in (GRPC_APP, APP):
+            serve.delete(name, _blocking=False)
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline and \
+                {APP, GRPC_APP} & set(serve.status().applications):
+            time.sleep(0.2)
+        if stop_serve:
+            serve.shutdown()
+    except Exception as e:  # noqa: BLE001 - best effort on the way out
+        log.warning("could not remove the deployment: %s", e)

@@ -5,7 +5,6 @@ serving the same FastAPI app as `python -m service` behind Serve's HTTP proxy, a
 
 from __future__ import annotations
 
-import asyncio
 import contextlib
 import logging
 from dataclasses import dataclass
@@ -45,6 +44,7 @@ class Scaling:
             "max_ongoing_requests": settings.queue_size + settings.max_batch * settings.workers,
             "ray_actor_options": {"num_cpus": self.replica_cpus},
             "graceful_shutdown_timeout_s": settings.shutdown_grace_s + 5,
+            "graceful_shutdown_wait_loop_s": 0.5,
             "health_check_period_s": 2, "health_check_timeout_s": 30}
         if self.autoscale:
             lo, hi = self.autoscale
@@ -65,6 +65,8 @@ class ReplicaApp:
         self.app, self.service, self.readiness = app, service, readiness
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] == "http" and scope["path"] == "/readyz" and self.service.ready:
+            await self.readiness.refresh(max_age_s=1.0)
         if scope["type"] == "http" and scope["path"] == "/readyz" and self.service.ready \
                 and not self.readiness.ready:
             rid = next((v.decode("latin-1") for k, v in scope.get("headers", [])
@@ -85,18 +87,17 @@ class PolicyReplica:
         if not self.service.ready:
             # Serve retries the constructor, then reports the deployment as failed
             raise RuntimeError(f"loading the policies failed: {self.service.error}")
-        self.readiness = Readiness(min_replicas)
-        await self.readiness.poll_once()
-        self._poll = asyncio.create_task(self.readiness.run())
+        self.readiness = Readiness(min_replicas)      # asked by /readyz (ReplicaApp)
 
     def __serve_build_asgi_app__(self):
         return ReplicaApp(create_app(self.service), self.service, self.readiness)
 
     async def act(self, req: ActRequest, transport: str, request_id: str | None,
-                  timeout_s: float | None) -> tuple:
+                  timeout_s: float | None, kw: dict | None = None) -> tuple:
         """For the gRPC front: ("ok", ActResponse) or ("error", code label, message)."""
         try:
-            out: ActResponse = await self.service.act(req, transport, request_id, timeout_s)
+            out: ActResponse = await self.service.act(req, transport, request_id, timeout_s,
+                                                      **(kw or {}))
         except ServiceError as e:
             return "error", e.code.label, e.message
         return "ok", out
@@ -116,7 +117,6 @@ class PolicyReplica:
 
     async def __del__(self):
         """Serve's graceful stop: every queued request is answered before the replica exits."""
-        self._poll.cancel()
         with contextlib.suppress(Exception):
             await self.service.close()
 

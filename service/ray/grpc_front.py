@@ -54,7 +54,11 @@ class RemoteService:
 
     async def _on_ready(self, ready: bool) -> None:
         if ready and not self._policies:     # the same on every replica: ask once
-            self._policies = await self.handle.policies.remote()
+            try:
+                self._policies = await self.handle.policies.remote()
+            except Exception as e:  # noqa: BLE001 - ListPolicies stays empty; asked again
+                log.warning("could not list the policies: %s", e)
+                self.readiness.ready = False          # so the next poll asks again
 
     def policies(self) -> list[PolicyInfo]:
         return self._policies
@@ -63,10 +67,11 @@ class RemoteService:
         self.handle.refused.remote(transport, code.label)     # counted by some replica
 
     async def act(self, req: ActRequest, transport: str, request_id: str | None = None,
-                  timeout_s: float | None = None) -> ActResponse:
+                  timeout_s: float | None = None, **kw) -> ActResponse:
+        """`kw`: what else PolicyService.act takes (the caller), passed on."""
         if self.readiness.running == 0:
             raise ServiceError(Code.UNAVAILABLE, f"not ready: {self.readiness.detail}")
-        call = self.handle.act.remote(req, transport, request_id, timeout_s)
+        call = self.handle.act.remote(req, transport, request_id, timeout_s, kw)
         try:
             kind, *rest = await call
         except asyncio.CancelledError:       # the client went away: drop it if still queued
@@ -111,9 +116,11 @@ class GrpcFront:
         return self.port
 
     async def __del__(self):
-        self._poll.cancel()
-        with contextlib.suppress(Exception):
-            await self.server.stop(self.settings.shutdown_grace_s)
+        if hasattr(self, "_poll"):
+            self._poll.cancel()
+        if hasattr(self, "server"):
+            with contextlib.suppress(Exception):
+                await self.server.stop(self.settings.shutdown_grace_s)
 
 
 HEAD_NODE = "node:__internal_head__"     # Ray's resource that only the head node has
@@ -122,5 +129,6 @@ HEAD_NODE = "node:__internal_head__"     # Ray's resource that only the head nod
 def front_app(settings: Settings, min_replicas: int):
     return serve.deployment(GrpcFront, name=FRONT, num_replicas=1, max_ongoing_requests=8,
                             ray_actor_options={"num_cpus": 0, "resources": {HEAD_NODE: 0.001}},
-                            health_check_period_s=2) \
+                            health_check_period_s=2, graceful_shutdown_wait_loop_s=0.5,
+                            graceful_shutdown_timeout_s=settings.shutdown_grace_s + 5) \
         .bind(settings, min_replicas)

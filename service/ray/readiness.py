@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import math
+import time
 from collections.abc import Callable
 
 from . import APP, DEPLOYMENT
@@ -30,14 +32,18 @@ def replicas_running(app: str = APP, deployment: str = DEPLOYMENT) -> int | None
 
 
 class Readiness:
-    """Polls the controller every `period_s`; `ready`, `running` and `detail` are the last
-    answer; listeners are called (and awaited when they return a coroutine) on each change."""
+    """The controller's answer: `ready`, `running` and `detail` are the last one; listeners
+    are called (and awaited when they return a coroutine) on each change. `run` asks every
+    `period_s` (the gRPC front, whose health service pushes changes); `refresh` asks when a
+    probe comes and the answer is stale (a replica's /readyz)."""
 
     def __init__(self, min_replicas: int, period_s: float = 1.0):
         self.min_replicas, self.period_s = min_replicas, period_s
         self.ready, self.running = False, 0
         self.detail = "not checked yet"
+        self.checked = -math.inf                 # time.monotonic() of the last answer
         self._listeners: list[Callable[[bool], object]] = []
+        self._lock = asyncio.Lock()
 
     def on_change(self, fn: Callable[[bool], object]) -> None:
         self._listeners.append(fn)
@@ -48,7 +54,7 @@ class Readiness:
         except Exception as e:  # noqa: BLE001 - the controller being restarted: keep polling
             log.warning("readiness: Serve's controller did not answer (%s)", e)
             return
-        self.running = running or 0
+        self.running, self.checked = running or 0, time.monotonic()
         ready = running is not None and running >= self.min_replicas
         self.detail = ("the policy deployment is not deployed" if running is None else
                        f"{running} of at least {self.min_replicas} replicas running")
@@ -59,6 +65,13 @@ class Readiness:
                 r = fn(ready)
                 if asyncio.iscoroutine(r):
                     await r
+
+    async def refresh(self, max_age_s: float) -> None:
+        """Ask again when the last answer is older than `max_age_s` (one question at a time:
+        probes arriving together share it)."""
+        async with self._lock:
+            if time.monotonic() - self.checked > max_age_s:
+                await self.poll_once()
 
     async def run(self) -> None:
         while True:

@@ -24,7 +24,7 @@ _sym_db = _symbol_database.Default()
 
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x1bproto/ragdp/v1/policy.proto\x12\x08ragdp.v1\"%\n\x06Tensor\x12\r\n\x05shape\x18\x01 \x03(\x03\x12\x0c\n\x04\x64\x61ta\x18\x02 \x03(\x02\"\x85\x01\n\x10KeyedObservation\x12\x32\n\x04keys\x18\x01 \x03(\x0b\x32$.ragdp.v1.KeyedObservation.KeysEntry\x1a=\n\tKeysEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\x1f\n\x05value\x18\x02 \x01(\x0b\x32\x10.ragdp.v1.Tensor:\x02\x38\x01\"\xc8\x02\n\nActRequest\x12\x13\n\x06policy\x18\x01 \x01(\tH\x01\x88\x01\x01\x12 \n\x04\x66lat\x18\x02 \x01(\x0b\x32\x10.ragdp.v1.TensorH\x00\x12+\n\x05keyed\x18\x03 \x01(\x0b\x32\x1a.ragdp.v1.KeyedObservationH\x00\x12\x14\n\x07sampler\x18\x04 \x01(\tH\x02\x88\x01\x01\x12\x16\n\tnum_steps\x18\x05 \x01(\x05H\x03\x88\x01\x01\x12\x17\n\nleap_ratio\x18\x06 \x01(\x01H\x04\x88\x01\x01\x12\x11\n\x04\x62\x61se\x18\x07 \x01(\tH\x05\x88\x01\x01\x12\x11\n\x04seed\x18\x08 \x01(\x04H\x06\x88\x01\x01\x12\x14\n\x0creturn_chunk\x18\t \x01(\x08\x42\r\n\x0bobservationB\t\n\x07_policyB\n\n\x08_samplerB\x0c\n\n_num_stepsB\r\n\x0b_leap_ratioB\x07\n\x05_baseB\x07\n\x05_seed\"I\n\x06Timing\x12\r\n\x05queue\x18\x01 \x01(\x01\x12\x10\n\x08retrieve\x18\x02 \x01(\x01\x12\x0f\n\x07\x64\x65noise\x18\x03 \x01(\x01\x12\r\n\x05total\x18\x04 \x01(\x01\"9\n\tRetrieval\x12\x10\n\x08\x64istance\x18\x01 \x01(\x01\x12\x0c\n\x04\x64\x65mo\x18\x02 \x01(\t\x12\x0c\n\x04step\x18\x03 \x01(\x03\"\xc6\x02\n\x0b\x41\x63tResponse\x12\x0e\n\x06policy\x18\x01 \x01(\t\x12!\n\x07\x61\x63tions\x18\x02 \x01(\x0b\x32\x10.ragdp.v1.Tensor\x12\x1f\n\x05\x63hunk\x18\x03 \x01(\x0b\x32\x10.ragdp.v1.Tensor\x12\x0b\n\x03nfe\x18\x04 \x01(\x05\x12\x0c\n\x04seed\x18\x05 \x01(\x04\x12\x0f\n\x07sampler\x18\x06 \x01(\t\x12\x0c\n\x04\x62\x61se\x18\x07 \x01(\t\x12\x11\n\tnum_steps\x18\x08 \x01(\x05\x12\x12\n\nleap_ratio\x18\t \x01(\x01\x12#\n\ttiming_ms\x18\n \x01(\x0b\x32\x10.ragdp.v1.Timing\x12&\n\tretrieval\x18\x0b \x01(\x0b\x32\x13.ragdp.v1.Retrieval\x12\x12\n\nbatch_size\x18\x0c \x01(\x05\x12\r\n\x05start\x18\r \x01(\t\x12\x12\n\nrequest_id\x18\x0e \x01(\t\"\x15\n\x13ListPoliciesRequest\"d\n\x0fSamplerDefaults\x12\x0f\n\x07sampler\x18\x01 \x01(\t\x12\x11\n\tnum_steps\x18\x02 \x01(\x05\x12\x12\n\nleap_ratio\x18\x03 \x01(\x01\x12\x0c\n\x04\x62\x61se\x18\x04 \x01(\t\x12\x0b\n\x03nfe\x18\x05 \x01(\x05\"\x95\x05\n\nPolicyInfo\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\x0c\n\x04task\x18\x02 \x01(\t\x12\r\n\x05model\x18\x03 \x01(\t\x12\x18\n\x10observation_keys\x18\x04 \x03(\t\x12\x43\n\x10observation_dims\x18\x05 \x03(\x0b\x32).ragdp.v1.PolicyInfo.ObservationDimsEntry\x12\x0f\n\x07obs_dim\x18\x06 \x01(\x05\x12\x12\n\naction_dim\x18\x07 \x01(\x05\x12\x13\n\x0bn_obs_steps\x18\x08 \x01(\x05\x12\x0f\n\x07horizon\x18\t \x01(\x05\x12\x16\n\x0en_action_steps\x18\n \x01(\x05\x12\x10\n\x08samplers\x18\x0b \x03(\t\x12\x11\n\tmax_steps\x18\x0c \x01(\x05\x12+\n\x08\x64\x65\x66\x61ults\x18\r \x01(\x0b\x32\x19.ragdp.v1.SamplerDefaults\x12\x1e\n\x16knowledge_base_entries\x18\x0e \x01(\x03\x12\x0e\n\x06\x62undle\x18\x0f \x01(\t\x12\x13\n\x0b\x66ingerprint\x18\x10 \x01(\t\x12\x0e\n\x06policy\x18\x11 \x01(\t\x12\x12\n\nis_default\x18\x12 \x01(\x08\x12\x0f\n\x07max_nfe\x18\x13 \x01(\x05\x12\x43\n\x10sampler_defaults\x18\x14 \x03(\x0b\x32).ragdp.v1.PolicyInfo.SamplerDefaultsEntry\x1a\x36\n\x14ObservationDimsEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\x05:\x02\x38\x01\x1aQ\n\x14SamplerDefaultsEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12(\n\x05value\x18\x02 \x01(\x0b\x32\x19.ragdp.v1.SamplerDefaults:\x02\x38\x01\">\n\x14ListPoliciesResponse\x12&\n\x08policies\x18\x01 \x03(\x0b\x32\x14.ragdp.v1.PolicyInfo2\xd0\x01\n\rPolicyService\x12\x32\n\x03\x41\x63t\x12\x14.ragdp.v1.ActRequest\x1a\x15.ragdp.v1.ActResponse\x12<\n\tStreamAct\x12\x14.ragdp.v1.ActRequest\x1a\x15.ragdp.v1.ActResponse(\x01\x30\x01\x12M\n\x0cListPolicies\x12\x1d.ragdp.v1.ListPoliciesRequest\x1a\x1e.ragdp.v1.ListPoliciesResponseb\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x1bproto/ragdp/v1/policy.proto\x12\x08ragdp.v1\"%\n\x06Tensor\x12\r\n\x05shape\x18\x01 \x03(\x03\x12\x0c\n\x04\x64\x61ta\x18\x02 \x03(\x02\"&\n\x07Tensor8\x12\r\n\x05shape\x18\x01 \x03(\x03\x12\x0c\n\x04\x64\x61ta\x18\x02 \x01(\x0c\"\x15\n\x05Shape\x12\x0c\n\x04\x64ims\x18\x01 \x03(\x03\"\x85\x01\n\x10KeyedObservation\x12\x32\n\x04keys\x18\x01 \x03(\x0b\x32$.ragdp.v1.KeyedObservation.KeysEntry\x1a=\n\tKeysEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\x1f\n\x05value\x18\x02 \x01(\x0b\x32\x10.ragdp.v1.Tensor:\x02\x38\x01\"\xc1\x04\n\nActRequest\x12\x13\n\x06policy\x18\x01 \x01(\tH\x01\x88\x01\x01\x12 \n\x04\x66lat\x18\x02 \x01(\x0b\x32\x10.ragdp.v1.TensorH\x00\x12+\n\x05keyed\x18\x03 \x01(\x0b\x32\x1a.ragdp.v1.KeyedObservationH\x00\x12\x14\n\x07sampler\x18\x04 \x01(\tH\x02\x88\x01\x01\x12\x16\n\tnum_steps\x18\x05 \x01(\x05H\x03\x88\x01\x01\x12\x17\n\nleap_ratio\x18\x06 \x01(\x01H\x04\x88\x01\x01\x12\x11\n\x04\x62\x61se\x18\x07 \x01(\tH\x05\x88\x01\x01\x12\x11\n\x04seed\x18\x08 \x01(\x04H\x06\x88\x01\x01\x12\x14\n\x0creturn_chunk\x18\t \x01(\x08\x12\x18\n\x0bstart_sigma\x18\n \x01(\x01H\x07\x88\x01\x01\x12\x18\n\x0bretrieval_k\x18\x0b \x01(\x05H\x08\x88\x01\x01\x12\x14\n\x07session\x18\x0c \x01(\tH\t\x88\x01\x01\x12\r\n\x05reset\x18\r \x01(\x08\x12\x30\n\x06images\x18\x0e \x03(\x0b\x32 .ragdp.v1.ActRequest.ImagesEntry\x1a@\n\x0bImagesEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12 \n\x05value\x18\x02 \x01(\x0b\x32\x11.ragdp.v1.Tensor8:\x02\x38\x01\x42\r\n\x0bobservationB\t\n\x07_policyB\n\n\x08_samplerB\x0c\n\n_num_stepsB\r\n\x0b_leap_ratioB\x07\n\x05_baseB\x07\n\x05_seedB\x0e\n\x0c_start_sigmaB\x0e\n\x0c_retrieval_kB\n\n\x08_session\"I\n\x06Timing\x12\r\n\x05queue\x18\x01 \x01(\x01\x12\x10\n\x08retrieve\x18\x02 \x01(\x01\x12\x0f\n\x07\x64\x65noise\x18\x03 \x01(\x01\x12\r\n\x05total\x18\x04 \x01(\x01\"9\n\tRetrieval\x12\x10\n\x08\x64istance\x18\x01 \x01(\x01\x12\x0c\n\x04\x64\x65mo\x18\x02 \x01(\t\x12\x0c\n\x04step\x18\x03 \x01(\x03\"\xc6\x02\n\x0b\x41\x63tResponse\x12\x0e\n\x06policy\x18\x01 \x01(\t\x12!\n\x07\x61\x63tions\x18\x02 \x01(\x0b\x32\x10.ragdp.v1.Tensor\x12\x1f\n\x05\x63hunk\x18\x03 \x01(\x0b\x32\x10.ragdp.v1.Tensor\x12\x0b\n\x03nfe\x18\x04 \x01(\x05\x12\x0c\n\x04seed\x18\x05 \x01(\x04\x12\x0f\n\x07sampler\x18\x06 \x01(\t\x12\x0c\n\x04\x62\x61se\x18\x07 \x01(\t\x12\x11\n\tnum_steps\x18\x08 \x01(\x05\x12\x12\n\nleap_ratio\x18\t \x01(\x01\x12#\n\ttiming_ms\x18\n \x01(\x0b\x32\x10.ragdp.v1.Timing\x12&\n\tretrieval\x18\x0b \x01(\x0b\x32\x13.ragdp.v1.Retrieval\x12\x12\n\nbatch_size\x18\x0c \x01(\x05\x12\r\n\x05start\x18\r \x01(\t\x12\x12\n\nrequest_id\x18\x0e \x01(\t\"\x15\n\x13ListPoliciesRequest\"\xb8\x01\n\x0fSamplerDefaults\x12\x0f\n\x07sampler\x18\x01 \x01(\t\x12\x11\n\tnum_steps\x18\x02 \x01(\x05\x12\x12\n\nleap_ratio\x18\x03 \x01(\x01\x12\x0c\n\x04\x62\x61se\x18\x04 \x01(\t\x12\x0b\n\x03nfe\x18\x05 \x01(\x05\x12\x18\n\x0bstart_sigma\x18\x06 \x01(\x01H\x00\x88\x01\x01\x12\x18\n\x0bretrieval_k\x18\x07 \x01(\x05H\x01\x88\x01\x01\x42\x0e\n\x0c_start_sigmaB\x0e\n\x0c_retrieval_k\"\x97\x06\n\nPolicyInfo\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\x0c\n\x04task\x18\x02 \x01(\t\x12\r\n\x05model\x18\x03 \x01(\t\x12\x18\n\x10observation_keys\x18\x04 \x03(\t\x12\x43\n\x10observation_dims\x18\x05 \x03(\x0b\x32).ragdp.v1.PolicyInfo.ObservationDimsEntry\x12\x0f\n\x07obs_dim\x18\x06 \x01(\x05\x12\x12\n\naction_dim\x18\x07 \x01(\x05\x12\x13\n\x0bn_obs_steps\x18\x08 \x01(\x05\x12\x0f\n\x07horizon\x18\t \x01(\x05\x12\x16\n\x0en_action_steps\x18\n \x01(\x05\x12\x10\n\x08samplers\x18\x0b \x03(\t\x12\x11\n\tmax_steps\x18\x0c \x01(\x05\x12+\n\x08\x64\x65\x66\x61ults\x18\r \x01(\x0b\x32\x19.ragdp.v1.SamplerDefaults\x12\x1e\n\x16knowledge_base_entries\x18\x0e \x01(\x03\x12\x0e\n\x06\x62undle\x18\x0f \x01(\t\x12\x13\n\x0b\x66ingerprint\x18\x10 \x01(\t\x12\x0e\n\x06policy\x18\x11 \x01(\t\x12\x12\n\nis_default\x18\x12 \x01(\x08\x12\x0f\n\x07max_nfe\x18\x13 \x01(\x05\x12\x43\n\x10sampler_defaults\x18\x14 \x03(\x0b\x32).ragdp.v1.PolicyInfo.SamplerDefaultsEntry\x12;\n\x0cimage_shapes\x18\x15 \x03(\x0b\x32%.ragdp.v1.PolicyInfo.ImageShapesEntry\x1a\x36\n\x14ObservationDimsEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\x05:\x02\x38\x01\x1aQ\n\x14SamplerDefaultsEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12(\n\x05value\x18\x02 \x01(\x0b\x32\x19.ragdp.v1.SamplerDefaults:\x02\x38\x01\x1a\x43\n\x10ImageShapesEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\x1e\n\x05value\x18\x02 \x01(\x0b\x32\x0f.ragdp.v1.Shape:\x02\x38\x01\">\n\x14ListPoliciesResponse\x12&\n\x08policies\x18\x01 \x03(\x0b\x32\x14.ragdp.v1.PolicyInfo2\xd0\x01\n\rPolicyService\x12\x32\n\x03\x41\x63t\x12\x14.ragdp.v1.ActRequest\x1a\x15.ragdp.v1.ActResponse\x12<\n\tStreamAct\x12\x14.ragdp.v1.ActRequest\x1a\x15.ragdp.v1.ActResponse(\x01\x30\x01\x12M\n\x0cListPolicies\x12\x1d.ragdp.v1.ListPoliciesRequest\x1a\x1e.ragdp.v1.ListPoliciesResponseb\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
@@ -33,36 +33,48 @@ if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
   _globals['_KEYEDOBSERVATION_KEYSENTRY']._loaded_options = None
   _globals['_KEYEDOBSERVATION_KEYSENTRY']._serialized_options = b'8\001'
+  _globals['_ACTREQUEST_IMAGESENTRY']._loaded_options = None
+  _globals['_ACTREQUEST_IMAGESENTRY']._serialized_options = b'8\001'
   _globals['_POLICYINFO_OBSERVATIONDIMSENTRY']._loaded_options = None
   _globals['_POLICYINFO_OBSERVATIONDIMSENTRY']._serialized_options = b'8\001'
   _globals['_POLICYINFO_SAMPLERDEFAULTSENTRY']._loaded_options = None
   _globals['_POLICYINFO_SAMPLERDEFAULTSENTRY']._serialized_options = b'8\001'
+  _globals['_POLICYINFO_IMAGESHAPESENTRY']._loaded_options = None
+  _globals['_POLICYINFO_IMAGESHAPESENTRY']._serialized_options = b'8\001'
   _globals['_TENSOR']._serialized_start=41
   _globals['_TENSOR']._serialized_end=78
-  _globals['_KEYEDOBSERVATION']._serialized_start=81
-  _globals['_KEYEDOBSERVATION']._serialized_end=214
-  _globals['_KEYEDOBSERVATION_KEYSENTRY']._serialized_start=153
-  _globals['_KEYEDOBSERVATION_KEYSENTRY']._serialized_end=214
-  _globals['_ACTREQUEST']._serialized_start=217
-  _globals['_ACTREQUEST']._serialized_end=545
-  _globals['_TIMING']._serialized_start=547
-  _globals['_TIMING']._serialized_end=620
-  _globals['_RETRIEVAL']._serialized_start=622
-  _globals['_RETRIEVAL']._serialized_end=679
-  _globals['_ACTRESPONSE']._serialized_start=682
-  _globals['_ACTRESPONSE']._serialized_end=1008
-  _globals['_LISTPOLICIESREQUEST']._serialized_start=1010
-  _globals['_LISTPOLICIESREQUEST']._serialized_end=1031
-  _globals['_SAMPLERDEFAULTS']._serialized_start=1033
-  _globals['_SAMPLERDEFAULTS']._serialized_end=1133
-  _globals['_POLICYINFO']._serialized_start=1136
-  _globals['_POLICYINFO']._serialized_end=1797
-  _globals['_POLICYINFO_OBSERVATIONDIMSENTRY']._serialized_start=1660
-  _globals['_POLICYINFO_OBSERVATIONDIMSENTRY']._serialized_end=1714
-  _globals['_POLICYINFO_SAMPLERDEFAULTSENTRY']._serialized_start=1716
-  _globals['_POLICYINFO_SAMPLERDEFAULTSENTRY']._serialized_end=1797
-  _globals['_LISTPOLICIESRESPONSE']._serialized_start=1799
-  _globals['_LISTPOLICIESRESPONSE']._serialized_end=1861
-  _globals['_POLICYSERVICE']._serialized_start=1864
-  _globals['_POLICYSERVICE']._serialized_end=2072
+  _globals['_TENSOR8']._serialized_start=80
+  _globals['_TENSOR8']._serialized_end=118
+  _globals['_SHAPE']._serialized_start=120
+  _globals['_SHAPE']._serialized_end=141
+  _globals['_KEYEDOBSERVATION']._serialized_start=144
+  _globals['_KEYEDOBSERVATION']._serialized_end=277
+  _globals['_KEYEDOBSERVATION_KEYSENTRY']._serialized_start=216
+  _globals['_KEYEDOBSERVATION_KEYSENTRY']._serialized_end=277
+  _globals['_ACTREQUEST']._serialized_start=280
+  _globals['_ACTREQUEST']._serialized_end=857
+  _globals['_ACTREQUEST_IMAGESENTRY']._serialized_start=664
+  _globals['_ACTREQUEST_IMAGESENTRY']._serialized_end=728
+  _globals['_TIMING']._serialized_start=859
+  _globals['_TIMING']._serialized_end=932
+  _globals['_RETRIEVAL']._serialized_start=934
+  _globals['_RETRIEVAL']._serialized_end=991
+  _globals['_ACTRESPONSE']._serialized_start=994
+  _globals['_ACTRESPONSE']._serialized_end=1320
+  _globals['_LISTPOLICIESREQUEST']._serialized_start=1322
+  _globals['_LISTPOLICIESREQUEST']._serialized_end=1343
+  _globals['_SAMPLERDEFAULTS']._serialized_start=1346
+  _globals['_SAMPLERDEFAULTS']._serialized_end=1530
+  _globals['_POLICYINFO']._serialized_start=1533
+  _globals['_POLICYINFO']._serialized_end=2324
+  _globals['_POLICYINFO_OBSERVATIONDIMSENTRY']._serialized_start=2118
+  _globals['_POLICYINFO_OBSERVATIONDIMSENTRY']._serialized_end=2172
+  _globals['_POLICYINFO_SAMPLERDEFAULTSENTRY']._serialized_start=2174
+  _globals['_POLICYINFO_SAMPLERDEFAULTSENTRY']._serialized_end=2255
+  _globals['_POLICYINFO_IMAGESHAPESENTRY']._serialized_start=2257
+  _globals['_POLICYINFO_IMAGESHAPESENTRY']._serialized_end=2324
+  _globals['_LISTPOLICIESRESPONSE']._serialized_start=2326
+  _globals['_LISTPOLICIESRESPONSE']._serialized_end=2388
+  _globals['_POLICYSERVICE']._serialized_start=2391
+  _globals['_POLICYSERVICE']._serialized_end=2599
 # @@protoc_insertion_point(module_scope)

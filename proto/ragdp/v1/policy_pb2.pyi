@@ -1,10 +1,8 @@
-from collections.abc import Iterable as _Iterable
-from collections.abc import Mapping as _Mapping
-from typing import ClassVar as _ClassVar
-
+from google.protobuf.internal import containers as _containers
 from google.protobuf import descriptor as _descriptor
 from google.protobuf import message as _message
-from google.protobuf.internal import containers as _containers
+from collections.abc import Iterable as _Iterable, Mapping as _Mapping
+from typing import ClassVar as _ClassVar, Optional as _Optional, Union as _Union
 
 DESCRIPTOR: _descriptor.FileDescriptor
 
@@ -14,7 +12,21 @@ class Tensor(_message.Message):
     DATA_FIELD_NUMBER: _ClassVar[int]
     shape: _containers.RepeatedScalarFieldContainer[int]
     data: _containers.RepeatedScalarFieldContainer[float]
-    def __init__(self, shape: _Iterable[int] | None = ..., data: _Iterable[float] | None = ...) -> None: ...
+    def __init__(self, shape: _Optional[_Iterable[int]] = ..., data: _Optional[_Iterable[float]] = ...) -> None: ...
+
+class Tensor8(_message.Message):
+    __slots__ = ("shape", "data")
+    SHAPE_FIELD_NUMBER: _ClassVar[int]
+    DATA_FIELD_NUMBER: _ClassVar[int]
+    shape: _containers.RepeatedScalarFieldContainer[int]
+    data: bytes
+    def __init__(self, shape: _Optional[_Iterable[int]] = ..., data: _Optional[bytes] = ...) -> None: ...
+
+class Shape(_message.Message):
+    __slots__ = ("dims",)
+    DIMS_FIELD_NUMBER: _ClassVar[int]
+    dims: _containers.RepeatedScalarFieldContainer[int]
+    def __init__(self, dims: _Optional[_Iterable[int]] = ...) -> None: ...
 
 class KeyedObservation(_message.Message):
     __slots__ = ("keys",)
@@ -24,13 +36,20 @@ class KeyedObservation(_message.Message):
         VALUE_FIELD_NUMBER: _ClassVar[int]
         key: str
         value: Tensor
-        def __init__(self, key: str | None = ..., value: Tensor | _Mapping | None = ...) -> None: ...
+        def __init__(self, key: _Optional[str] = ..., value: _Optional[_Union[Tensor, _Mapping]] = ...) -> None: ...
     KEYS_FIELD_NUMBER: _ClassVar[int]
     keys: _containers.MessageMap[str, Tensor]
-    def __init__(self, keys: _Mapping[str, Tensor] | None = ...) -> None: ...
+    def __init__(self, keys: _Optional[_Mapping[str, Tensor]] = ...) -> None: ...
 
 class ActRequest(_message.Message):
-    __slots__ = ("policy", "flat", "keyed", "sampler", "num_steps", "leap_ratio", "base", "seed", "return_chunk")
+    __slots__ = ("policy", "flat", "keyed", "sampler", "num_steps", "leap_ratio", "base", "seed", "return_chunk", "start_sigma", "retrieval_k", "session", "reset", "images")
+    class ImagesEntry(_message.Message):
+        __slots__ = ("key", "value")
+        KEY_FIELD_NUMBER: _ClassVar[int]
+        VALUE_FIELD_NUMBER: _ClassVar[int]
+        key: str
+        value: Tensor8
+        def __init__(self, key: _Optional[str] = ..., value: _Optional[_Union[Tensor8, _Mapping]] = ...) -> None: ...
     POLICY_FIELD_NUMBER: _ClassVar[int]
     FLAT_FIELD_NUMBER: _ClassVar[int]
     KEYED_FIELD_NUMBER: _ClassVar[int]
@@ -40,6 +59,11 @@ class ActRequest(_message.Message):
     BASE_FIELD_NUMBER: _ClassVar[int]
     SEED_FIELD_NUMBER: _ClassVar[int]
     RETURN_CHUNK_FIELD_NUMBER: _ClassVar[int]
+    START_SIGMA_FIELD_NUMBER: _ClassVar[int]
+    RETRIEVAL_K_FIELD_NUMBER: _ClassVar[int]
+    SESSION_FIELD_NUMBER: _ClassVar[int]
+    RESET_FIELD_NUMBER: _ClassVar[int]
+    IMAGES_FIELD_NUMBER: _ClassVar[int]
     policy: str
     flat: Tensor
     keyed: KeyedObservation
@@ -49,7 +73,12 @@ class ActRequest(_message.Message):
     base: str
     seed: int
     return_chunk: bool
-    def __init__(self, policy: str | None = ..., flat: Tensor | _Mapping | None = ..., keyed: KeyedObservation | _Mapping | None = ..., sampler: str | None = ..., num_steps: int | None = ..., leap_ratio: float | None = ..., base: str | None = ..., seed: int | None = ..., return_chunk: bool | None = ...) -> None: ...
+    start_sigma: float
+    retrieval_k: int
+    session: str
+    reset: bool
+    images: _containers.MessageMap[str, Tensor8]
+    def __init__(self, policy: _Optional[str] = ..., flat: _Optional[_Union[Tensor, _Mapping]] = ..., keyed: _Optional[_Union[KeyedObservation, _Mapping]] = ..., sampler: _Optional[str] = ..., num_steps: _Optional[int] = ..., leap_ratio: _Optional[float] = ..., base: _Optional[str] = ..., seed: _Optional[int] = ..., return_chunk: _Optional[bool] = ..., start_sigma: _Optional[float] = ..., retrieval_k: _Optional[int] = ..., session: _Optional[str] = ..., reset: _Optional[bool] = ..., images: _Optional[_Mapping[str, Tensor8]] = ...) -> None: ...
 
 class Timing(_message.Message):
     __slots__ = ("queue", "retrieve", "denoise", "total")
@@ -61,7 +90,7 @@ class Timing(_message.Message):
     retrieve: float
     denoise: float
     total: float
-    def __init__(self, queue: float | None = ..., retrieve: float | None = ..., denoise: float | None = ..., total: float | None = ...) -> None: ...
+    def __init__(self, queue: _Optional[float] = ..., retrieve: _Optional[float] = ..., denoise: _Optional[float] = ..., total: _Optional[float] = ...) -> None: ...
 
 class Retrieval(_message.Message):
     __slots__ = ("distance", "demo", "step")
@@ -71,7 +100,7 @@ class Retrieval(_message.Message):
     distance: float
     demo: str
     step: int
-    def __init__(self, distance: float | None = ..., demo: str | None = ..., step: int | None = ...) -> None: ...
+    def __init__(self, distance: _Optional[float] = ..., demo: _Optional[str] = ..., step: _Optional[int] = ...) -> None: ...
 
 class ActResponse(_message.Message):
     __slots__ = ("policy", "actions", "chunk", "nfe", "seed", "sampler", "base", "num_steps", "leap_ratio", "timing_ms", "retrieval", "batch_size", "start", "request_id")
@@ -103,42 +132,53 @@ class ActResponse(_message.Message):
     batch_size: int
     start: str
     request_id: str
-    def __init__(self, policy: str | None = ..., actions: Tensor | _Mapping | None = ..., chunk: Tensor | _Mapping | None = ..., nfe: int | None = ..., seed: int | None = ..., sampler: str | None = ..., base: str | None = ..., num_steps: int | None = ..., leap_ratio: float | None = ..., timing_ms: Timing | _Mapping | None = ..., retrieval: Retrieval | _Mapping | None = ..., batch_size: int | None = ..., start: str | None = ..., request_id: str | None = ...) -> None: ...
+    def __init__(self, policy: _Optional[str] = ..., actions: _Optional[_Union[Tensor, _Mapping]] = ..., chunk: _Optional[_Union[Tensor, _Mapping]] = ..., nfe: _Optional[int] = ..., seed: _Optional[int] = ..., sampler: _Optional[str] = ..., base: _Optional[str] = ..., num_steps: _Optional[int] = ..., leap_ratio: _Optional[float] = ..., timing_ms: _Optional[_Union[Timing, _Mapping]] = ..., retrieval: _Optional[_Union[Retrieval, _Mapping]] = ..., batch_size: _Optional[int] = ..., start: _Optional[str] = ..., request_id: _Optional[str] = ...) -> None: ...
 
 class ListPoliciesRequest(_message.Message):
     __slots__ = ()
     def __init__(self) -> None: ...
 
 class SamplerDefaults(_message.Message):
-    __slots__ = ("sampler", "num_steps", "leap_ratio", "base", "nfe")
+    __slots__ = ("sampler", "num_steps", "leap_ratio", "base", "nfe", "start_sigma", "retrieval_k")
     SAMPLER_FIELD_NUMBER: _ClassVar[int]
     NUM_STEPS_FIELD_NUMBER: _ClassVar[int]
     LEAP_RATIO_FIELD_NUMBER: _ClassVar[int]
     BASE_FIELD_NUMBER: _ClassVar[int]
     NFE_FIELD_NUMBER: _ClassVar[int]
+    START_SIGMA_FIELD_NUMBER: _ClassVar[int]
+    RETRIEVAL_K_FIELD_NUMBER: _ClassVar[int]
     sampler: str
     num_steps: int
     leap_ratio: float
     base: str
     nfe: int
-    def __init__(self, sampler: str | None = ..., num_steps: int | None = ..., leap_ratio: float | None = ..., base: str | None = ..., nfe: int | None = ...) -> None: ...
+    start_sigma: float
+    retrieval_k: int
+    def __init__(self, sampler: _Optional[str] = ..., num_steps: _Optional[int] = ..., leap_ratio: _Optional[float] = ..., base: _Optional[str] = ..., nfe: _Optional[int] = ..., start_sigma: _Optional[float] = ..., retrieval_k: _Optional[int] = ...) -> None: ...
 
 class PolicyInfo(_message.Message):
-    __slots__ = ("name", "task", "model", "observation_keys", "observation_dims", "obs_dim", "action_dim", "n_obs_steps", "horizon", "n_action_steps", "samplers", "max_steps", "defaults", "knowledge_base_entries", "bundle", "fingerprint", "policy", "is_default", "max_nfe", "sampler_defaults")
+    __slots__ = ("name", "task", "model", "observation_keys", "observation_dims", "obs_dim", "action_dim", "n_obs_steps", "horizon", "n_action_steps", "samplers", "max_steps", "defaults", "knowledge_base_entries", "bundle", "fingerprint", "policy", "is_default", "max_nfe", "sampler_defaults", "image_shapes")
     class ObservationDimsEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
         VALUE_FIELD_NUMBER: _ClassVar[int]
         key: str
         value: int
-        def __init__(self, key: str | None = ..., value: int | None = ...) -> None: ...
+        def __init__(self, key: _Optional[str] = ..., value: _Optional[int] = ...) -> None: ...
     class SamplerDefaultsEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
         VALUE_FIELD_NUMBER: _ClassVar[int]
         key: str
         value: SamplerDefaults
-        def __init__(self, key: str | None = ..., value: SamplerDefaults | _Mapping | None = ...) -> None: ...
+        def __init__(self, key: _Optional[str] = ..., value: _Optional[_Union[SamplerDefaults, _Mapping]] = ...) -> None: ...
+    class ImageShapesEntry(_message.Message):
+        __slots__ = ("key", "value")
+        KEY_FIELD_NUMBER: _ClassVar[int]
+        VALUE_FIELD_NUMBER: _ClassVar[int]
+        key: str
+        value: Shape
+        def __init__(self, key: _Optional[str] = ..., value: _Optional[_Union[Shape, _Mapping]] = ...) -> None: ...
     NAME_FIELD_NUMBER: _ClassVar[int]
     TASK_FIELD_NUMBER: _ClassVar[int]
     MODEL_FIELD_NUMBER: _ClassVar[int]
@@ -159,6 +199,7 @@ class PolicyInfo(_message.Message):
     IS_DEFAULT_FIELD_NUMBER: _ClassVar[int]
     MAX_NFE_FIELD_NUMBER: _ClassVar[int]
     SAMPLER_DEFAULTS_FIELD_NUMBER: _ClassVar[int]
+    IMAGE_SHAPES_FIELD_NUMBER: _ClassVar[int]
     name: str
     task: str
     model: str
@@ -179,10 +220,11 @@ class PolicyInfo(_message.Message):
     is_default: bool
     max_nfe: int
     sampler_defaults: _containers.MessageMap[str, SamplerDefaults]
-    def __init__(self, name: str | None = ..., task: str | None = ..., model: str | None = ..., observation_keys: _Iterable[str] | None = ..., observation_dims: _Mapping[str, int] | None = ..., obs_dim: int | None = ..., action_dim: int | None = ..., n_obs_steps: int | None = ..., horizon: int | None = ..., n_action_steps: int | None = ..., samplers: _Iterable[str] | None = ..., max_steps: int | None = ..., defaults: SamplerDefaults | _Mapping | None = ..., knowledge_base_entries: int | None = ..., bundle: str | None = ..., fingerprint: str | None = ..., policy: str | None = ..., is_default: bool | None = ..., max_nfe: int | None = ..., sampler_defaults: _Mapping[str, SamplerDefaults] | None = ...) -> None: ...
+    image_shapes: _containers.MessageMap[str, Shape]
+    def __init__(self, name: _Optional[str] = ..., task: _Optional[str] = ..., model: _Optional[str] = ..., observation_keys: _Optional[_Iterable[str]] = ..., observation_dims: _Optional[_Mapping[str, int]] = ..., obs_dim: _Optional[int] = ..., action_dim: _Optional[int] = ..., n_obs_steps: _Optional[int] = ..., horizon: _Optional[int] = ..., n_action_steps: _Optional[int] = ..., samplers: _Optional[_Iterable[str]] = ..., max_steps: _Optional[int] = ..., defaults: _Optional[_Union[SamplerDefaults, _Mapping]] = ..., knowledge_base_entries: _Optional[int] = ..., bundle: _Optional[str] = ..., fingerprint: _Optional[str] = ..., policy: _Optional[str] = ..., is_default: _Optional[bool] = ..., max_nfe: _Optional[int] = ..., sampler_defaults: _Optional[_Mapping[str, SamplerDefaults]] = ..., image_shapes: _Optional[_Mapping[str, Shape]] = ...) -> None: ...
 
 class ListPoliciesResponse(_message.Message):
     __slots__ = ("policies",)
     POLICIES_FIELD_NUMBER: _ClassVar[int]
     policies: _containers.RepeatedCompositeFieldContainer[PolicyInfo]
-    def __init__(self, policies: _Iterable[PolicyInfo | _Mapping] | None = ...) -> None: ...
+    def __init__(self, policies: _Optional[_Iterable[_Union[PolicyInfo, _Mapping]]] = ...) -> None: ...

@@ -65,8 +65,9 @@ class PolicyServiceServicer:
         """Errors: the status code of docs/api.md's table, the message in details, and the
         trailing metadata "ragdp-code" (the error's label) and "x-request-id".
         A rollout session: one response per request, in order. Fields left unset in a request
-        take the session's first request's value (policy, sampler, num_steps, leap_ratio, base);
-        when the first request carries a seed s and a later one none, request i uses s + i.
+        take the session's first request's value (policy, sampler, num_steps, leap_ratio, base,
+        start_sigma, retrieval_k); when the first request carries a seed s and a later one none,
+        request i uses s + i. The stream is its own warm-start session (ragdp-warm).
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')

@@ -1,0 +1,218 @@
+"""ragdp-sde (SDEdit from the retrieved chunk at start_sigma) and ragdp-warm (from the
+previous call's chunk): their reductions to known cases, per-row seeds and sessions in a
+batch, and sessions that stay with their client."""
+
+from __future__ import annotations
+
+import time
+
+import httpx
+import numpy as np
+import pytest
+from test_service_support import flat, running, windows
+
+from proto import contract as c
+from ragdp.bundle import load_bundle
+from ragdp.noise import VENoiseModel
+from ragdp.sampling import SamplingError, make_plan
+from ragdp.warm import Previous, guess
+from ragdp_client import GrpcTransport, HttpTransport
+from service.sessions import SessionStore
+
+EDM = "square_ph-edm"
+
+
+@pytest.fixture(scope="module")
+def edm(tiny_bundle):
+    return load_bundle(tiny_bundle).policies["edm"]
+
+
+@pytest.fixture(scope="module")
+def wins(square_demos):
+    return [flat(w) for w in windows(square_demos, 6)]
+
+
+def test_the_partial_schedule_moves_at_every_step():
+    model = VENoiseModel()
+    for n in (1, 2, 5, 40):
+        s = model.schedule_from(n, 0.7)
+        assert len(s) == n + 1 and s[0] == 0.7 and s[-1] == 0 and (s[:-1] > s[1:]).all()
+        # the n + 1 point Karras ramp from 0.7 to sigma_min, its sigma_min replaced by 0
+        ramp = model._karras(n + 1, 0.7)
+        assert np.array_equal(s[:-1], ramp[:-2])
+        assert float(ramp[-2]) == pytest.approx(model.cfg.sigma_min)
+    plan = make_plan(model, "ragdp-sde", 3, start_sigma=0.7)
+    assert plan.expected_nfe == 3 and plan.start_sigma == 0.7 and float(plan.sigmas[0]) == 0.7
+    for bad, words in (({"start_sigma": 0.001}, "start_sigma must be in"),
+                       ({"start_sigma": 81.0}, "start_sigma must be in"),
+                       ({"leap_ratio": 0.5}, "not at a leap ratio"),
+                       ({"retrieval_k": 0}, "retrieval_k must be in")):
+        with pytest.raises(SamplingError, match=words):
+            make_plan(model, "ragdp-sde", 1, **bad)
+    with pytest.raises(SamplingError, match="start_sigma and retrieval_k do not apply"):
+        make_plan(model, "dpmpp", 4, start_sigma=1.0)
+
+
+def test_sde_from_sigma_max_with_a_zero_chunk_is_sampling_from_the_prior(edm, wins):
+    """SDEdit of a zero chunk from sigma_max is the plain solver from pure noise on the same
+    sigmas."""
+    import dataclasses
+    obs = np.stack(wins[:3])
+    sde_plan = edm.plan("ragdp-sde", 5, start_sigma=edm.noise_model.cfg.sigma_max)
+    values = edm.kb.values
+    try:
+        edm.kb.values = np.zeros_like(values)
+        sde = edm.act(obs, sde_plan, [1, 2, 3])
+    finally:
+        edm.kb.values = values
+    prior = dataclasses.replace(edm.plan("dpmpp", 5), sigmas=sde_plan.sigmas)
+    plain = edm.act(obs, prior, [1, 2, 3])
+    np.testing.assert_allclose(sde.chunks, plain.chunks, atol=1e-6)
+
+
+def test_almost_no_start_noise_returns_the_start_chunk(edm, wins):
+    obs = np.stack(wins[:2])
+    r = edm.act(obs, edm.plan("ragdp-sde", 1, start_sigma=0.0021), [4, 5])
+    retrieved = edm.kb.retrieve(edm.quat.apply(obs) if edm.quat else obs).chunks[:, 0]
+    np.testing.assert_allclose(r.chunks, edm.action_norm.unnormalize(retrieved), atol=2e-2)
+
+
+def test_top_k_blends_the_nearest_chunks_by_distance(edm, wins):
+    from ragdp.policy import blend
+    chunks = np.stack([np.full((1, 2), v, np.float32) for v in (0.0, 1.0, 5.0)])[None]
+    d = np.array([[0.0, 0.0, 50.0]])
+    out = blend(chunks, d, np.array([[True, True, True]]))
+    np.testing.assert_allclose(out, 0.5, atol=1e-9)        # the far one has ~no weight
+    out = blend(chunks, d, np.array([[True, False, True]]))
+    np.testing.assert_allclose(out, 0.0, atol=1e-9)        # a neighbour not found: no weight
+    r = edm.act(np.stack(wins[:2]), edm.plan("ragdp-sde", 1, start_sigma=0.5, retrieval_k=4),
+                [0, 1])
+    assert np.isfinite(r.chunks).all() and r.starts == ["retrieved"] * 2
+
+
+def test_warm_start_shifts_the_previous_chunk_and_fills_from_retrieval(edm, wins):
+    prev, retrieved = np.arange(16.0)[:, None].repeat(7, 1), -np.ones((16, 7))
+    g = guess(prev, retrieved, 8)
+    np.testing.assert_array_equal(g[:8], prev[8:])
+    np.testing.assert_array_equal(g[8:], retrieved[8:])
+    plan = edm.plan("ragdp-warm", 1, start_sigma=0.5)
+    first = edm.act(np.stack(wins[:2]), plan, [7, 8])
+    assert first.starts == ["retrieved", "retrieved"]
+    # row 0 continues its episode, row 1 has no previous chunk: each equals its request alone
+    nxt = np.stack(wins[1:3])
+    both = edm.act(nxt, plan, [9, 10], previous=[first.previous[0], None])
+    assert both.starts == ["warm", "retrieved"]
+    alone0 = edm.act(nxt[:1], plan, [9], previous=[first.previous[0]])
+    alone1 = edm.act(nxt[1:], plan, [10])
+    np.testing.assert_allclose(both.chunks[0], alone0.chunks[0], atol=1e-5)
+    np.testing.assert_allclose(both.chunks[1], alone1.chunks[0], atol=1e-5)
+    assert not np.allclose(both.chunks[0], edm.act(nxt[:1], plan, [9]).chunks[0], atol=1e-4)
+    # with almost no noise the warm start returns the shifted previous chunk
+    low = edm.plan("ragdp-warm", 1, start_sigma=0.0021)
+    r = edm.act(nxt[:1], low, [9], previous=[first.previous[0]])
+    np.testing.assert_allclose(r.chunks[0][:8], edm.action_norm.unnormalize(
+        first.previous[0].chunk[8:]), atol=2e-2)
+
+
+def test_a_jump_in_the_observation_is_a_new_episode(edm, wins):
+    plan = edm.plan("ragdp-warm", 1, start_sigma=0.5)
+    first = edm.act(np.stack(wins[:1]), plan, [1])
+    far = Previous(first.previous[0].chunk, first.previous[0].key + 10 * edm.jump_limit)
+    r = edm.act(np.stack(wins[1:2]), plan, [2], previous=[far])
+    assert r.starts == ["retrieved"]
+
+
+def test_session_store_is_bounded_and_expires():
+    store = SessionStore(capacity=2, ttl_s=0.2)
+    p = Previous(np.zeros((16, 7), np.float32), np.zeros(46, np.float32))
+    a, b, cc = (SessionStore.key(s, "pol") for s in "abc")
+    store.put(a, p)
+    store.put(b, p)
+    store.put(cc, p)
+    assert store.get(a) is None and store.get(b) is p and len(store) == 2
+    time.sleep(0.25)
+    assert store.get(b) is None
+    assert SessionStore.key("a", "pol", "key-1") != SessionStore.key("a", "pol", "key-2")
+    assert SessionStore.key("a", "p1") != SessionStore.key("a", "p2")
+
+
+def _warm(session, obs, seed, reset=False, **kw):
+    return {"policy": EDM, "sampler": "ragdp-warm", "start_sigma": 0.5, "num_steps": 1,
+            "session": session, "seed": seed, "reset": reset, "observation": obs.tolist(), **kw}
+
+
+def test_sessions_over_http_stay_with_their_client(tiny_bundle, wins):
+    with running(tiny_bundle, max_batch=8) as srv, \
+            httpx.Client(base_url=srv.http_url, timeout=30) as cl:
+        post = lambda body: cl.post("/act", json=body).json()  # noqa: E731
+        assert post(_warm("robot-a", wins[0], 1, reset=True))["start"] == "retrieved"
+        assert post(_warm("robot-a", wins[1], 2))["start"] == "warm"
+        # another robot's session has no previous chunk, whatever robot-a did
+        assert post(_warm("robot-b", wins[1], 3))["start"] == "retrieved"
+        # the same id on another policy is another session
+        other = post({**_warm("robot-a", wins[1], 2), "policy": "square_ph-ddpm",
+                      "sampler": "ragdp-vp", "start_sigma": None, "num_steps": 10,
+                      "leap_ratio": 0.5})
+        assert other["start"] == "retrieved"
+        # reset starts a new episode
+        assert post(_warm("robot-a", wins[2], 4, reset=True))["start"] == "retrieved"
+        assert post(_warm("robot-a", wins[3], 5))["start"] == "warm"
+        # two sessions continuing from the same window each start from their own chunk
+        a = post(_warm("robot-a", wins[4], 6))
+        b = post(_warm("robot-b", wins[4], 7))
+        assert a["start"] == b["start"] == "warm"
+        assert not np.allclose(a["actions"], b["actions"], atol=1e-4)
+
+
+def test_a_grpc_stream_is_a_session_and_act_takes_one(tiny_bundle, wins):
+    from proto.ragdp.v1 import policy_pb2_grpc
+    from proto.wire import to_message
+    with running(tiny_bundle) as srv:
+        import grpc
+        ch = grpc.insecure_channel(srv.grpc_target)
+        stub = policy_pb2_grpc.PolicyServiceStub(ch)
+        first = to_message(c.ActRequest(observation=wins[0], policy=EDM, sampler="ragdp-warm",
+                                        start_sigma=0.5, num_steps=1, seed=3))
+        rest = [to_message(c.ActRequest(observation=w)) for w in wins[1:4]]
+        replies = list(stub.StreamAct(iter([first, *rest]), timeout=30))
+        assert [r.start for r in replies] == ["retrieved", "warm", "warm", "warm"]
+        assert [r.seed for r in replies] == [3, 4, 5, 6]
+        ch.close()
+        # the same requests over HTTP, as one session: the same answers
+        http = HttpTransport(srv.http_url)
+        grpc_t = GrpcTransport(srv.grpc_target)
+        for t in (http, grpc_t):
+            outs = [t.act(c.ActRequest(observation=w, policy=EDM, sampler="ragdp-warm",
+                                       start_sigma=0.5, num_steps=1, seed=3 + i,
+                                       session=f"s-{id(t)}", reset=i == 0))
+                    for i, w in enumerate(wins[:4])]
+            for o, r in zip(outs, replies):
+                np.testing.assert_allclose(o.actions, np.asarray(r.actions.data).reshape(8, 7),
+                                           atol=1e-5)
+            t.close()
+
+
+def test_auto_gives_familiar_rows_one_step_and_the_others_more(edm):
+    """ragdp-auto: a row whose warm start agrees with its retrieved chunk, at a knowledge-base
+    window, takes the 1-step tier; a row without a previous chunk the costlier one; each row
+    equals its tier's plan run alone."""
+    kb = edm.kb
+    raw = kb.embed.unnormalize(kb.keys[[10, 40]].reshape(2, edm.horizons.n_obs_steps, -1))
+    obs = np.asarray(raw, np.float32)
+    if edm.quat is not None:              # the keys are of canonicalised windows already
+        assert np.allclose(edm.quat.apply(obs), obs, atol=1e-5)
+    plan = edm.plan("ragdp-auto", start_sigma=0.5)
+    easy, hard = plan.tiers
+    assert (easy.expected_nfe, hard.expected_nfe, plan.expected_nfe) == (1, 2, 2)
+    r = kb.retrieve(obs)
+    T_a = edm.horizons.n_action_steps
+    # a previous chunk whose unexecuted tail is exactly the retrieved chunk's head
+    prev_chunk = np.concatenate([np.zeros((T_a, edm.action_dim), np.float32),
+                                 r.chunks[0, 0][:edm.horizons.horizon - T_a]])
+    previous = [Previous(prev_chunk, r.keys[0]), None]
+    res = edm.act(obs, plan, [3, 4], previous=previous)
+    assert res.nfes == [1, 2] and res.starts == ["warm", "retrieved"]
+    alone_easy = edm.act(obs[:1], easy, [3], previous=previous[:1])
+    alone_hard = edm.act(obs[1:], hard, [4])
+    np.testing.assert_allclose(res.chunks[0], alone_easy.chunks[0], atol=1e-5)
+    np.testing.assert_allclose(res.chunks[1], alone_hard.chunks[0], atol=1e-5)
