@@ -4,9 +4,10 @@ one table of success (95 % Wilson interval), NFE and p50 latency.
     python -m client.demo [--task square_ph] [--episodes 10] [--server URL] [--num-envs 2]
     python -m client.demo --sampler ragdp-ve --leap-ratio 0.75      # base beside one request
 
-By default it runs `client.sweep`'s "demo" grid (the EDM policy's DPM++-40 base, RAGDP-VE at
-r = 0.875 = 5 NFE, DPM++ at 5 steps); with sampler settings it runs the base beside that one
-request. Rows finished earlier with the same policy and configuration are reused.
+By default it runs `client.sweep`'s "demo" grid (the EDM policy's DPM++-40 base; the shipped
+default, ragdp-warm at 2 NFE, beside DPM++ at 2 steps; the paper's RAGDP-VE at r = 0.875 =
+5 NFE); with sampler settings it runs the base beside that one request. Rows finished earlier
+with the same policy and configuration are reused.
 """
 
 from __future__ import annotations
@@ -25,8 +26,8 @@ from .sweep import demo_grid, resolve_grid, run_grid
 
 def grid_for(args: argparse.Namespace) -> list[dict]:
     grid = demo_grid()
-    asked = {k: getattr(args, k) for k in ("sampler", "num_steps", "leap_ratio", "base")
-             if getattr(args, k) is not None}
+    asked = {k: getattr(args, k) for k in ("sampler", "num_steps", "leap_ratio", "base",
+                                           "start_sigma") if getattr(args, k) is not None}
     if not asked and args.policy is None:
         return grid
     base = grid[0]
@@ -52,6 +53,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--num-steps", type=int, default=None)
     ap.add_argument("--leap-ratio", type=float, default=None)
     ap.add_argument("--base", default=None)
+    ap.add_argument("--start-sigma", type=float, default=None)
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
     offered = {p.name: p for p in server_policies(args.server, args.api_key, args.timeout,

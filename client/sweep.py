@@ -61,14 +61,17 @@ def paper_grid() -> list[dict[str, Any]]:
 
 
 def demo_grid() -> list[dict[str, Any]]:
-    """ragdp's headline on one screen: the EDM policy's 40-step base, RAGDP-VE at 5 network
-    evaluations, and DPM-Solver++ at the same 5 evaluations."""
+    """ragdp's headline on one screen: the EDM policy's 40-step base; the shipped default,
+    ragdp-warm at 2 network evaluations, beside DPM-Solver++ at the same 2; and the paper's
+    RAGDP-VE at 5."""
     return [
         {"name": "base-dpmpp-40", "policy": "edm", "sampler": "dpmpp", "num_steps": 40},
+        {"name": "ragdp-warm-2", "policy": "edm", "sampler": "ragdp-warm", "num_steps": 2,
+         "start_sigma": 2.0, "reference": "base-dpmpp-40"},
+        {"name": "dpmpp-2", "policy": "edm", "sampler": "dpmpp", "num_steps": 2,
+         "reference": "base-dpmpp-40"},
         {"name": "ragdp-ve-0.875", "policy": "edm", "sampler": "ragdp-ve", "num_steps": 40,
          "leap_ratio": 0.875, "reference": "base-dpmpp-40"},
-        {"name": "dpmpp-5", "policy": "edm", "sampler": "dpmpp", "num_steps": 5,
-         "reference": "base-dpmpp-40"},
     ]
 
 

@@ -23,6 +23,7 @@ from typing import Any
 
 from tqdm import tqdm
 
+from ragdp.digest import write_atomic
 from ragdp.errors import ConfigError
 
 from .episode import ActFn, EpisodeRecord, run_episode, summarize
@@ -250,15 +251,8 @@ def run_summary(header: dict, records: list[EpisodeRecord], n_seeds: int,
 
 
 def write_text_atomic(path: Path, text: str) -> None:
-    """Write `text` to a temporary file beside `path`, fsync it, and rename it over `path`: a
-    reader (or a crash) sees the old file or the new one, never half of one."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    """`text` written atomically (ragdp.digest.write_atomic)."""
+    write_atomic(path, text.encode())
 
 
 def write_json_atomic(path: Path, payload: dict) -> None:

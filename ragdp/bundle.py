@@ -378,7 +378,8 @@ def replace_knowledge_base(path: str | Path, kb: KnowledgeBase, source: dict) ->
 
 def set_defaults(path: str | Path, policy: str, sampler: str | None = None,
                  num_steps: int | None = None, leap_ratio: float | None = None,
-                 make_default: bool = False) -> Manifest:
+                 make_default: bool = False, start_sigma: float | None = None,
+                 retrieval_k: int | None = None) -> Manifest:
     """Change a policy's default request (and, with `make_default`, make it the bundle's
     default policy) in place; weights and fingerprints are untouched."""
     path = Path(path)
@@ -388,16 +389,20 @@ def set_defaults(path: str | Path, policy: str, sampler: str | None = None,
         raise BundleError(f"{path}: no policy {policy!r}; it has {list(specs)}")
     d = specs[policy].defaults.model_dump()
     d.update({k: v for k, v in (("sampler", sampler), ("num_steps", num_steps),
-                                ("leap_ratio", leap_ratio)) if v is not None})
+                                ("leap_ratio", leap_ratio), ("start_sigma", start_sigma),
+                                ("retrieval_k", retrieval_k)) if v is not None})
     try:
         spec = PolicySpec.model_validate({**specs[policy].model_dump(), "defaults": d})
         new = Manifest.model_validate({
             **m.model_dump(), "policies": [spec if p.name == policy else p for p in m.policies],
             "default_policy": policy if make_default else m.default_policy})
         spec.noise_model()
-        from .sampling import SamplingError, make_plan
-        make_plan(spec.noise_model(), spec.defaults.sampler, spec.defaults.num_steps,
-                  spec.defaults.leap_ratio if spec.defaults.sampler.startswith("ragdp") else None)
+        from .sampling import PARTIAL_SAMPLERS, SamplingError, make_plan
+        dd = spec.defaults
+        make_plan(spec.noise_model(), dd.sampler, dd.num_steps,
+                  dd.leap_ratio if dd.sampler.startswith("ragdp")
+                  and dd.sampler not in PARTIAL_SAMPLERS else None,
+                  start_sigma=dd.start_sigma, retrieval_k=dd.retrieval_k)
     except (ValidationError, SamplingError) as e:
         raise BundleError(f"{path}: invalid defaults for {policy!r}: {e}") from None
     write_manifest(path, new.model_dump_json(indent=1))
@@ -427,6 +432,8 @@ def main(argv: list[str] | None = None) -> None:
     dflt.add_argument("--sampler")
     dflt.add_argument("--num-steps", type=int)
     dflt.add_argument("--leap-ratio", type=float)
+    dflt.add_argument("--start-sigma", type=float)
+    dflt.add_argument("--retrieval-k", type=int)
     dflt.add_argument("--make-default", action="store_true",
                       help="also make it the policy a request without `policy` gets")
     sl = sub.add_parser("seal", help="accept bundle.json as it is now (after an intended "
@@ -438,7 +445,7 @@ def main(argv: list[str] | None = None) -> None:
         return
     if args.cmd == "defaults":
         m = set_defaults(args.bundle, args.policy, args.sampler, args.num_steps,
-                         args.leap_ratio, args.make_default)
+                         args.leap_ratio, args.make_default, args.start_sigma, args.retrieval_k)
         print(json.dumps({"default_policy": m.default_policy, "defaults": {
             p.name: p.defaults.model_dump() for p in m.policies}}, indent=1))
         return

@@ -37,7 +37,10 @@ def sha256_file(path: str | Path) -> str:
 
 
 def write_atomic(path: Path, data: bytes) -> None:
-    """Write beside `path`, fsync, rename over it: readers see the old or the new file."""
+    """Write beside `path`, fsync, rename over it: a reader (or a crash) sees the old file or
+    the new one, never half of one. The one atomic writer of bundles, knowledge bases and run
+    outputs."""
+    path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
     with open(tmp, "wb") as f:
         f.write(data)

@@ -158,8 +158,11 @@ class Policy:
             start_sigma = d.start_sigma if start_sigma is None else start_sigma
             retrieval_k = d.retrieval_k if retrieval_k is None else retrieval_k
         if num_steps is None and not (partial and sampler != d.sampler):
-            num_steps = d.num_steps if sampler in (d.sampler, "ragdp-vp", "ragdp-ve") \
-                else self.noise_model.cfg.default_steps
+            # the default's T serves the leap samplers too when the default is one of them
+            # (a leap ratio is a share of T); otherwise the model's own step count
+            leaps = ("ragdp-vp", "ragdp-ve")
+            num_steps = d.num_steps if sampler == d.sampler or (
+                sampler in leaps and d.sampler in leaps) else self.noise_model.cfg.default_steps
         key = (sampler, num_steps, leap_ratio, base, start_sigma, retrieval_k)
         plan = self._plans.get(key)
         if plan is None:                        # plans are immutable: one per request kind
@@ -221,12 +224,12 @@ class Policy:
                 raise ObservationError(f"images[{key!r}] must be {T} frames of C x H x W = "
                                        f"{' x '.join(map(str, spec.shape))} (batch shape "
                                        f"{want}), got shape {a.shape}")
-            if a.dtype == np.uint8:
-                x = torch.from_numpy(np.ascontiguousarray(a)).to(self.device).float() / 255
+            if a.dtype == np.uint8:         # (copies: a decoded gRPC frame is read-only)
+                x = torch.from_numpy(a.astype(np.float32)).to(self.device) / 255
             elif a.dtype.kind == "f":
                 if not (np.isfinite(a).all() and a.min() >= 0 and a.max() <= 1):
                     raise ObservationError(f"images[{key!r}]: float frames must be in [0, 1]")
-                x = torch.as_tensor(a, dtype=torch.float32, device=self.device)
+                x = torch.from_numpy(np.array(a, dtype=np.float32)).to(self.device)
             else:
                 raise ObservationError(f"images[{key!r}]: dtype {a.dtype} is neither uint8 nor "
                                        "float in [0, 1]")

@@ -68,8 +68,11 @@ RAGDP_SAMPLERS: dict[str, frozenset[str]] = {
 }
 # samplers that start part-way down the noise range: their defaults and their bounds
 PARTIAL_SAMPLERS = ("ragdp-sde", "ragdp-warm", "ragdp-auto")
-DEFAULT_START_SIGMA = 1.0
-DEFAULT_PARTIAL_STEPS = 1
+# measured on development seeds (docs/results.md): 2 steps from sigma 2 hold the base's
+# success on square_ph and pusht; ragdp-auto's easy rows take 1 step from sigma 0.5
+DEFAULT_START_SIGMA = 2.0
+DEFAULT_PARTIAL_STEPS = 2
+AUTO_EASY_SIGMA = 0.5
 AUTO_HARD_STEPS, AUTO_HARD_SIGMA = 2, 2.0    # ragdp-auto's hard rows (num_steps, sigma floor)
 MAX_RETRIEVAL_K = 64
 SAMPLER_NAMES = (*BASE_SAMPLERS, *RAGDP_SAMPLERS)
@@ -206,7 +209,8 @@ def _partial_plan(model: NoiseModel, sampler: str, num_steps: int | None,
     auto = sampler == "ragdp-auto"
     n = (AUTO_HARD_STEPS if auto else DEFAULT_PARTIAL_STEPS) if num_steps is None \
         else int(num_steps)
-    s = DEFAULT_START_SIGMA if start_sigma is None else float(start_sigma)
+    s = (AUTO_EASY_SIGMA if auto else DEFAULT_START_SIGMA) if start_sigma is None \
+        else float(start_sigma)
     hi = model.cfg.sigma_max
     if not (model.cfg.sigma_min < s <= hi) or math.isnan(s):
         raise SamplingError(f"start_sigma must be in ({model.cfg.sigma_min}, {hi}], got "

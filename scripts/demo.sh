@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # The main job on the shipped default bundle: install, start the policy server on
 # models/square_ph, and roll the EDM policy out in robosuite over HTTP under the 40-step base
-# sampler, RAGDP-VE at 5 network evaluations and DPM-Solver++ at 5, on the same seeds; prints
-# one table (success with its 95 % interval, NFE, p50 latency). A few minutes on 2 cores.
+# sampler, the shipped default (ragdp-warm, 2 network evaluations), DPM-Solver++ at 2 and the
+# paper's RAGDP-VE at 5, on the same seeds; prints one table (success with its 95 % interval,
+# NFE, p50 latency). A few minutes on 2 cores.
 #
 #   bash scripts/demo.sh [client.demo flags]   e.g. --episodes 4, or --sampler ragdp-ve --leap-ratio 0.75
 set -euo pipefail

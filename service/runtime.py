@@ -4,7 +4,7 @@ merge concurrent requests sharing (policy, plan) into one batch.
 - `submit` never blocks: a full queue raises RESOURCE_EXHAUSTED at once.
 - A worker takes the oldest waiting job and the jobs with the same key, up to `max_batch`.
   It waits for more only when the key's recent concurrency says more are coming: the most
-  requests of that key in flight at once (queued or running) in the last second or two. Then
+  requests of that key in flight at once (queued or running) in the last 5-10 seconds. Then
   it waits up to `max_wait_s` (from when it became free, or from the oldest job's arrival if
   later) for that many. One client alone is never kept waiting for company that cannot come;
   16 closed-loop clients, whose requests return a few ms apart after each batch, fill their
@@ -137,7 +137,7 @@ class Runtime:
         return fut
 
     # -- how much company to expect -----------------------------------------------------------
-    PEAK_WINDOW_S = 1.0
+    PEAK_WINDOW_S = 5.0
 
     def _note_peak(self, key: tuple, n: int) -> None:
         now = time.monotonic()

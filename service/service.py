@@ -23,6 +23,7 @@ from ragdp.threads import set_threads
 
 from .config import Settings
 from .errors import Code, ServiceError
+from .images import ImageLimits
 from .metrics import Metrics
 from .registry import Loader, Registry, bundle_loader, warm_up
 from .requests import prepare
@@ -63,6 +64,7 @@ class PolicyService:
                                settings.queue_size, settings.workers, hooks=self.metrics,
                                thread_init=lambda: set_threads(settings.torch_threads))
         self.sessions = SessionStore(settings.max_sessions, settings.session_ttl_s)
+        self.image_limits = ImageLimits.of(settings)
         self.state = "loading"           # loading -> ready | failed; -> stopping
         self.error: str | None = None
         self._ready_listeners: list[Callable[[bool], object]] = []
@@ -151,7 +153,8 @@ class PolicyService:
             if not self.ready:
                 raise ServiceError(Code.UNAVAILABLE, f"not ready: {self.state}"
                                    + (f" ({self.error})" if self.error else ""))
-            job = prepare(self.registry, req, timeout_s, self.settings.max_nfe, rid)
+            job = prepare(self.registry, req, timeout_s, self.settings.max_nfe, rid,
+                          limits=self.image_limits)
             labels = (job.entry.name, job.plan.sampler)
             session = None if job.session is None else \
                 SessionStore.key(job.session, job.entry.name, caller)

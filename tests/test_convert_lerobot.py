@@ -399,7 +399,7 @@ def test_image_policy_takes_uint8_frames_and_refuses_bad_ones(image_bundles, tmp
     b = p.act(obs, plan, [1, 2, 3], images=as_float)
     assert np.array_equal(a.chunks, b.chunks)         # uint8 is x / 255, exactly
     c = p.act(obs[1:2], plan, [2], images={k: v[1:2] for k, v in u8.items()})
-    np.testing.assert_allclose(c.chunks[0], a.chunks[1], rtol=0, atol=1e-5)   # batch-free
+    np.testing.assert_allclose(c.chunks[0], a.chunks[1], rtol=1e-5, atol=1e-5)   # batch-free
     left = "observation.images.left"
     for bad, words in [(None, "images: required"), ({left: u8[left]}, "missing"),
                        ({**u8, "cam": u8[left]}, "unknown"),

@@ -65,7 +65,14 @@ def test_batching_across_transports_keeps_results(tiny_bundle, wins):
             with ThreadPoolExecutor(6) as ex:
                 return list(ex.map(call, range(6), [barrier] * 6))
 
-        burst()                                   # the runtime learns: 6 at once
+        # the runtime learns "6 at once": the burst queues behind a slow request of another
+        # kind, so all six are in flight together however loaded the machine is
+        slow = threading.Thread(target=httpx.post, args=(f"{srv.http_url}/act",), kwargs={
+            "json": {**SLOW, "observation": flat(wins[0]).tolist()}, "timeout": 60})
+        slow.start()
+        time.sleep(0.2)
+        burst()
+        slow.join()
         before = httpx.get(f"{srv.http_url}/metrics").text
         batched = burst()
         channel.close()

@@ -44,4 +44,7 @@ def test_shipped_bundle_serves_its_task(path):
             assert np.isfinite(r1.actions).all(), name
             np.testing.assert_array_equal(r1.actions, r2.actions)  # seeded: reproducible
             assert r1.nfe == plan.expected_nfe, name
-        assert r1.retrieval is not None and ragdp.expected_nfe < default.expected_nfe, name
+        plain = policy.plan(policy.noise_model.cfg.default_sampler)   # DDPM-100 / DPM++-40
+        assert r1.retrieval is not None and ragdp.expected_nfe < plain.expected_nfe, name
+        if name == b.manifest.default:      # the declared default request is a cheap one
+            assert default.expected_nfe <= ragdp.expected_nfe, name

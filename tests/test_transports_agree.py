@@ -90,7 +90,8 @@ def test_every_sampler_answers_identically(transports):
 def test_a_request_without_policy_runs_the_server_default(transports):
     http, grpc = transports
     default = next(p for p in http.policies() if p.is_default and p.task == "square_ph")
-    assert default.name == "square_ph-edm" and default.defaults.sampler == "ragdp-ve"
+    assert default.name == "square_ph-edm" and default.defaults.sampler == "ragdp-warm"
+    assert (default.defaults.num_steps, default.defaults.start_sigma) == (2, 2.0)
     obs = in_range_windows(BUNDLES[0], 1, seed=3)[0]
     a = http.act(c.ActRequest(observation=obs, seed=5))
     b = grpc.act(c.ActRequest(observation=obs, seed=5))

@@ -24,17 +24,11 @@ import faiss
 import numpy as np
 from safetensors.numpy import load_file, save_file
 
-from ..digest import sha256_file
+from ..digest import sha256_file, write_atomic
 from ..normalize import Normalizer
 
 FORMAT = "ragdp.kb/1"
 FLAT = "Flat"
-
-
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
 
 
 @dataclass
@@ -139,7 +133,7 @@ class KnowledgeBase:
         hashes = {arrays.name: sha256_file(arrays)}
         if self.index_factory != FLAT:
             blob = faiss.serialize_index(self.index).tobytes()
-            _atomic_write_bytes(directory / "kb.faiss", blob)
+            write_atomic(directory / "kb.faiss", blob)
             hashes["kb.faiss"] = hashlib.sha256(blob).hexdigest()
         meta = {
             "format": FORMAT,
@@ -153,7 +147,7 @@ class KnowledgeBase:
             "demo_names": self.demo_names,
             "files": hashes,
         }
-        _atomic_write_bytes(directory / "kb.json", json.dumps(meta, indent=1).encode())
+        write_atomic(directory / "kb.json", json.dumps(meta, indent=1).encode())
         return {**hashes, "kb.json": sha256_file(directory / "kb.json")}
 
     @classmethod

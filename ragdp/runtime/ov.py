@@ -69,6 +69,10 @@ class OpenVINOBackend(FilmBackend):
                        "INFERENCE_PRECISION_HINT": self.precision}
         core = ov.Core()
         try:
+            # one model read, cloned per bucket: the clones share its constants, so each extra
+            # bucket costs its compiled kernels, not another copy of the weights (measured:
+            # 100 MiB instead of 159 MiB for buckets 1, 4, 16 of the cpu preset)
+            self._model = core.read_model(str(self.file.path))
             self._buckets = {b: _Bucket(self._compile(core, b), b) for b in self.buckets}
         except Exception as e:  # noqa: BLE001 - any compile failure means: not this backend
             raise BackendError(f"openvino could not compile the exported network: "
@@ -76,7 +80,7 @@ class OpenVINOBackend(FilmBackend):
         self._lock = threading.Lock()
 
     def _compile(self, core, rows: int):
-        model = core.read_model(str(self.file.path))
+        model = self._model.clone()
         model.reshape({INPUTS[0]: [rows, self.horizon, self.net.cfg.input_dim],
                        INPUTS[1]: [rows, self.split.dim]})
         try:

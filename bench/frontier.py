@@ -1,0 +1,149 @@
+"""Success against mean network evaluations per call: issue 18's frontier, from client.sweep
+folders (bench/grids/frontier.yaml) and, beside each retrieving row, its ablations
+(bench.ablate_retrieval outputs named <task>-<config>-<zeros|scrambled>.json).
+
+    python -m bench.frontier docs/sweeps/square_ph-frontier docs/sweeps/pusht-frontier \
+        [--ablations docs/sweeps/frontier-ablation] [--out bench/results/frontier.json]
+
+Prints one markdown table per task (success with its 95 % Wilson interval, mean NFE per call,
+recovery = success / the base's), the mean recovery over the tasks per configuration, and
+writes the JSON and a plot (PNG beside the JSON) of success against mean NFE per family.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from bench.common import write_json
+
+FAMILIES = {"edm-dpmpp": "DPM-Solver++", "edm-ragdp-ve": "RAGDP-VE (paper)",
+            "sde": "ragdp-sde", "warm": "ragdp-warm", "auto": "ragdp-auto"}
+
+
+def family(name: str) -> str:
+    return next((v for k, v in FAMILIES.items() if name.startswith(k)), name)
+
+
+def load(folder: Path) -> tuple[str, dict[str, dict]]:
+    grid = json.loads((folder / "grid.json").read_text())
+    rows = {}
+    task = None
+    for c in grid:
+        path = folder / f"{c['name']}.json"
+        if not path.exists():
+            continue
+        s = json.loads(path.read_text())
+        if not s.get("complete"):
+            continue
+        task = s["task"]
+        rows[c["name"]] = {"config": c, "successes": s["successes"], "episodes": s["episodes"],
+                           "success": s["success_rate"], "ci95": s["ci95"],
+                           "nfe": s["nfe_per_call"], "reference": c.get("reference")}
+    return task, rows
+
+
+def ablations(folder: Path | None, task: str) -> dict[str, dict]:
+    out: dict[str, dict] = {}
+    if folder is None or not folder.exists():
+        return out
+    for path in sorted(folder.glob(f"{task}-*.json")):
+        s = json.loads(path.read_text())
+        if not s.get("complete"):
+            continue
+        name, chunk = path.stem[len(task) + 1:].rsplit("-", 1)
+        out.setdefault(name, {})[chunk] = {"successes": s["successes"], "episodes": s["episodes"],
+                                           "success": s["success_rate"], "ci95": s["ci95"]}
+    return out
+
+
+def pct(v: float | None) -> str:
+    return "-" if v is None else f"{100 * v:.0f} %"
+
+
+def table(task: str, rows: dict, abl: dict) -> list[str]:
+    base = next((r for r in rows.values() if r["reference"] is None), None)
+    lines = [f"**{task}** (base {base['config']['name']}: {base['successes']}/{base['episodes']})"
+             if base else f"**{task}**", "",
+             "| config | mean NFE | success | 95 % CI | recovery | zero chunk | scrambled chunk |",
+             "|---|---|---|---|---|---|---|"]
+    for name, r in sorted(rows.items(), key=lambda kv: (kv[1]["nfe"], kv[0])):
+        rec = r["success"] / base["success"] if base and base["success"] else None
+        r["recovery"] = rec
+        a = abl.get(name, {})
+        cells = [f"{a[k]['successes']}/{a[k]['episodes']}" if k in a else "" for k in
+                 ("zeros", "scrambled")]
+        lo, hi = r["ci95"]
+        lines.append(f"| {name} | {r['nfe']:.2f} | {r['successes']}/{r['episodes']} | "
+                     f"[{100 * lo:.0f}, {100 * hi:.0f}] % | {pct(rec)} | {cells[0]} | "
+                     f"{cells[1]} |")
+    return lines
+
+
+def plot(results: dict, out: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    tasks = list(results)
+    fig, axes = plt.subplots(1, len(tasks), figsize=(6.2 * len(tasks), 4.2), squeeze=False)
+    for ax, task in zip(axes[0], tasks):
+        rows = results[task]["rows"]
+        groups: dict[str, list] = {}
+        for name, r in rows.items():
+            if r["reference"] is None:
+                ax.axhline(r["success"], color="grey", ls="--", lw=1,
+                           label=f"base ({r['nfe']:.0f} NFE)")
+                continue
+            groups.setdefault(family(name), []).append(r)
+        for fam, rs in sorted(groups.items()):
+            rs = sorted(rs, key=lambda r: r["nfe"])
+            xs, ys = [r["nfe"] for r in rs], [r["success"] for r in rs]
+            err = [[y - r["ci95"][0] for y, r in zip(ys, rs)],
+                   [r["ci95"][1] - y for y, r in zip(ys, rs)]]
+            ax.errorbar(xs, ys, yerr=err, marker="o", capsize=3, label=fam)
+        ax.set_xscale("log", base=2)
+        ax.set_xlabel("network evaluations per call (mean)")
+        ax.set_ylabel("success (95 % Wilson CI)")
+        ax.set_ylim(-0.02, 1.02)
+        ax.set_title(task)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m bench.frontier", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("sweeps", type=Path, nargs="+")
+    ap.add_argument("--ablations", type=Path, default=None)
+    ap.add_argument("--out", type=Path, default=Path("bench/results/frontier.json"))
+    args = ap.parse_args(argv)
+    results: dict = {}
+    for folder in args.sweeps:
+        task, rows = load(folder)
+        if task is None:
+            continue
+        abl = ablations(args.ablations, task)
+        print("\n".join(table(task, rows, abl)) + "\n")
+        results[task] = {"folder": str(folder), "rows": rows, "ablations": abl}
+    names = sorted({n for t in results.values() for n in t["rows"]})
+    mean = {}
+    for n in names:
+        recs = [t["rows"][n].get("recovery") for t in results.values() if n in t["rows"]]
+        if recs and all(r is not None for r in recs) and len(recs) == len(results):
+            mean[n] = {"recovery": sum(recs) / len(recs),
+                       "nfe": sum(t["rows"][n]["nfe"] for t in results.values()) / len(recs)}
+    print(f"| config | mean NFE | mean recovery over {len(results)} tasks |\n|---|---|---|")
+    for n, m in sorted(mean.items(), key=lambda kv: (kv[1]["nfe"], kv[0])):
+        print(f"| {n} | {m['nfe']:.2f} | {pct(m['recovery'])} |")
+    write_json(args.out, {"tasks": results, "mean_recovery": mean})
+    plot(results, args.out.with_suffix(".png"))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
