@@ -3,7 +3,8 @@ folders (bench/grids/frontier.yaml) and, beside each retrieving row, its ablatio
 (bench.ablate_retrieval outputs named <task>-<config>-<zeros|scrambled>.json).
 
     python -m bench.frontier docs/sweeps/square_ph-frontier docs/sweeps/pusht-frontier \
-        [--ablations docs/sweeps/frontier-ablation] [--out bench/results/frontier.json]
+        [--ablations docs/sweeps/frontier-ablation] \
+        [--students docs/sweeps/square_ph docs/sweeps/pusht] [--out bench/results/frontier.json]
 
 Prints one markdown table per task (success with its 95 % Wilson interval, mean NFE per call,
 recovery = success / the base's), the mean recovery over the tasks per configuration, and
@@ -20,7 +21,9 @@ from pathlib import Path
 from bench.common import write_json
 
 FAMILIES = {"edm-dpmpp": "DPM-Solver++", "edm-ragdp-ve": "RAGDP-VE (paper)",
-            "sde": "ragdp-sde", "warm": "ragdp-warm", "auto": "ragdp-auto"}
+            "sde": "ragdp-sde", "warm": "ragdp-warm", "auto": "ragdp-auto",
+            "ctm": "CTM (distilled)"}
+STUDENTS = ("ctm-1", "ctm-2", "ctm-4")      # the paper sweep's Consistency Policy rows
 
 
 def family(name: str) -> str:
@@ -43,6 +46,24 @@ def load(folder: Path) -> tuple[str, dict[str, dict]]:
                            "success": s["success_rate"], "ci95": s["ci95"],
                            "nfe": s["nfe_per_call"], "reference": c.get("reference")}
     return task, rows
+
+
+def students(folders: list[Path], task: str) -> dict[str, dict]:
+    """The distilled student's rows (ctm-N.json) of the given paper sweep folders that ran
+    `task`: the same evaluation seeds; the caller vouches for the same teacher (a student the
+    shipped bundles do not carry)."""
+    rows: dict[str, dict] = {}
+    for folder, name in ((f, n) for f in folders for n in STUDENTS):
+        path = folder / f"{name}.json"
+        if not path.exists():
+            continue
+        s = json.loads(path.read_text())
+        if s.get("task") == task and s.get("complete", True) and s.get("episodes"):
+            rows[name] = {"config": {"name": name, "from": str(path)},
+                          "successes": s["successes"], "episodes": s["episodes"],
+                          "success": s["success_rate"], "ci95": s["ci95"],
+                          "nfe": s["nfe_per_call"], "reference": "base", "from": str(path)}
+    return rows
 
 
 def ablations(folder: Path | None, task: str) -> dict[str, dict]:
@@ -120,6 +141,9 @@ def main(argv: list[str] | None = None) -> int:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("sweeps", type=Path, nargs="+")
     ap.add_argument("--ablations", type=Path, default=None)
+    ap.add_argument("--students", type=Path, nargs="*", default=[],
+                    help="paper sweep folders whose ctm-N.json rows (a CTM student of the same "
+                         "teacher, same seeds) join their task's table")
     ap.add_argument("--out", type=Path, default=Path("bench/results/frontier.json"))
     args = ap.parse_args(argv)
     results: dict = {}
@@ -127,6 +151,7 @@ def main(argv: list[str] | None = None) -> int:
         task, rows = load(folder)
         if task is None:
             continue
+        rows.update(students(args.students, task))
         abl = ablations(args.ablations, task)
         print("\n".join(table(task, rows, abl)) + "\n")
         results[task] = {"folder": str(folder), "rows": rows, "ablations": abl}

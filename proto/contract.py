@@ -184,6 +184,41 @@ class PolicyList:
     policies: list[PolicyInfo] = field(metadata=meta("Every policy being served."))
 
 
+# -- admin: growing a knowledge base while serving (HTTP only) ---------------------------------
+@dataclass
+class Demonstration:
+    name: str = field(metadata=meta(
+        "Its name in the knowledge base (shown as a retrieval's `demo`); new and unique, so a "
+        "retried call cannot add it twice.", min_length=1))
+    observation: dict[str, Matrix] = field(metadata=meta(
+        "Per observation key of the policy, one row per step, in raw units as the robot "
+        "observed them (the keys and dims of `/v1/policies`)."))
+    actions: Matrix = field(metadata=meta(
+        "One row per step (as many as observations): the actions executed, in raw units."))
+
+
+@dataclass
+class AddDemonstrations:
+    demonstrations: list[Demonstration] = field(metadata=meta(
+        "Episodes to add (a robot's successful episodes, teleoperated corrections, a new "
+        "demonstration file read by `python -m ragdp.kb add`).", min_length=1))
+    policy: str | None = opt("A served policy whose bundle's knowledge base grows (every "
+                             "policy of that bundle serves from it); default: the default one.")
+    source: str | None = opt("Where they come from: recorded in the bundle's manifest.")
+
+
+@dataclass
+class KnowledgeBaseUpdate:
+    bundle: str = field(metadata=meta("The bundle directory rewritten."))
+    demonstrations_added: int = field(metadata=meta("Episodes added."))
+    entries_before: int = field(metadata=meta("Knowledge base entries before."))
+    entries: int = field(metadata=meta("Entries now (one per window of every demonstration)."))
+    fingerprints: dict[str, str] = field(metadata=meta(
+        "The new fingerprint of each served policy of the bundle (`/v1/policies` shows the "
+        "same from now on): results recorded before and after do not mix."))
+    ms: float = field(metadata=meta("Time to build, persist and swap the new index."))
+
+
 # -- errors -----------------------------------------------------------------------------------
 class Code(enum.Enum):
     """Every error the server answers, with its HTTP status, gRPC status and whether a client
@@ -191,10 +226,12 @@ class Code(enum.Enum):
     #                     label                 HTTP  gRPC status          retryable
     MALFORMED_JSON = ("malformed_json", 400, "INVALID_ARGUMENT", False)
     UNAUTHENTICATED = ("unauthenticated", 401, "UNAUTHENTICATED", False)
+    PERMISSION_DENIED = ("permission_denied", 403, "PERMISSION_DENIED", False)
     NOT_FOUND = ("not_found", 404, "UNIMPLEMENTED", False)
     METHOD_NOT_ALLOWED = ("method_not_allowed", 405, "UNIMPLEMENTED", False)
     REQUEST_TIMEOUT = ("request_timeout", 408, "DEADLINE_EXCEEDED", False)
     PAYLOAD_TOO_LARGE = ("payload_too_large", 413, "RESOURCE_EXHAUSTED", False)
+    CONFLICT = ("conflict", 409, "FAILED_PRECONDITION", False)
     INVALID_ARGUMENT = ("invalid_argument", 422, "INVALID_ARGUMENT", False)
     INTERNAL = ("internal", 500, "INTERNAL", False)
     UNAVAILABLE = ("unavailable", 503, "UNAVAILABLE", True)
@@ -226,10 +263,15 @@ CODE_WHEN = {
     Code.MALFORMED_JSON: "the body is not JSON (bad syntax or UTF-8, nesting too deep)",
     Code.UNAUTHENTICATED: "API key missing or wrong (`Authorization: Bearer <key>` or "
                           "`x-api-key`; gRPC metadata the same)",
+    Code.PERMISSION_DENIED: "admin calls: the admin key is missing or wrong, or the server "
+                            "has none (RAGDP_ADMIN_KEY unset: admin calls are off)",
     Code.NOT_FOUND: "no such path",
     Code.METHOD_NOT_ALLOWED: "wrong HTTP method for the path",
     Code.REQUEST_TIMEOUT: "HTTP only: the body did not arrive in time (the connection is closed)",
     Code.PAYLOAD_TOO_LARGE: "body over the server's size limit",
+    Code.CONFLICT: "admin calls: the bundle cannot take the change now (not writable, "
+                   "changed on disk since it was loaded, a demonstration name already in its "
+                   "knowledge base)",
     Code.INVALID_ARGUMENT: "a request the server cannot run: wrong type, shape or key, NaN/inf, "
                            "unknown policy or sampler, a setting out of range, a request over "
                            "the NFE cap, an unknown field",

@@ -23,6 +23,9 @@ SECTIONS = [("POST /act, gRPC Act / StreamAct: the request", c.ActRequest),
             ("retrieval", c.Retrieval),
             ("GET /v1/policies, gRPC ListPolicies: each policy", c.PolicyInfo),
             ("defaults and sampler_defaults", c.SamplerDefaults),
+            ("POST /v1/admin/knowledge-base (HTTP only, admin key): the request",
+             c.AddDemonstrations), ("demonstrations", c.Demonstration),
+            ("The admin response", c.KnowledgeBaseUpdate),
             ("Errors: the HTTP body", c.ErrorBody)]
 
 

@@ -99,8 +99,10 @@ class Policy:
         # what runs the network: eager torch until use_backend picks another (ragdp.runtime)
         self.backend: Backend = EagerBackend(self.net)
         self._plans: dict[tuple, SamplingPlan] = {}
-        self._jump_limit: float | None = None
-        self._limits: tuple[float, float] | None = None
+        # statistics of the knowledge base, each kept with the knowledge base it came from (a
+        # swap_knowledge_base while a batch runs must not mix the old and the new)
+        self._jump: tuple[KnowledgeBase, float] | None = None
+        self._limits: tuple[KnowledgeBase, tuple[float, float]] | None = None
 
     def use_backend(self, kind: str = "auto", cache_dir: str | Path | None = None,
                     **options) -> dict:
@@ -113,6 +115,15 @@ class Policy:
                                     cache_dir=cache_dir, fingerprint=self.fingerprint or None,
                                     **options)
         return self.backend.describe()
+
+    def swap_knowledge_base(self, kb: KnowledgeBase, fingerprint: str) -> None:
+        """Serve from `kb` from the next call on (a call running now finishes on the old one:
+        `act` reads `self.kb` once). `fingerprint`: the policy's, with the new knowledge base."""
+        if self.kb is None or kb.keys.shape[1] != self.kb.keys.shape[1] \
+                or kb.chunk_shape != self.kb.chunk_shape:
+            raise ValueError(f"policy {self.name!r}: the new knowledge base does not fit the "
+                             "old one's key and chunk shapes")
+        self.kb, self.fingerprint = kb, fingerprint
 
     @property
     def name(self) -> str:
@@ -176,10 +187,14 @@ class Policy:
     def jump_limit(self) -> float:
         """How far (embedded) an observation window may move between two calls and still be
         the same episode, for warm starts (ragdp.warm)."""
-        if self._jump_limit is None:
-            self._jump_limit = jump_limit(self.kb.keys, self.kb.origins,
-                                          self.horizons.n_action_steps) if self.kb else 0.0
-        return self._jump_limit
+        return self._jump_limit(self.kb)
+
+    def _jump_limit(self, kb: KnowledgeBase | None) -> float:
+        if kb is None:
+            return 0.0
+        if self._jump is None or self._jump[0] is not kb:
+            self._jump = (kb, jump_limit(kb.keys, kb.origins, self.horizons.n_action_steps))
+        return self._jump[1]
 
     def check_obs(self, obs: np.ndarray) -> np.ndarray:
         """Validate a batch of raw observation windows (B, T_o, obs_dim)."""
@@ -277,14 +292,15 @@ class Policy:
         t0 = time.perf_counter()
         retrieved, retrieval, found, keys = None, None, None, None
         starts, errors = [plan.start] * B, {}
+        kb = self.kb                    # one knowledge base for the whole call
         if plan.needs_retrieval:
-            r = self.kb.retrieve(obs, k=plan.retrieval_k)
+            r = kb.retrieve(obs, k=plan.retrieval_k)
             keys = r.keys
             found = r.found[:, 0]
             start = blend(r.chunks, r.distances, r.found) if plan.retrieval_k > 1 \
                 else r.chunks[:, 0]
             retrieval = [{"distance": float(r.distances[i, 0]),
-                          "demo": self.kb.demo_names[r.demo[i, 0]], "step": int(r.step[i, 0])}
+                          "demo": kb.demo_names[r.demo[i, 0]], "step": int(r.step[i, 0])}
                          if found[i] else None for i in range(B)]
             for i in np.flatnonzero(~found):
                 # an approximate index that finds no neighbour: a plain start from noise on the
@@ -297,12 +313,12 @@ class Policy:
             easy = np.zeros(B, bool)
             if plan.warm and previous is not None:
                 T_a = self.horizons.n_action_steps
+                limits = self._auto_limits(kb) if plan.tiers else None
                 for i, prev in enumerate(previous):
-                    if prev is not None and self.continues(prev, keys[i]):
-                        if plan.tiers:
-                            easy[i] = (agreement(prev.chunk, start[i], T_a)
-                                       <= self.agreement_limit
-                                       and r.distances[i, 0] <= self.distance_limit)
+                    if prev is not None and self._continues(prev, keys[i], kb):
+                        if limits is not None:
+                            easy[i] = (agreement(prev.chunk, start[i], T_a) <= limits[1]
+                                       and r.distances[i, 0] <= limits[0])
                         start[i] = guess(prev.chunk, start[i], T_a)
                         found[i], starts[i] = True, "warm"
             retrieved = torch.as_tensor(start, device=self.device)
@@ -325,7 +341,7 @@ class Policy:
         chunks = self.action_norm.unnormalize(x)
         t2 = time.perf_counter()
         if keys is None:
-            keys = embed_windows(self.kb.embed, obs) if self.kb is not None else None
+            keys = embed_windows(kb.embed, obs) if kb is not None else None
         nexts = None if keys is None else [Previous(x[i], keys[i]) for i in range(B)]
         return ActResult(actions=chunks[:, self.horizons.window.action_slice], chunks=chunks,
                          nfe=max(nfes), retrieve_ms=(t1 - t0) * 1e3, denoise_ms=(t2 - t1) * 1e3,
@@ -346,23 +362,25 @@ class Policy:
     def agreement_limit(self) -> float:
         """ragdp-auto: how well a warm start must agree with its retrieved chunk to take one
         step (ragdp.warm.cross_demo_limits)."""
-        return self._auto_limits()[1]
+        return self._auto_limits(self.kb)[1]
 
     @property
     def distance_limit(self) -> float:
         """ragdp-auto: how close to the knowledge base a query must be to take one step."""
-        return self._auto_limits()[0]
+        return self._auto_limits(self.kb)[0]
 
-    def _auto_limits(self) -> tuple[float, float]:
-        if self._limits is None:
-            kb = self.kb
-            self._limits = cross_demo_limits(kb.keys, kb.values, kb.origins, kb.search,
-                                             self.horizons.n_action_steps)
-        return self._limits
+    def _auto_limits(self, kb: KnowledgeBase) -> tuple[float, float]:
+        if self._limits is None or self._limits[0] is not kb:
+            self._limits = (kb, cross_demo_limits(kb.keys, kb.values, kb.origins, kb.search,
+                                                  self.horizons.n_action_steps))
+        return self._limits[1]
 
     def continues(self, previous: Previous, key: np.ndarray) -> bool:
         """Whether a window (embedded `key`) continues the episode of `previous`."""
-        return bool(np.linalg.norm(key - previous.key) <= self.jump_limit)
+        return self._continues(previous, key, self.kb)
+
+    def _continues(self, previous: Previous, key: np.ndarray, kb: KnowledgeBase | None) -> bool:
+        return bool(np.linalg.norm(key - previous.key) <= self._jump_limit(kb))
 
 
 def blend(chunks: np.ndarray, distances: np.ndarray, found: np.ndarray) -> np.ndarray:

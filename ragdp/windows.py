@@ -33,6 +33,11 @@ class WindowSpec:
         start = self.n_obs_steps - 1
         return slice(start, start + self.n_action_steps)
 
+    @property
+    def min_length(self) -> int:
+        """The shortest demo that gives a window (one whose last T_a actions are its own)."""
+        return self.horizon - self.n_action_steps - self.n_obs_steps + 2
+
     def starts(self, length: int) -> np.ndarray:
         """Every sequence start index for a demo of `length` steps."""
         first = -(self.n_obs_steps - 1)

@@ -40,6 +40,9 @@ class Settings(BaseModel):
     http_port: int = Field(8000, ge=0, le=65535)
     grpc_port: int = Field(50051, ge=0, le=65535)
     api_key: str | None = None
+    # admin calls (growing a knowledge base): off unless set (RAGDP_ADMIN_KEY; no flag)
+    admin_key: str | None = None
+    max_admin_body_bytes: int = Field(256 << 20, ge=1024)    # an admin call's body limit
     max_batch: int = Field(16, ge=1, le=1024)        # requests merged into one forward pass
     max_wait_ms: float = Field(5.0, ge=0, le=1000)   # longest wait for expected company
     queue_size: int = Field(64, ge=1)                # waiting requests before 503
@@ -67,7 +70,7 @@ class Settings(BaseModel):
     log_level: str = "info"
     shutdown_grace_s: float = Field(5.0, ge=0)
 
-    @field_validator("api_key")
+    @field_validator("api_key", "admin_key")
     @classmethod
     def _empty_key_is_none(cls, v: str | None) -> str | None:
         return v or None
@@ -141,12 +144,13 @@ def parser() -> argparse.ArgumentParser:
                     help="network evaluations one request may cost (default 200)")
     ap.add_argument("--device", help="torch device (default cpu)")
     ap.add_argument("--backend", help="network engine: auto (default), eager, torch, compile, "
-                                      "onnxruntime, openvino")
-    ap.add_argument("--precision", help="f32 (default) or bf16 (OpenVINO only)")
+                                      "onnxruntime, openvino, cudagraph (GPU)")
+    ap.add_argument("--precision", help="f32 (default), bf16 (OpenVINO) or f16 (cudagraph)")
     ap.add_argument("--cache-dir", type=Path, help="where backend exports are cached "
                                                    "(default ~/.cache/ragdp)")
     ap.add_argument("--log-level", help="debug, info, warning, error (default info)")
     # no --api-key flag on purpose: a key on the command line shows in `ps`; use RAGDP_API_KEY
+    # (and RAGDP_ADMIN_KEY for the admin calls)
     return ap
 
 

@@ -26,12 +26,20 @@ from proto import contract as c
 from ragdp import __version__
 
 from .errors import Code, ServiceError
-from .schemas import ActRequestModel, ActResponseModel, ErrorModel, PolicyListModel
+from .schemas import (
+    ActRequestModel,
+    ActResponseModel,
+    AddDemonstrationsModel,
+    ErrorModel,
+    KnowledgeBaseUpdateModel,
+    PolicyListModel,
+)
 from .service import PolicyService, new_request_id
 
 log = logging.getLogger("service.http")
 
 OPEN_PATHS = frozenset({"/healthz", "/readyz"})
+ADMIN_PREFIX = "/v1/admin/"          # authenticated by the admin key, not the API key
 ERROR_STATUSES = sorted({code.http_status for code in Code})
 REQUEST_ID = "ragdp.request_id"          # where the middleware puts the id in the ASGI scope
 _ID_OK = re.compile(r"^[A-Za-z0-9._:-]{1,64}$")
@@ -69,6 +77,7 @@ class GuardMiddleware:
         s = service.settings
         self.app, self.service = app, service
         self.api_key, self.limit, self.body_timeout = s.api_key, s.max_body_bytes, s.body_timeout_s
+        self.admin_key, self.admin_limit = s.admin_key, s.max_admin_body_bytes
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
@@ -77,7 +86,17 @@ class GuardMiddleware:
                    for k, v in scope.get("headers", [])}
         given = headers.get("x-request-id", "")
         rid = scope[REQUEST_ID] = given if _ID_OK.match(given) else new_request_id()
-        if self.api_key and scope["path"] not in OPEN_PATHS and not check_key(
+        admin = scope["path"].startswith(ADMIN_PREFIX)
+        if admin and not (self.admin_key and check_key(
+                self.admin_key, headers.get("authorization"), headers.get("x-admin-key"))):
+            self.service.refused("http", Code.PERMISSION_DENIED)
+            return await _error(Code.PERMISSION_DENIED, (
+                "missing or wrong admin key: send 'Authorization: Bearer <admin key>' or "
+                "'x-admin-key: <admin key>'") if self.admin_key else (
+                "admin calls are off: the server has no admin key (set RAGDP_ADMIN_KEY)"),
+                rid)(scope, receive, send)
+        limit = self.admin_limit if admin else self.limit
+        if self.api_key and not admin and scope["path"] not in OPEN_PATHS and not check_key(
                 self.api_key, headers.get("authorization"), headers.get("x-api-key")):
             self.service.refused("http", Code.UNAUTHENTICATED)
             r = _error(Code.UNAUTHENTICATED, "missing or wrong API key: send 'Authorization: "
@@ -85,8 +104,8 @@ class GuardMiddleware:
             r.headers["WWW-Authenticate"] = "Bearer"
             return await r(scope, receive, send)
         length = headers.get("content-length")
-        if length is not None and length.isdigit() and int(length) > self.limit:
-            return await self._too_large(scope, receive, send)
+        if length is not None and length.isdigit() and int(length) > limit:
+            return await self._too_large(scope, receive, send, limit)
         body = bytearray()
         more = True
         while more:
@@ -101,8 +120,8 @@ class GuardMiddleware:
             if msg["type"] != "http.request":       # the client went away
                 return
             body += msg.get("body", b"")
-            if len(body) > self.limit:
-                return await self._too_large(scope, receive, send)
+            if len(body) > limit:
+                return await self._too_large(scope, receive, send, limit)
             more = msg.get("more_body", False)
         replayed = False
 
@@ -115,22 +134,22 @@ class GuardMiddleware:
 
         await self.app(scope, replay, send)
 
-    async def _too_large(self, scope: Scope, receive: Receive, send: Send) -> None:
+    async def _too_large(self, scope: Scope, receive: Receive, send: Send, limit: int) -> None:
         self.service.refused("http", Code.PAYLOAD_TOO_LARGE)
-        r = _error(Code.PAYLOAD_TOO_LARGE, f"request body over the {self.limit}-byte limit",
+        r = _error(Code.PAYLOAD_TOO_LARGE, f"request body over the {limit}-byte limit",
                    _request_id(scope))
         r.headers["Connection"] = "close"
         await r(scope, receive, send)
 
 
-def validation_error(e: ValidationError) -> tuple[Code, str]:
+def validation_error(e: ValidationError, needs: str = "observation") -> tuple[Code, str]:
     errors = e.errors()
     bad_json = next((x for x in errors if x.get("type") == "json_invalid"), None)
     if bad_json is not None:
         return Code.MALFORMED_JSON, \
             f"malformed JSON body: {bad_json.get('ctx', {}).get('error', bad_json.get('msg'))}"
     if any(x.get("type") == "model_type" and not x.get("loc") for x in errors):
-        return Code.INVALID_ARGUMENT, "body: must be a JSON object with an `observation`"
+        return Code.INVALID_ARGUMENT, f"body: must be a JSON object with `{needs}`"
     parts = []
     for x in errors[:6]:
         loc = ".".join(str(p) for p in x.get("loc", ()))
@@ -147,6 +166,16 @@ def decode_act(body: bytes) -> c.ActRequest:
         code, detail = validation_error(e)
         raise ServiceError(code, detail) from None
     return c.ActRequest(**{k: getattr(m, k) for k in type(m).model_fields})
+
+
+def decode_add(body: bytes) -> c.AddDemonstrations:
+    """An admin knowledge-base body as the contract message; ServiceError when it is not one."""
+    try:
+        d = AddDemonstrationsModel.model_validate_json(body).model_dump()
+    except ValidationError as e:
+        raise ServiceError(*validation_error(e, "demonstrations")) from None
+    return c.AddDemonstrations(**{**d, "demonstrations": [
+        c.Demonstration(**x) for x in d["demonstrations"]]})
 
 
 def header_timeout(value: str | None) -> float | None:
@@ -254,6 +283,19 @@ def create_app(service: PolicyService) -> FastAPI:
     async def policies() -> Response:
         return Response(orjson.dumps(c.PolicyList(service.policies())),
                         media_type="application/json")
+
+    @app.post("/v1/admin/knowledge-base", response_model=KnowledgeBaseUpdateModel,
+              responses=errors, summary="Add demonstrations to a served bundle's knowledge "
+                                        "base (admin key)")
+    async def add_demonstrations(request: Request) -> Response:
+        try:
+            if not service.ready:
+                raise ServiceError(Code.UNAVAILABLE, f"not ready: {service.state}")
+            out = await service.admin.add(decode_add(await request.body()))
+        except ServiceError as e:
+            service.refused("http", e.code)
+            raise
+        return Response(orjson.dumps(out), media_type="application/json")
 
     @app.get("/healthz", summary="Liveness: the process answers")
     async def healthz() -> dict:

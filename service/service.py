@@ -21,6 +21,7 @@ from proto.contract import ActRequest, ActResponse, PolicyInfo, Retrieval, Timin
 from ragdp.sampling import SAMPLER_NAMES
 from ragdp.threads import set_threads
 
+from .admin import KnowledgeBaseAdmin
 from .config import Settings
 from .errors import Code, ServiceError
 from .images import ImageLimits
@@ -58,6 +59,7 @@ class PolicyService:
         self.loader = loader or bundle_loader(settings.bundle_refs, settings.device)
         self.metrics = metrics or Metrics()
         self.registry = Registry()
+        self.admin = KnowledgeBaseAdmin(self.registry)
         # torch's OpenMP thread count is per thread: each inference thread sets its own (left
         # at the default, its torch ops ran on every core against the backend: 3x slower)
         self.runtime = Runtime(settings.max_batch, settings.max_wait_ms / 1e3,
@@ -115,6 +117,7 @@ class PolicyService:
                 log.info("backend %s: %s", e.name, d.get("table") or d["kind"])
             log.info("warm-up %s: %.1f ms", e.name, warm_up(e))
         self.registry.add(entries)
+        self.admin.remember(entries)
         self.metrics.policies.set(len(self.registry))
 
     async def close(self) -> None:

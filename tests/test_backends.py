@@ -305,3 +305,31 @@ def test_bench_runtime_writes_its_table(tmp_path):
     for x in f["rows"]:
         assert x["ratio_to_floor"] == pytest.approx(x["median_ms"] / x["floor_ms"])
     assert "batch1_target_met" in f["summary"]["median"] and "1" in r["denoiser_wrapper"]
+
+
+def test_cudagraph_without_a_gpu_falls_back_to_eager_and_says_why(policies):
+    net = policies[("square_ph", "edm")].net            # on the CPU
+    backend = make_backend(net, "cudagraph")
+    assert isinstance(backend, EagerBackend)
+    assert "needs the network on a CUDA device" in backend.describe()["fallback_reason"]
+    with pytest.raises(BackendUnavailable, match="CUDA device"):
+        make_backend(net, "cudagraph", strict=True)
+    with pytest.raises(BackendError, match="f32/bf16 only, not f16"):
+        make_backend(net, "openvino", precision="f16", strict=True)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device (the GPU path is "
+                    "untested until a GPU session runs this)")
+@pytest.mark.parametrize("precision,tol", [("f32", TOL), ("f16", 0.05)])
+def test_cudagraph_equals_eager_on_a_gpu_at_every_bucket(policies, precision, tol):
+    import copy
+    policy = policies[("pusht", "edm")]
+    net = copy.deepcopy(policy.net).cuda()
+    backend = make_backend(net, "cudagraph", horizon=16, precision=precision, strict=True,
+                           buckets=(1, 4, 16))
+    for batch in (1, 3, 16, 37):                         # padded, exact, chunked
+        sample, step, cond = (t.cuda() for t in _inputs(policy, batch))
+        with torch.inference_mode():
+            ref, out = net(sample, step, cond), backend(sample, step, cond)
+        assert out.dtype == torch.float32 and out.shape == ref.shape
+        assert float((out - ref).abs().max()) <= tol * max(1.0, float(ref.abs().max())), batch

@@ -63,6 +63,9 @@ def replica_pids(root: int) -> list[int]:
     return sorted(out)
 
 
+ADMIN_KEY = "ray-admin"
+
+
 class RayDeployment:
     def __init__(self, log: Path, replicas: int = 2):
         self.http_port, self.grpc_port = free_port(), free_port()
@@ -72,7 +75,7 @@ class RayDeployment:
              str(replicas), "--replica-cpus", "0.5", "--num-cpus", "2", "--address", "local",
              "--http-port", str(self.http_port), "--grpc-port", str(self.grpc_port),
              "--log-level", "warning"], cwd=ROOT, stdout=self.log, stderr=subprocess.STDOUT,
-            env={**os.environ, "RAY_DEDUP_LOGS": "0"})
+            env={**os.environ, "RAY_DEDUP_LOGS": "0", "RAGDP_ADMIN_KEY": ADMIN_KEY})
         self.wait_ready(240)
 
     @property
@@ -228,6 +231,14 @@ def test_health_metrics_and_errors_are_the_plain_servers(plain, ray_dep):
     assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT
     assert dict(e.value.trailing_metadata())["ragdp-code"] == "invalid_argument"
     channel.close()
+
+
+def test_admin_calls_are_refused_with_the_offline_recipe(ray_dep):
+    # each replica holds its own index, and a call reaches one of them
+    r = httpx.post(f"{ray_dep.http}/v1/admin/knowledge-base", headers={"x-admin-key": ADMIN_KEY},
+                   json={"demonstrations": [{"name": "x", "observation": {}, "actions": []}]})
+    assert r.status_code == 409 and r.json()["code"] == "conflict"
+    assert "ragdp.kb build --extend" in r.json()["detail"]
 
 
 def test_a_killed_replica_costs_only_retryable_errors_and_is_replaced(ray_dep):

@@ -64,19 +64,23 @@ def measure(engines: dict[str, Backend], buckets: tuple[int, ...], horizon: int,
     forwards each. A shared machine only ever adds time, so the best round is what the engine
     can do; a median let a busy spell at start-up pick (and cache) the slower engine."""
     net = next(iter(engines.values())).net
+    device = next(net.parameters()).device
+    sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
     g = torch.Generator().manual_seed(seed)
     out: dict[int, dict[str, float]] = {}
     for rows in buckets:
-        sample = torch.randn(rows, horizon, net.cfg.input_dim, generator=g)
-        cond = torch.randn(rows, net.cfg.cond_dim, generator=g)
-        step = torch.tensor(0.5).expand(rows)
+        sample = torch.randn(rows, horizon, net.cfg.input_dim, generator=g).to(device)
+        cond = torch.randn(rows, net.cfg.cond_dim, generator=g).to(device)
+        step = torch.tensor(0.5, device=device).expand(rows)
         ctxs = {k: e.prepare(cond) for k, e in engines.items()}
         times: dict[str, list[float]] = {k: [] for k in engines}
         for i in range(warmup + rounds):
             for k, e in engines.items():
+                sync()
                 t = time.perf_counter()
                 for _ in range(calls):
                     e.forward(sample, step, ctxs[k])
+                sync()
                 if i >= warmup:
                     times[k].append((time.perf_counter() - t) * 1e3 / calls)
         out[rows] = {k: min(v) for k, v in times.items()}

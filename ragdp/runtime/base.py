@@ -18,7 +18,7 @@ import torch
 
 from ..unet import ConditionalUnet1D
 
-PRECISIONS = ("f32", "bf16")
+PRECISIONS = ("f32", "bf16", "f16")     # bf16: OpenVINO on the CPU; f16: cudagraph on a GPU
 DEFAULT_BUCKETS = (1, 2, 4, 8, 16)
 
 
@@ -102,6 +102,15 @@ def require_cpu(net: ConditionalUnet1D, kind: str) -> None:
     device = next(net.parameters()).device
     if device.type != "cpu":
         raise BackendError(f"backend {kind!r} runs on the CPU; the network is on {device}")
+
+
+def chunks_in_buckets(batch: int, buckets: tuple[int, ...]):
+    """(start, rows, bucket) of each piece of a batch run on static-shape buckets: pieces of at
+    most the largest bucket, each in the smallest bucket that holds it."""
+    top = buckets[-1]
+    for start in range(0, batch, top):
+        n = min(top, batch - start)
+        yield start, n, bucket_for(n, buckets)
 
 
 def bucket_for(batch: int, buckets: tuple[int, ...]) -> int:

@@ -13,10 +13,11 @@ from .eager import EagerBackend, TorchFilmBackend
 
 log = logging.getLogger("ragdp.runtime")
 
-KINDS = ("auto", "eager", "torch", "compile", "onnxruntime", "openvino")
+KINDS = ("auto", "eager", "torch", "compile", "onnxruntime", "openvino", "cudagraph")
 AUTO_CANDIDATES = ("openvino", "onnxruntime", "torch", "eager")
+CUDA_CANDIDATES = ("cudagraph", "torch", "eager")     # auto's, for a network on a GPU
 # the largest |backend - eager| accepted by the build-time check, relative to max(1, |eager|)
-CHECK_TOLERANCE = {"f32": 1e-4, "bf16": 0.25}
+CHECK_TOLERANCE = {"f32": 1e-4, "bf16": 0.25, "f16": 0.05}
 
 
 def _build(kind: str, net: ConditionalUnet1D, horizon: int, cache_dir, fingerprint, precision,
@@ -31,6 +32,9 @@ def _build(kind: str, net: ConditionalUnet1D, horizon: int, cache_dir, fingerpri
     if kind == "onnxruntime":
         from .ort import OnnxRuntimeBackend
         return OnnxRuntimeBackend(net, horizon, cache_dir, fingerprint, precision, threads)
+    if kind == "cudagraph":
+        from .cudagraph import CudaGraphBackend
+        return CudaGraphBackend(net, horizon, precision, buckets)
     if kind == "openvino":
         from .ov import OpenVINOBackend
         return OpenVINOBackend(net, horizon, cache_dir, fingerprint, precision, threads, buckets)
@@ -42,14 +46,16 @@ def check_against_eager(backend: Backend, horizon: int, rows: tuple[int, ...] = 
     """The largest |backend - eager| on random inputs (relative to max(1, |eager|)); raises
     BackendError above the precision's tolerance. Catches an export that lost something."""
     net = backend.net
+    device = next(net.parameters()).device
     g = torch.Generator().manual_seed(seed)
     worst = 0.0
     eager = EagerBackend(net)
     for b in rows:
-        sample = torch.randn(b, horizon, net.cfg.input_dim, generator=g)
-        cond = torch.randn(b, net.cfg.cond_dim, generator=g)
-        step = torch.rand(b, generator=g) * 4 - 2
-        target = torch.rand(b, generator=g) - 2 if net.target_encoder is not None else None
+        sample = torch.randn(b, horizon, net.cfg.input_dim, generator=g).to(device)
+        cond = torch.randn(b, net.cfg.cond_dim, generator=g).to(device)
+        step = (torch.rand(b, generator=g) * 4 - 2).to(device)
+        target = (torch.rand(b, generator=g) - 2).to(device) \
+            if net.target_encoder is not None else None
         ref = eager(sample, step, cond, target)
         out = backend(sample, step, cond, target)
         if out.shape != ref.shape:
@@ -80,6 +86,8 @@ def make_backend(net: ConditionalUnet1D, kind: str = "auto", *, horizon: int = 1
         raise BackendError(f"unknown backend {kind!r}; choose one of {', '.join(KINDS)}")
     args = (net, horizon, cache_dir, fingerprint, precision, threads, tuple(buckets))
     if kind == "auto":
+        if next(net.parameters()).device.type == "cuda" and candidates == AUTO_CANDIDATES:
+            candidates = CUDA_CANDIDATES          # the CPU engines cannot run it
         return _make_auto(args, candidates, strict, remeasure, check)
     try:
         backend = _build(kind, *args)

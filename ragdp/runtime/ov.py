@@ -20,8 +20,8 @@ from .base import (
     DEFAULT_BUCKETS,
     BackendError,
     BackendUnavailable,
-    bucket_for,
     check_precision,
+    chunks_in_buckets,
     require_cpu,
 )
 from .eager import FilmBackend
@@ -97,13 +97,9 @@ class OpenVINOBackend(FilmBackend):
             return self.trunk(sample, films)
         x = sample.numpy()
         f = films.expand(B, -1).numpy()
-        top = self.buckets[-1]
-        outs = []
         with self._lock:
-            for start in range(0, B, top):
-                n = min(top, B - start)
-                bucket = self._buckets[bucket_for(n, self.buckets)]
-                outs.append(bucket.run(x[start:start + n], f[start:start + n]))
+            outs = [self._buckets[b].run(x[i:i + n], f[i:i + n])
+                    for i, n, b in chunks_in_buckets(B, self.buckets)]
         return torch.from_numpy(outs[0] if len(outs) == 1 else np.concatenate(outs))
 
     def describe(self) -> dict:

@@ -88,6 +88,11 @@ class PolicyReplica:
             # Serve retries the constructor, then reports the deployment as failed
             raise RuntimeError(f"loading the policies failed: {self.service.error}")
         self.readiness = Readiness(min_replicas)      # asked by /readyz (ReplicaApp)
+        # an admin call would reach one replica and grow only its index
+        self.service.admin.refuse = (
+            "admin calls are off in a Ray Serve deployment (each replica holds its own index, "
+            "and a call reaches one): grow the bundle with `python -m ragdp.kb build --extend` "
+            "and redeploy")
 
     def __serve_build_asgi_app__(self):
         return ReplicaApp(create_app(self.service), self.service, self.readiness)

@@ -1,0 +1,96 @@
+"""Adding demonstrations to a bundle's knowledge base, offline (`python -m ragdp.kb build
+--extend`) or while a server runs (its admin call, service/admin.py).
+
+The new entries are cut, canonicalised and normalised exactly as the training pipeline does
+it and keyed with the bundle's own embedding statistics, so old and new keys are comparable;
+the old entries are kept bit for bit. The bundle on disk is rewritten atomically (its weights
+copied byte for byte) and its manifest records the source; the policies' fingerprints change
+with the knowledge base files, so results recorded before and after never mix.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..bundle import BundleError, Manifest, manifest_quat, read_manifest, replace_knowledge_base
+from ..dataset import DemoSet
+from ..digest import KB_DIR
+from ..errors import ConfigError
+from ..normalize import Normalizer
+from .store import KnowledgeBase, embed_windows
+
+
+class DemoNameTaken(ConfigError):
+    """A demonstration's name is already in the knowledge base (added before?)."""
+
+
+def check_demos(demos: DemoSet, manifest: Manifest, what: str = "demonstrations",
+                error: type[Exception] = ConfigError) -> None:
+    """Every demo has the bundle's observation and action widths, finite values, as many
+    actions as observations and enough steps for one window."""
+    obs_dim, A = sum(manifest.observation.dims.values()), manifest.action_dim
+    shortest = manifest.horizons.window.min_length
+    if not len(demos):
+        raise error(f"{what}: no demonstrations")
+    for name, o, a in zip(demos.names, demos.obs, demos.actions):
+        if o.ndim != 2 or o.shape[1] != obs_dim:
+            raise error(f"{what}: {name!r} has observations of shape {o.shape}, the bundle's "
+                        f"are (steps, {obs_dim}) (keys {manifest.observation.keys})")
+        if a.ndim != 2 or a.shape[1] != A:
+            raise error(f"{what}: {name!r} has actions of shape {a.shape}, the bundle's are "
+                        f"(steps, {A})")
+        if len(o) != len(a) or len(o) < shortest:
+            raise error(f"{what}: {name!r} has {len(o)} observations and {len(a)} actions; "
+                        f"they must be equal and at least {shortest} (a window's worth)")
+        if not (np.isfinite(o).all() and np.isfinite(a).all()):
+            raise error(f"{what}: {name!r} holds NaN or infinity")
+
+
+def demo_entries(demos: DemoSet, manifest: Manifest, embed: Normalizer
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(keys, normalised action chunks, (demo, step) origins) of every window of `demos`."""
+    quat = manifest_quat(manifest)
+    obs = [quat.apply(o) for o in demos.obs] if quat is not None else demos.obs
+    w = DemoSet(demos.names, obs, demos.actions).windows(manifest.horizons)
+    action_norm = Normalizer.from_dict(manifest.normalizers["action"])
+    return (embed_windows(embed, w.obs), action_norm.normalize(w.actions).astype(np.float32),
+            np.stack([w.demo, w.step], axis=1))
+
+
+def extended(kb: KnowledgeBase, demos: DemoSet, manifest: Manifest,
+             names: list[str]) -> KnowledgeBase:
+    """A new knowledge base: `kb`'s entries followed by those of `demos` (named `names`)."""
+    keys, values, origins = demo_entries(demos, manifest, kb.embed)
+    return KnowledgeBase(np.concatenate([kb.keys, keys]), np.concatenate([kb.values, values]),
+                         np.concatenate([kb.origins, origins + np.array([len(kb.demo_names), 0])]),
+                         kb.embed, kb.n_obs_steps, kb.demo_names + list(names),
+                         index_factory=kb.index_factory, search_params=kb.search_params)
+
+
+def kb_files(manifest: Manifest) -> dict[str, str]:
+    """The knowledge base's files in a manifest, with their sha256."""
+    return {k: v for k, v in manifest.files.items() if k.startswith(f"{KB_DIR}/")}
+
+
+def grow_bundle(bundle: str | Path, kb: KnowledgeBase, demos: DemoSet, source: dict,
+                expect: dict[str, str] | None = None) -> tuple[KnowledgeBase, Manifest]:
+    """Add `demos` to `kb` (the bundle's knowledge base, as loaded) and write the bundle with
+    the result. `expect`: the knowledge base files the caller loaded; when the bundle on disk
+    holds others (someone rebuilt it meanwhile), nothing is written. Returns the new knowledge
+    base and the bundle's new manifest."""
+    manifest = read_manifest(bundle)
+    if expect is not None and kb_files(manifest) != expect:
+        raise BundleError(f"{bundle}: its knowledge base on disk is not the one loaded (it was "
+                          "rebuilt since): reload it before adding to it")
+    check_demos(demos, manifest)
+    taken = set(kb.demo_names) & set(demos.names)
+    if taken or len(set(demos.names)) != len(demos.names):
+        raise DemoNameTaken(f"demo names must be new and unique: {sorted(taken)[:5] or 'repeated'}"
+                          " already in the knowledge base (added before?)")
+    new = extended(kb, demos, manifest, demos.names)
+    windows = len(new) - len(kb)
+    replace_knowledge_base(bundle, new, {**source, "demos": len(demos), "entries": windows,
+                                         "mode": "extend"})
+    return new, read_manifest(bundle)
