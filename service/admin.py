@@ -102,7 +102,7 @@ class KnowledgeBaseAdmin:
                           f"the default; name one of {self.registry.names()}")
         if entry.policy.kb is None:
             raise invalid(f"policy {entry.name!r} has no knowledge base to grow")
-        demos = demo_set(body, entry)
+        demos = await asyncio.to_thread(demo_set, body, entry)    # large: off the event loop
         async with self._lock:
             t = time.perf_counter()
             kb = entry.policy.kb

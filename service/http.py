@@ -291,7 +291,8 @@ def create_app(service: PolicyService) -> FastAPI:
         try:
             if not service.ready:
                 raise ServiceError(Code.UNAVAILABLE, f"not ready: {service.state}")
-            out = await service.admin.add(decode_add(await request.body()))
+            body = await asyncio.to_thread(decode_add, await request.body())   # up to 256 MiB
+            out = await service.admin.add(body)
         except ServiceError as e:
             service.refused("http", e.code)
             raise
