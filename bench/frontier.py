@@ -123,7 +123,9 @@ def plot(results: dict, out: Path) -> None:
             xs, ys = [r["nfe"] for r in rs], [r["success"] for r in rs]
             err = [[y - r["ci95"][0] for y, r in zip(ys, rs)],
                    [r["ci95"][1] - y for y, r in zip(ys, rs)]]
-            ax.errorbar(xs, ys, yerr=err, marker="o", capsize=3, label=fam)
+            ax.errorbar(xs, ys, yerr=err, marker="o", capsize=3, label=fam,
+                        color=f"C{list(FAMILIES.values()).index(fam) % 10}"
+                        if fam in FAMILIES.values() else None)
         ax.set_xscale("log", base=2)
         ax.set_xlabel("network evaluations per call (mean)")
         ax.set_ylabel("success (95 % Wilson CI)")
@@ -161,10 +163,13 @@ def main(argv: list[str] | None = None) -> int:
         recs = [t["rows"][n].get("recovery") for t in results.values() if n in t["rows"]]
         if recs and all(r is not None for r in recs) and len(recs) == len(results):
             mean[n] = {"recovery": sum(recs) / len(recs),
+                       # a task above its base cannot make up for one below it
+                       "recovery_capped": sum(min(r, 1.0) for r in recs) / len(recs),
                        "nfe": sum(t["rows"][n]["nfe"] for t in results.values()) / len(recs)}
-    print(f"| config | mean NFE | mean recovery over {len(results)} tasks |\n|---|---|---|")
+    print(f"| config | mean NFE | mean recovery over {len(results)} tasks | each task capped at "
+          f"100 % |\n|---|---|---|---|")
     for n, m in sorted(mean.items(), key=lambda kv: (kv[1]["nfe"], kv[0])):
-        print(f"| {n} | {m['nfe']:.2f} | {pct(m['recovery'])} |")
+        print(f"| {n} | {m['nfe']:.2f} | {pct(m['recovery'])} | {pct(m['recovery_capped'])} |")
     write_json(args.out, {"tasks": results, "mean_recovery": mean})
     plot(results, args.out.with_suffix(".png"))
     return 0
