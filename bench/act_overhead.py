@@ -6,11 +6,12 @@ against `Policy.act` in this process on the same backend.
     python -m bench.act_overhead [--bundle models/square_ph] [--requests 400] \
         [--out bench/results/act_overhead.json]
 
-transport = wall - server total (HTTP parsing, the guard middleware, JSON decode and encode,
-the client); service = server total - compute (validation, the hand-off to the inference
-thread and back, sessions, metrics); compute - in-process = what running in the server's
-inference thread costs. One request at a time, batching off (max wait 0), the bundle's default
-request on a knowledge-base window.
+transport = wall - server total (HTTP parsing, the guard middleware, JSON decode and
+encode, the client), beside the floor of the same client against bench.echo (FastAPI and
+uvicorn answering this server's own answer, canned); service = server total - compute
+(validation, the hand-off to the inference thread and back, sessions, metrics); compute -
+in-process = what running in the server's inference thread costs. One request at a time,
+batching off (max wait 0), the bundle's default request on a knowledge-base window.
 """
 
 from __future__ import annotations
@@ -34,6 +35,26 @@ from ragdp.errors import ConfigError, cli
 from ragdp.threads import set_threads
 
 ROOT = Path(__file__).resolve().parents[1]
+
+
+def echo_floor(url: str, body: bytes, n: int, proc: subprocess.Popen) -> float:
+    """p50 ms of POST /act on bench.echo (FastAPI + uvicorn answering a canned body)."""
+    for _ in range(300):
+        try:
+            if httpx.get(f"{url}/docs", timeout=1).status_code == 200:
+                break
+        except httpx.HTTPError:
+            pass
+        if proc.poll() is not None:
+            raise ConfigError(f"bench.echo exited with {proc.returncode}")
+        time.sleep(0.5)
+    times = []
+    with httpx.Client(base_url=url) as client:
+        for _ in range(n):
+            t = time.perf_counter()
+            client.post("/act", content=body, headers={"content-type": "application/json"})
+            times.append((time.perf_counter() - t) * 1e3)
+    return statistics.median(times[n // 8:])
 
 
 @cli("python -m bench.act_overhead")
@@ -67,6 +88,17 @@ def main(argv: list[str] | None = None) -> None:
         backend = policy.use_backend("auto", cache_dir=cache, threads=1)
         obs = policy.kb.embed.unnormalize(policy.kb.keys[500].reshape(2, -1)).astype(np.float32)
         body = json.dumps({"observation": obs.tolist(), "seed": 1}).encode()
+        canned = cache / "response.json"
+        canned.write_bytes(httpx.post(f"{url}/act", content=body, headers={
+            "content-type": "application/json"}).raise_for_status().content)
+        echo = subprocess.Popen([sys.executable, "-m", "bench.echo", "--http-port",
+                                 str(args.port + 2), "--grpc-port", str(args.port + 3),
+                                 "--response", str(canned)], cwd=ROOT, env=env)
+        try:
+            floor = echo_floor(f"http://127.0.0.1:{args.port + 2}", body, args.requests, echo)
+        finally:
+            echo.terminate()
+            echo.wait(timeout=30)
         rows = []
         with httpx.Client(base_url=url) as client:
             for _ in range(args.requests):
@@ -91,8 +123,10 @@ def main(argv: list[str] | None = None) -> None:
               "request": {"sampler": plan.sampler, "nfe": plan.expected_nfe},
               "backend": backend.get("table") or backend["kind"], "requests": args.requests,
               "p50_ms": {"client_wall": med[0], "server_total": med[1], "compute": med[2],
-                         "queue": med[3], "in_process": local},
-              "split_ms": {"transport": med[0] - med[1], "service": med[1] - med[2],
+                         "queue": med[3], "in_process": local, "http_echo_floor": floor},
+              "split_ms": {"transport": med[0] - med[1],
+                           "transport_over_echo_floor": med[0] - med[1] - floor,
+                           "service": med[1] - med[2],
                            "compute_over_in_process": med[2] - local,
                            "total_over_in_process": med[0] - local}}
     write_json(args.out, result)
