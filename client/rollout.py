@@ -50,13 +50,44 @@ class Request:
     retrieval_k: int | None = None
 
 
+@dataclasses.dataclass(frozen=True)
+class GrowKB:
+    """Where a run's successful episodes go: the server's admin call (HTTP)."""
+    server: str                   # the HTTP base URL
+    admin_key: str
+    policy: str                   # the served policy whose bundle's knowledge base grows
+    task: str
+    keys: tuple[str, ...]         # the policy's observation keys and dims, in the flat order
+    dims: tuple[int, ...]
+
+    def add(self, seed: int, observations, actions) -> None:
+        """Post one episode; a failure is reported on stderr, never fails the episode."""
+        import httpx
+        import numpy as np
+        bounds = np.cumsum((0, *self.dims))
+        demo = {"name": f"client.rollout:{self.task}:seed-{seed}:{uuid.uuid4().hex[:8]}",
+                "observation": {k: observations[:, bounds[i]:bounds[i + 1]].tolist()
+                                for i, k in enumerate(self.keys)},
+                "actions": actions.tolist()}
+        try:
+            r = httpx.post(f"{self.server.rstrip('/')}/v1/admin/knowledge-base", timeout=120,
+                           headers={"x-admin-key": self.admin_key},
+                           json={"policy": self.policy, "demonstrations": [demo],
+                                 "source": f"client.rollout --grow-kb, {self.task} seed {seed}"})
+            if r.status_code != 200:
+                print(f"--grow-kb: seed {seed} not added: HTTP {r.status_code}: {r.text[:300]}",
+                      file=sys.stderr)
+        except httpx.HTTPError as e:
+            print(f"--grow-kb: seed {seed} not added: {e}", file=sys.stderr)
+
+
 class RemoteAct:
     """An act-function over the network; per-call seeds derive from the episode seed."""
 
     def __init__(self, server: str, api_key: str | None, timeout_s: float, budget_s: float,
-                 request: Request):
+                 request: Request, grow: GrowKB | None = None):
         self.transport = connect(server, api_key, timeout_s, RetryPolicy(budget_s=budget_s))
-        self.request = request
+        self.request, self.grow = request, grow
         self.episode_seed, self.calls = 0, 0
         self.session = ""
 
@@ -73,6 +104,10 @@ class RemoteAct:
         self.calls += 1
         info = {k: v for k, v in to_json(r).items() if k not in ("actions", "chunk", "policy")}
         return Chunk(r.actions, info)
+
+    def end_episode(self, seed: int, success: bool, observations, actions) -> None:
+        if self.grow is not None and success:
+            self.grow.add(seed, observations, actions)
 
 
 def _make_remote(*args) -> RemoteAct:
@@ -190,18 +225,36 @@ def plan_run(task: str, server: str, request: Request, api_key: str | None = Non
 def rollout(task: str, server: str, request: Request, episodes: int, seed: int, num_envs: int,
             out: Path | None, resume: bool = False, api_key: str | None = None,
             timeout_s: float = 30.0, budget_s: float = 20.0, horizon: int | None = None,
-            progress: bool = True, ray: str | None = None) -> dict[str, Any]:
+            progress: bool = True, ray: str | None = None,
+            grow_kb: bool = False) -> dict[str, Any]:
     """Run a rollout and return (and write) its summary. KeyboardInterrupt carries the partial
-    summary in its args."""
+    summary in its args. `grow_kb`: every successful episode is added to the server's
+    knowledge base as it ends (the admin call; RAGDP_ADMIN_KEY), so later episodes retrieve
+    from it."""
     policy, request = plan_run(task, server, request, api_key, timeout_s, budget_s)
-    factory = functools.partial(_make_remote, server, api_key, timeout_s, budget_s, request)
+    grow = None
+    if grow_kb:
+        key = os.environ.get("RAGDP_ADMIN_KEY")
+        if not server.startswith(("http://", "https://")):
+            raise ConfigError("--grow-kb adds episodes through the HTTP admin call: give an "
+                              "http:// --server")
+        if not key:
+            raise ConfigError("--grow-kb needs the server's admin key in RAGDP_ADMIN_KEY")
+        if resume:
+            raise ConfigError("--grow-kb changes the policy's fingerprint as it runs: such a "
+                              "run cannot be resumed; start a new one")
+        grow = GrowKB(server, key, policy.name, task, tuple(policy.observation_keys),
+                      tuple(int(policy.observation_dims[k]) for k in policy.observation_keys))
+    factory = functools.partial(_make_remote, server, api_key, timeout_s, budget_s, request,
+                                grow)
     seeds = list(range(seed, seed + episodes))
     jsonl = out.with_suffix(".jsonl") if out else None
     header = {"task": task, "server": server, "policy": policy.name,
               "policy_fingerprint": policy.fingerprint or None,
               **{k: v for k, v in dataclasses.asdict(request).items() if k != "policy"},
               "horizon": horizon or get_task(task).horizon,
-              "seeds": [seeds[0], seeds[-1]], "num_envs": num_envs}
+              "seeds": [seeds[0], seeds[-1]], "num_envs": num_envs,
+              **({"grow_kb": True} if grow_kb else {})}
     if out:
         begin_run(out, header, resume)
     interrupted = False
@@ -214,6 +267,12 @@ def rollout(task: str, server: str, request: Request, episodes: int, seed: int, 
         interrupted = True
         records = read_records(jsonl) if jsonl else []
     summary = run_summary(header, records, episodes, interrupted)
+    if grow_kb:                 # what the run grew the policy into
+        after = next((p for p in server_policies(server, api_key, timeout_s)
+                      if p.name == policy.name), None)
+        summary["policy_fingerprint_after"] = after.fingerprint if after else None
+        summary["knowledge_base_entries"] = [policy.knowledge_base_entries,
+                                             after.knowledge_base_entries if after else None]
     if out:
         write_json_atomic(out, summary)
     if interrupted:
@@ -255,6 +314,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--resume", action="store_true")
     ap.add_argument("--no-progress", action="store_true")
+    ap.add_argument("--grow-kb", action="store_true",
+                    help="add every successful episode to the server's knowledge base as it "
+                         "ends (its admin call: RAGDP_ADMIN_KEY; HTTP; not resumable)")
     args = ap.parse_args(argv)
     request = Request(policy=args.policy, sampler=args.sampler, num_steps=args.num_steps,
                       leap_ratio=args.leap_ratio, base=args.base, start_sigma=args.start_sigma,
@@ -268,7 +330,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         s = rollout(args.task, args.server, request, args.episodes, args.seed, args.num_envs,
                     out, args.resume, args.api_key, args.timeout, args.retry_budget,
-                    args.horizon, not args.no_progress, args.ray)
+                    args.horizon, not args.no_progress, args.ray, args.grow_kb)
     except KeyboardInterrupt as e:
         s = e.args[0] if e.args and isinstance(e.args[0], dict) else None
         if s:

@@ -30,7 +30,10 @@ class Chunk:
 ActFn = Callable[[np.ndarray], Chunk]
 """(observation window (T_o, obs_dim) float32) -> the next actions to execute. An act-function
 may also define `begin_episode(seed)`, called before each episode (e.g. to derive per-call
-sampling seeds from the episode seed, so results do not depend on which worker ran it)."""
+sampling seeds from the episode seed, so results do not depend on which worker ran it), and
+`end_episode(seed, success, observations, actions)`, called after it with the episode's flat
+observations (n, obs_dim) and the actions executed from each (n, action_dim) (e.g. to add a
+successful episode to the server's knowledge base)."""
 
 
 @dataclass
@@ -61,6 +64,9 @@ def run_episode(env: TaskEnv, seed: int, act: ActFn, n_obs_steps: int, n_action_
     first = spec.flatten_obs(env.reset(seed))
     history: deque[np.ndarray] = deque([first] * n_obs_steps, maxlen=n_obs_steps)
     steps, success, call_ms, call_info = 0, False, [], []
+    keep = hasattr(act, "end_episode")
+    seen: list[np.ndarray] = []
+    done: list[np.ndarray] = []
     while steps < horizon and not success:
         t = time.perf_counter()
         chunk = act(np.stack(history).astype(np.float32))
@@ -71,6 +77,9 @@ def run_episode(env: TaskEnv, seed: int, act: ActFn, n_obs_steps: int, n_action_
             raise ValueError(f"policy returned actions of shape {actions.shape}, expected "
                              f"(n, {spec.action_dim})")
         for a in actions[:n_action_steps]:
+            if keep:
+                seen.append(history[-1])
+                done.append(a)
             result = env.step(a)
             steps += 1
             history.append(spec.flatten_obs(result.obs))
@@ -78,6 +87,9 @@ def run_episode(env: TaskEnv, seed: int, act: ActFn, n_obs_steps: int, n_action_
                 success = True
             if success or steps >= horizon:
                 break
+    if keep and done:
+        act.end_episode(seed, success, np.stack(seen).astype(np.float32),
+                        np.stack(done).astype(np.float32))
     return EpisodeRecord(seed=seed, success=success, length=steps, score=env.score(),
                          calls=len(call_ms), call_ms=call_ms, call_info=call_info,
                          wall_s=time.perf_counter() - t0)

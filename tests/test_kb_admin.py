@@ -203,3 +203,33 @@ def test_the_kb_cli_adds_a_file_to_a_running_server(bundle, square_demos):
                              capture_output=True, text=True, cwd=ROOT, timeout=300,
                              env={k: v for k, v in os.environ.items() if k != "RAGDP_ADMIN_KEY"})
         assert out.returncode == 2 and "403" in out.stderr and "admin key" in out.stderr
+
+
+def test_a_rollout_grows_the_knowledge_base_with_its_successful_episodes(tmp_path, monkeypatch):
+    from client.rollout import Request, rollout
+    from ragdp.errors import ConfigError
+    shipped = tmp_path / "square_ph"
+    shutil.copytree(ROOT / "models" / "square_ph", shipped)
+    with running(shipped, admin_key=ADMIN) as srv, \
+            httpx.Client(base_url=srv.http_url, timeout=60) as cl:
+        before = listing(cl)[EDM]
+        with pytest.raises(ConfigError, match="RAGDP_ADMIN_KEY"):
+            rollout("square_ph", srv.http_url, Request(), 1, 100000, 1, None, grow_kb=True)
+        monkeypatch.setenv("RAGDP_ADMIN_KEY", ADMIN)
+        with pytest.raises(ConfigError, match="http://"):
+            rollout("square_ph", f"grpc://{srv.grpc_target}", Request(), 1, 100000, 1, None,
+                    grow_kb=True)
+        s = rollout("square_ph", srv.http_url, Request(), 2, 100002, 1, tmp_path / "r.json",
+                    progress=False, grow_kb=True)             # the default: ragdp-warm, 2 NFE
+        recs = [json.loads(line) for line in (tmp_path / "r.jsonl").read_text().splitlines()]
+        won = [r for r in recs if r["success"]]
+        assert won, "no episode succeeded: nothing to add"
+        after = listing(cl)[EDM]
+        windows = sum(len(WindowSpec(2, 16, 8).starts(r["length"])) for r in won)
+        assert after["knowledge_base_entries"] - before["knowledge_base_entries"] == windows
+        assert s["knowledge_base_entries"] == [before["knowledge_base_entries"],
+                                               after["knowledge_base_entries"]]
+        assert s["policy_fingerprint"] == before["fingerprint"] != s["policy_fingerprint_after"]
+        assert s["policy_fingerprint_after"] == after["fingerprint"] and s["grow_kb"] is True
+    names = load_bundle(shipped).kb.demo_names
+    assert sum(n.startswith("client.rollout:square_ph:seed-") for n in names) == len(won)
