@@ -3,7 +3,7 @@ set -euo pipefail
 # client.rollout --grow-kb: 50 episodes from seed 700000 add their successes to a copy of the
 # shipped square_ph bundle while it serves, then set B (600000-600049) runs on the grown base.
 #   rm -rf runs/grow-own && mkdir -p runs/grow-own && cp -r models/square_ph runs/grow-own/bundle
-#   bash docs/sweeps/kb-growth-own/run.sh
+#   bash docs/sweeps/kb-growth-own/run.sh     # outputs in runs/grow-own/, copied here
 cd "$(dirname "$0")/../../.."
 source .venv/bin/activate
 export MUJOCO_GL=disable RAGDP_ADMIN_KEY=grow-own-key
