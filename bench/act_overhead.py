@@ -29,9 +29,9 @@ from pathlib import Path
 import httpx
 import numpy as np
 
-from bench.common import machine, write_json
+from bench.common import machine, wait_http, write_json
 from ragdp.bundle import load_bundle
-from ragdp.errors import ConfigError, cli
+from ragdp.errors import cli
 from ragdp.threads import set_threads
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -39,15 +39,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def echo_floor(url: str, body: bytes, n: int, proc: subprocess.Popen) -> float:
     """p50 ms of POST /act on bench.echo (FastAPI + uvicorn answering a canned body)."""
-    for _ in range(300):
-        try:
-            if httpx.get(f"{url}/docs", timeout=1).status_code == 200:
-                break
-        except httpx.HTTPError:
-            pass
-        if proc.poll() is not None:
-            raise ConfigError(f"bench.echo exited with {proc.returncode}")
-        time.sleep(0.5)
+    wait_http(f"{url}/docs", proc, "bench.echo")
     times = []
     with httpx.Client(base_url=url) as client:
         for _ in range(n):
@@ -74,15 +66,7 @@ def main(argv: list[str] | None = None) -> None:
                             "--http-port", str(args.port), "--grpc-port", str(args.port + 1),
                             "--log-level", "warning"], cwd=ROOT, env=env)
     try:
-        for _ in range(300):
-            try:
-                if httpx.get(f"{url}/readyz", timeout=1).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            if srv.poll() is not None:
-                raise ConfigError(f"the server exited with {srv.returncode}")
-            time.sleep(1)
+        wait_http(f"{url}/readyz", srv, "the server")
         bundle = load_bundle(args.bundle)
         policy = bundle.policies[bundle.manifest.default or next(iter(bundle.policies))]
         backend = policy.use_backend("auto", cache_dir=cache, threads=1)

@@ -80,3 +80,23 @@ def save_success_plot(fig, ax, path: Path, xlabel: str, title: str,
     fig.savefig(tmp, dpi=120)
     tmp.replace(path)
     plt.close(fig)
+
+
+def wait_http(url: str, proc, what: str, timeout_s: float = 300.0) -> None:
+    """Until GET `url` answers 200; raises ConfigError when `proc` (a Popen) exits first or
+    the time runs out."""
+    import httpx
+
+    from ragdp.errors import ConfigError
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        try:
+            if httpx.get(url, timeout=1).status_code == 200:
+                return
+        except httpx.HTTPError:
+            pass
+        if proc.poll() is not None:
+            raise ConfigError(f"{what} exited with {proc.returncode}")
+        time.sleep(0.5)
+    raise ConfigError(f"{what} did not answer {url} within {timeout_s:.0f} s")
+

@@ -35,8 +35,7 @@ import sys
 import time
 from pathlib import Path
 
-import httpx
-
+from bench.common import wait_http
 from envs.episode import wilson_interval
 from envs.runner import write_json_atomic
 from ragdp.errors import ConfigError, cli
@@ -149,15 +148,7 @@ def main(argv: list[str] | None = None) -> None:
                             "--http-port", str(args.port), "--grpc-port", str(args.port + 1)],
                            cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
     try:
-        for _ in range(300):
-            try:
-                if httpx.get(f"{server_url}/readyz", timeout=2).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            if srv.poll() is not None:
-                raise ConfigError(f"the server exited ({srv.returncode}); see {work}/server.log")
-            time.sleep(1)
+        wait_http(f"{server_url}/readyz", srv, f"the server (log: {work}/server.log)")
         args.policy = f"{args.task}-{args.policy}"
         added_path = work / "added.json"
         phases = {}
