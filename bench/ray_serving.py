@@ -26,7 +26,6 @@ import json
 import os
 import resource
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -36,9 +35,9 @@ import grpc
 import httpx
 import numpy as np
 
+from bench.clients import closed_loop, free_port
 from bench.common import machine, write_json
 from proto import contract as c
-from proto.ragdp.v1 import policy_pb2_grpc as pb_grpc
 from proto.wire import to_json, to_message
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -48,12 +47,6 @@ SAMPLERS = {"base dpmpp-40": dict(sampler="dpmpp", num_steps=40),
 ROLES = {"ray::ServeReplica:ragdp:PolicyReplica": "replicas", "ray::ProxyActor": "http_proxy",
          "ray::ServeReplica:ragdp-grpc:GrpcFront": "grpc_front",
          "ray::ServeController": "controller"}
-
-
-def _port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _tree(root: int) -> list[tuple[int, str]]:
@@ -100,7 +93,7 @@ class Deployment:
     """`python -m service` or `python -m service.ray --replicas N` on free ports."""
 
     def __init__(self, bundle: str, replicas: int | None):
-        self.http, self.grpc = _port(), _port()
+        self.http, self.grpc = free_port(), free_port()
         argv = ["service", "--bundle", bundle, "--http-port", str(self.http), "--grpc-port",
                 str(self.grpc), "--max-batch", "16", "--max-wait-ms", "2", "--queue-size",
                 "512", "--torch-threads", "1", "--log-level", "warning"]
@@ -146,37 +139,13 @@ class Deployment:
             self.proc.kill()
 
 
-async def closed_loop(dep: Deployment, transport: str, body: bytes, msg, clients: int,
-                      seconds: float) -> dict:
-    lat: list[float] = []
-    batch: list[int] = []
-    stop = time.perf_counter() + seconds
-
-    async def http_worker(cl: httpx.AsyncClient):
-        while time.perf_counter() < stop:
-            t = time.perf_counter()
-            r = await cl.post("/act", content=body, headers={"content-type": "application/json"})
-            lat.append((time.perf_counter() - t) * 1e3)
-            batch.append(json.loads(r.content)["batch_size"])
-
-    async def grpc_worker(stub):
-        while time.perf_counter() < stop:
-            t = time.perf_counter()
-            r = await stub.Act(msg, timeout=60)
-            lat.append((time.perf_counter() - t) * 1e3)
-            batch.append(r.batch_size)
-
+async def load_run(dep: Deployment, transport: str, body: bytes, msg, clients: int,
+                   seconds: float) -> dict:
     me0 = resource.getrusage(resource.RUSAGE_SELF)
-    cpu0, t0 = cpu_by_role(dep.proc.pid), time.perf_counter()
-    if transport == "http":
-        async with httpx.AsyncClient(base_url=f"http://127.0.0.1:{dep.http}", timeout=60,
-                                     limits=httpx.Limits(max_connections=clients)) as cl:
-            await asyncio.gather(*(http_worker(cl) for _ in range(clients)))
-    else:
-        async with grpc.aio.insecure_channel(f"127.0.0.1:{dep.grpc}") as ch:
-            stub = pb_grpc.PolicyServiceStub(ch)
-            await asyncio.gather(*(grpc_worker(stub) for _ in range(clients)))
-    wall = time.perf_counter() - t0
+    cpu0 = cpu_by_role(dep.proc.pid)
+    lat, batch, wall = await closed_loop(transport, f"http://127.0.0.1:{dep.http}",
+                                         f"127.0.0.1:{dep.grpc}", body, msg, clients, seconds,
+                                         timeout_s=60)
     cpu1 = cpu_by_role(dep.proc.pid)
     me1 = resource.getrusage(resource.RUSAGE_SELF)
     cpu1["clients"] = me1.ru_utime + me1.ru_stime
@@ -254,7 +223,7 @@ def main(argv: list[str] | None = None) -> int:
             for tr in ("http", "grpc"):
                 for n in args.clients:
                     load = os.getloadavg()[0]
-                    r = asyncio.run(closed_loop(dep, tr, body, msg, n, args.seconds))
+                    r = asyncio.run(load_run(dep, tr, body, msg, n, args.seconds))
                     r["actions_per_s"] = r["rps"] * t_a
                     r["load_avg_1m_before"] = load
                     runs.append(r)

@@ -30,7 +30,6 @@ import asyncio
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -41,6 +40,7 @@ import grpc
 import httpx
 import numpy as np
 
+from bench.clients import closed_loop, free_port
 from bench.common import machine, write_json
 from proto import contract as c
 from proto.ragdp.v1 import policy_pb2_grpc as pb_grpc
@@ -49,12 +49,6 @@ from ragdp.bundle import load_bundle
 from ragdp.threads import set_threads
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def _port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _stats(ms: list[float]) -> dict:
@@ -67,7 +61,7 @@ class Process:
     """A server (python -m service) or an echo (python -m bench.echo) on free ports."""
 
     def __init__(self, argv: list[str], env: dict[str, str] | None = None):
-        self.http, self.grpc = _port(), _port()
+        self.http, self.grpc = free_port(), free_port()
         env = {**os.environ, "PYTHONPATH": str(ROOT), "RAGDP_LOG_LEVEL": "warning",
                "RAGDP_HTTP_PORT": str(self.http), "RAGDP_GRPC_PORT": str(self.grpc),
                **(env or {})}
@@ -133,35 +127,8 @@ def one_at_a_time(url: str, grpc_target: str, body: bytes, msg, n: int) -> dict:
 
 async def _closed_loop(transport: str, proc: Process, body: bytes, msg, clients: int,
                        seconds: float) -> dict:
-    lat: list[float] = []
-    batch: list[int] = []
-    stop = time.perf_counter() + seconds
-    headers = {"content-type": "application/json"}
-
-    async def http_worker(cl: httpx.AsyncClient):
-        while time.perf_counter() < stop:
-            t = time.perf_counter()
-            r = await cl.post("/act", content=body, headers=headers)
-            lat.append((time.perf_counter() - t) * 1e3)
-            batch.append(json.loads(r.content)["batch_size"])
-
-    async def grpc_worker(stub):
-        while time.perf_counter() < stop:
-            t = time.perf_counter()
-            r = await stub.Act(msg, timeout=30)
-            lat.append((time.perf_counter() - t) * 1e3)
-            batch.append(r.batch_size)
-
-    t0 = time.perf_counter()
-    if transport == "http":
-        async with httpx.AsyncClient(base_url=proc.url, timeout=30,
-                                     limits=httpx.Limits(max_connections=clients)) as cl:
-            await asyncio.gather(*(http_worker(cl) for _ in range(clients)))
-    else:
-        async with grpc.aio.insecure_channel(f"127.0.0.1:{proc.grpc}") as ch:
-            stub = pb_grpc.PolicyServiceStub(ch)
-            await asyncio.gather(*(grpc_worker(stub) for _ in range(clients)))
-    wall = time.perf_counter() - t0
+    lat, batch, wall = await closed_loop(transport, proc.url, f"127.0.0.1:{proc.grpc}", body,
+                                         msg, clients, seconds, timeout_s=30)
     return {"clients": clients, "requests": len(lat), "rps": len(lat) / wall,
             "mean_batch": float(np.mean(batch)), **_stats(lat)}
 
