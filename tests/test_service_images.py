@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 from PIL import Image
 from test_convert_lerobot import DATASET, FIXTURES, image_checkpoint
-from test_service_support import running, stub
+from test_service_support import comparable, running, stub
 
 from proto import contract as c
 from proto.ragdp.v1 import policy_pb2 as pb
@@ -29,7 +29,6 @@ from service.images import ImageLimits
 from service.requests import prepare
 
 CAM, TWO, STATE = "cam-diffusion", "two-diffusion", "state-diffusion"
-VARIABLE = ("timing_ms", "request_id")
 
 
 @pytest.fixture(scope="module")
@@ -63,13 +62,6 @@ def png(frame: np.ndarray, fmt: str = "PNG") -> str:
     return base64.b64encode(buf.getvalue()).decode()
 
 
-def strip(r: c.ActResponse) -> dict:
-    d = {f.name: getattr(r, f.name) for f in dataclasses.fields(r) if f.name not in VARIABLE}
-    for k in ("actions", "chunk"):
-        d[k] = None if d[k] is None else d[k].tobytes()     # bit-identical float32
-    return d
-
-
 def test_listing_shows_the_image_shapes(transports):
     http, grpc_ = transports
     assert http.policies() == grpc_.policies()
@@ -92,7 +84,7 @@ def test_an_image_request_answers_identically_on_both_transports(server, transpo
                        num_steps=steps, leap_ratio=leap, seed=11, return_chunk=True)
     as_png = dataclasses.replace(req, images={k: [png(f) for f in v] for k, v in images.items()})
     a, b, p = http.act(req), grpc_.act(req), http.act(as_png)
-    assert strip(a) == strip(b) == strip(p)
+    assert comparable(a) == comparable(b) == comparable(p)
     assert (a.retrieval is not None) == (sampler == "ragdp-vp")
     # the policy's own answer (in this thread: equal up to float rounding across threads)
     policy = server.service.registry.lookup(name).policy

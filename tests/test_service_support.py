@@ -4,6 +4,7 @@ servers on free loopback ports, gRPC stubs."""
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import socket
 from collections.abc import Iterator
 from pathlib import Path
@@ -12,11 +13,22 @@ import grpc
 import h5py
 import numpy as np
 
+from proto import contract as c
 from service.config import BundleRef, Settings
 from service.registry import Loader
 from service.server import BackgroundServer
 
 KEYS = ["object", "robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos"]
+VARIABLE = ("timing_ms", "request_id")          # differ between any two calls
+
+
+def comparable(r: c.ActResponse) -> dict:
+    """A response's fields but those that differ between any two calls, actions and chunk as
+    raw bytes (so that equality is bit for bit in float32)."""
+    d = {f.name: getattr(r, f.name) for f in dataclasses.fields(r) if f.name not in VARIABLE}
+    for k in ("actions", "chunk"):
+        d[k] = None if d[k] is None else d[k].tobytes()
+    return d
 
 
 def windows(demos: Path, n: int, T: int = 2) -> list[dict[str, np.ndarray]]:

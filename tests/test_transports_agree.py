@@ -4,12 +4,11 @@ HTTP listing equals gRPC ListPolicies."""
 
 from __future__ import annotations
 
-import dataclasses
 from pathlib import Path
 
 import numpy as np
 import pytest
-from test_service_support import running
+from test_service_support import comparable, running
 
 from proto import contract as c
 from ragdp.bundle import read_manifest
@@ -18,7 +17,6 @@ from ragdp_client import GrpcTransport, HttpTransport
 
 ROOT = Path(__file__).resolve().parents[1]
 BUNDLES = [ROOT / "models" / "square_ph", ROOT / "models" / "pusht"]
-VARIABLE = ("timing_ms", "request_id")          # differ between any two calls
 
 
 @pytest.fixture(scope="module")
@@ -43,13 +41,6 @@ def in_range_windows(bundle: Path, n: int, seed: int) -> np.ndarray:
     return (u / norm.scale + norm.offset).astype(np.float32)
 
 
-def _strip(r: c.ActResponse) -> dict:
-    d = {f.name: getattr(r, f.name) for f in dataclasses.fields(r) if f.name not in VARIABLE}
-    for k in ("actions", "chunk"):
-        d[k] = None if d[k] is None else d[k].tobytes()     # bit-identical float32
-    return d
-
-
 def test_listing_is_the_same_on_both_transports(transports):
     http, grpc = transports
     assert http.policies() == grpc.policies()
@@ -70,7 +61,7 @@ def test_every_sampler_answers_identically(transports):
                 req = c.ActRequest(observation=window, policy=info.name, sampler=sampler,
                                    num_steps=steps, seed=1000 + i, return_chunk=True)
                 a, b = http.act(req), grpc.act(req)
-                assert _strip(a) == _strip(b), (info.name, sampler)
+                assert comparable(a) == comparable(b), (info.name, sampler)
                 assert a.actions.dtype == np.float32 and np.isfinite(a.chunk).all()
                 assert a.retrieval is not None if sampler.startswith("ragdp") else \
                     a.retrieval is None
@@ -81,7 +72,7 @@ def test_every_sampler_answers_identically(transports):
         keyed = {k: obs[0][:, cut[j]:cut[j + 1]] for j, k in enumerate(keys)}
         req = c.ActRequest(observation=keyed, policy=info.name, seed=7)
         a, b = http.act(req), grpc.act(req)
-        assert _strip(a) == _strip(b)
+        assert comparable(a) == comparable(b)
         assert (a.sampler, a.num_steps, a.nfe) == (info.defaults.sampler,
                                                    info.defaults.num_steps, info.defaults.nfe)
     assert checked == 2 * sum(len(p.samplers) for p in http.policies())
@@ -95,4 +86,4 @@ def test_a_request_without_policy_runs_the_server_default(transports):
     obs = in_range_windows(BUNDLES[0], 1, seed=3)[0]
     a = http.act(c.ActRequest(observation=obs, seed=5))
     b = grpc.act(c.ActRequest(observation=obs, seed=5))
-    assert a.policy == b.policy == "square_ph-edm" and _strip(a) == _strip(b)
+    assert a.policy == b.policy == "square_ph-edm" and comparable(a) == comparable(b)
