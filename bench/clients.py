@@ -13,6 +13,22 @@ import httpx
 from proto.ragdp.v1 import policy_pb2_grpc as pb_grpc
 
 
+def serving(http_url: str, grpc_target: str) -> bool:
+    """Whether a server answers /readyz with 200 and gRPC health with SERVING."""
+    from grpc_health.v1 import health_pb2, health_pb2_grpc
+    try:
+        if httpx.get(f"{http_url}/readyz", timeout=2).status_code != 200:
+            return False
+    except httpx.TransportError:
+        return False
+    with grpc.insecure_channel(grpc_target) as ch:
+        try:
+            r = health_pb2_grpc.HealthStub(ch).Check(health_pb2.HealthCheckRequest(), timeout=2)
+        except grpc.RpcError:
+            return False
+    return r.status == health_pb2.HealthCheckResponse.SERVING
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

@@ -31,11 +31,9 @@ import sys
 import time
 from pathlib import Path
 
-import grpc
-import httpx
 import numpy as np
 
-from bench.clients import closed_loop, free_port
+from bench.clients import closed_loop, free_port, serving
 from bench.common import machine, write_json
 from proto import contract as c
 from proto.wire import to_json, to_message
@@ -117,19 +115,7 @@ class Deployment:
 
     def ready(self) -> bool:
         """/readyz 200 and gRPC health SERVING."""
-        from grpc_health.v1 import health_pb2, health_pb2_grpc
-        try:
-            if httpx.get(f"http://127.0.0.1:{self.http}/readyz", timeout=2).status_code != 200:
-                return False
-        except httpx.TransportError:
-            return False
-        with grpc.insecure_channel(f"127.0.0.1:{self.grpc}") as ch:
-            try:
-                r = health_pb2_grpc.HealthStub(ch).Check(health_pb2.HealthCheckRequest(),
-                                                         timeout=2)
-            except grpc.RpcError:
-                return False
-        return r.status == health_pb2.HealthCheckResponse.SERVING
+        return serving(f"http://127.0.0.1:{self.http}", f"127.0.0.1:{self.grpc}")
 
     def close(self) -> None:
         self.proc.send_signal(signal.SIGTERM)

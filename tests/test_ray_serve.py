@@ -24,6 +24,7 @@ import pytest
 from test_client import ServerProcess
 from test_service_support import free_port, stub
 
+from bench.clients import serving
 from proto import contract as c
 from proto.ragdp.v1 import policy_pb2 as pb
 from ragdp_client import GrpcTransport, HttpTransport, RetryPolicy
@@ -88,19 +89,7 @@ class RayDeployment:
 
     def ready(self) -> bool:
         """/readyz 200 and gRPC health SERVING."""
-        from grpc_health.v1 import health_pb2, health_pb2_grpc
-        try:
-            if httpx.get(f"{self.http}/readyz", timeout=2).status_code != 200:
-                return False
-        except httpx.TransportError:
-            return False
-        with grpc.insecure_channel(self.grpc_target) as ch:
-            try:
-                r = health_pb2_grpc.HealthStub(ch).Check(health_pb2.HealthCheckRequest(),
-                                                         timeout=2)
-            except grpc.RpcError:
-                return False
-        return r.status == health_pb2.HealthCheckResponse.SERVING
+        return serving(self.http, self.grpc_target)
 
     def wait_ready(self, timeout: float) -> None:
         deadline = time.time() + timeout
