@@ -28,6 +28,9 @@ import uuid
 from pathlib import Path
 from typing import Any
 
+import httpx
+import numpy as np
+
 from envs.base import EVAL_SEED_START
 from envs.episode import Chunk, call_seed
 from envs.runner import begin_run, read_records, run_episodes, run_summary, write_json_atomic
@@ -62,8 +65,6 @@ class GrowKB:
 
     def add(self, seed: int, observations, actions) -> None:
         """Post one episode; a failure is reported on stderr, never fails the episode."""
-        import httpx
-        import numpy as np
         bounds = np.cumsum((0, *self.dims))
         demo = {"name": f"client.rollout:{self.task}:seed-{seed}:{uuid.uuid4().hex[:8]}",
                 "observation": {k: observations[:, bounds[i]:bounds[i + 1]].tolist()

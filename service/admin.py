@@ -16,7 +16,7 @@ import time
 import numpy as np
 
 from proto.contract import AddDemonstrations, KnowledgeBaseUpdate
-from ragdp.bundle import BundleError, policy_fingerprint
+from ragdp.bundle import BundleError, policy_fingerprint, read_manifest
 from ragdp.dataset import DemoSet
 from ragdp.errors import ConfigError
 from ragdp.kb.grow import DemoNameTaken, grow_bundle, kb_files
@@ -82,7 +82,6 @@ class KnowledgeBaseAdmin:
 
     def remember(self, entries: list[Entry]) -> None:
         """Record the knowledge base files each bundle was loaded with."""
-        from ragdp.bundle import read_manifest
         for e in entries:
             key = str(e.bundle)
             if key not in self._loaded and e.policy.kb is not None:

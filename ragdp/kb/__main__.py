@@ -77,10 +77,12 @@ def build(bundle: str, data: str, filter: str | None = None, extend: bool = Fals
         names = [f"{data}:{n}" for n in demos.names]
         kb, _ = grow_bundle(bundle, current, DemoSet(names, demos.obs, demos.actions), source)
         return kb
-    quat = manifest_quat(manifest)
-    obs = [quat.apply(o) for o in demos.obs] if quat is not None else demos.obs
-    embed = Normalizer.fit(np.concatenate(obs), "zscore") \
-        if refit_embedding or current is None else current.embed
+    if refit_embedding or current is None:          # z-score with the new data's statistics
+        quat = manifest_quat(manifest)
+        obs = [quat.apply(o) for o in demos.obs] if quat is not None else demos.obs
+        embed = Normalizer.fit(np.concatenate(obs), "zscore")
+    else:
+        embed = current.embed
     keys, values, origins = demo_entries(demos, manifest, embed)
     names = list(demos.names)
     factory = index or (current.index_factory if current is not None else "Flat")

@@ -59,13 +59,12 @@ def demo_entries(demos: DemoSet, manifest: Manifest, embed: Normalizer
             np.stack([w.demo, w.step], axis=1))
 
 
-def extended(kb: KnowledgeBase, demos: DemoSet, manifest: Manifest,
-             names: list[str]) -> KnowledgeBase:
-    """A new knowledge base: `kb`'s entries followed by those of `demos` (named `names`)."""
+def extended(kb: KnowledgeBase, demos: DemoSet, manifest: Manifest) -> KnowledgeBase:
+    """A new knowledge base: `kb`'s entries followed by those of `demos`."""
     keys, values, origins = demo_entries(demos, manifest, kb.embed)
     return KnowledgeBase(np.concatenate([kb.keys, keys]), np.concatenate([kb.values, values]),
                          np.concatenate([kb.origins, origins + np.array([len(kb.demo_names), 0])]),
-                         kb.embed, kb.n_obs_steps, kb.demo_names + list(names),
+                         kb.embed, kb.n_obs_steps, kb.demo_names + list(demos.names),
                          index_factory=kb.index_factory, search_params=kb.search_params)
 
 
@@ -89,7 +88,7 @@ def grow_bundle(bundle: str | Path, kb: KnowledgeBase, demos: DemoSet, source: d
     if taken or len(set(demos.names)) != len(demos.names):
         raise DemoNameTaken(f"demo names must be new and unique: {sorted(taken)[:5] or 'repeated'}"
                           " already in the knowledge base (added before?)")
-    new = extended(kb, demos, manifest, demos.names)
+    new = extended(kb, demos, manifest)
     windows = len(new) - len(kb)
     replace_knowledge_base(bundle, new, {**source, "demos": len(demos), "entries": windows,
                                          "mode": "extend"})
