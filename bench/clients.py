@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import asyncio
 import json
+import multiprocessing
 import socket
 import time
+from concurrent.futures import ProcessPoolExecutor
 
 import grpc
 import httpx
@@ -35,16 +37,56 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+CLIENTS_PER_PROCESS = 8      # one Python process drives more than ~16 httpx clients badly
+
+
 async def closed_loop(transport: str, http_url: str, grpc_target: str, body: bytes, msg,
-                      clients: int, seconds: float, timeout_s: float
-                      ) -> tuple[list[float], list[int], float]:
-    """`clients` closed-loop clients sending one /act body (HTTP, one pooled httpx client) or
-    one ActRequest message (gRPC, one channel) for `seconds`: (latencies ms, batch sizes the
-    server reported, wall seconds)."""
+                      clients: int, seconds: float, timeout_s: float,
+                      processes: int | None = None) -> tuple[list[float], list[int], float]:
+    """`clients` closed-loop clients sending one /act body (HTTP, pooled httpx clients) or one
+    ActRequest message (gRPC, one channel per process) for `seconds`: (latencies ms, batch
+    sizes the server reported, wall seconds). The clients are spread over `processes` client
+    processes (default one per CLIENTS_PER_PROCESS clients), as robots are: 32 httpx clients
+    in one process spend ~1 s of their p99 in their own event loop and pool (measured:
+    docs/serving.md), which would be charged to the server."""
+    n = processes or -(-clients // CLIENTS_PER_PROCESS)
+    if n <= 1:
+        return await _closed_loop(transport, http_url, grpc_target, body, msg.SerializeToString(),
+                                  clients, None, seconds, timeout_s)
+    shares = [clients // n + (i < clients % n) for i in range(n)]
+    start = time.perf_counter() + 5.0           # CLOCK_MONOTONIC: the same in every process
+    loop = asyncio.get_running_loop()
+    ctx = multiprocessing.get_context("spawn")  # the parent may hold torch's threads
+    with ProcessPoolExecutor(n, mp_context=ctx) as pool:
+        parts = await asyncio.gather(*(loop.run_in_executor(
+            pool, _closed_loop_process, transport, http_url, grpc_target, body,
+            msg.SerializeToString(), k, start, seconds, timeout_s) for k in shares))
+    lat = [x for p in parts for x in p[0]]
+    batch = [x for p in parts for x in p[1]]
+    return lat, batch, max(p[2] for p in parts)
+
+
+def _closed_loop_process(transport: str, http_url: str, grpc_target: str, body: bytes,
+                         msg: bytes, clients: int, start: float, seconds: float,
+                         timeout_s: float) -> tuple[list[float], list[int], float]:
+    return asyncio.run(_closed_loop(transport, http_url, grpc_target, body, msg, clients, start,
+                                    seconds, timeout_s))
+
+
+async def _closed_loop(transport: str, http_url: str, grpc_target: str, body: bytes,
+                       msg: bytes, clients: int, start: float | None, seconds: float,
+                       timeout_s: float) -> tuple[list[float], list[int], float]:
+    """One process's clients; from `start` (perf_counter; None: now) for `seconds`: (latencies,
+    batch sizes, seconds from start to the last answer)."""
+    from proto.ragdp.v1 import policy_pb2 as pb
+    request = pb.ActRequest.FromString(msg)
     lat: list[float] = []
     batch: list[int] = []
-    stop = time.perf_counter() + seconds
     headers = {"content-type": "application/json"}
+    if start is not None:
+        await asyncio.sleep(max(0.0, start - time.perf_counter()))
+    t0 = time.perf_counter()
+    stop = t0 + seconds
 
     async def http_worker(cl: httpx.AsyncClient):
         while time.perf_counter() < stop:
@@ -56,11 +98,10 @@ async def closed_loop(transport: str, http_url: str, grpc_target: str, body: byt
     async def grpc_worker(stub):
         while time.perf_counter() < stop:
             t = time.perf_counter()
-            r = await stub.Act(msg, timeout=timeout_s)
+            r = await stub.Act(request, timeout=timeout_s)
             lat.append((time.perf_counter() - t) * 1e3)
             batch.append(r.batch_size)
 
-    t0 = time.perf_counter()
     if transport == "http":
         async with httpx.AsyncClient(base_url=http_url, timeout=timeout_s,
                                      limits=httpx.Limits(max_connections=clients)) as cl:

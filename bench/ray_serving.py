@@ -128,14 +128,16 @@ class Deployment:
 async def load_run(dep: Deployment, transport: str, body: bytes, msg, clients: int,
                    seconds: float) -> dict:
     me0 = resource.getrusage(resource.RUSAGE_SELF)
+    ch0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     cpu0 = cpu_by_role(dep.proc.pid)
     lat, batch, wall = await closed_loop(transport, f"http://127.0.0.1:{dep.http}",
                                          f"127.0.0.1:{dep.grpc}", body, msg, clients, seconds,
                                          timeout_s=60)
     cpu1 = cpu_by_role(dep.proc.pid)
     me1 = resource.getrusage(resource.RUSAGE_SELF)
-    cpu1["clients"] = me1.ru_utime + me1.ru_stime
-    cpu0["clients"] = me0.ru_utime + me0.ru_stime
+    ch1 = resource.getrusage(resource.RUSAGE_CHILDREN)       # the client processes, reaped
+    cpu1["clients"] = me1.ru_utime + me1.ru_stime + ch1.ru_utime + ch1.ru_stime
+    cpu0["clients"] = me0.ru_utime + me0.ru_stime + ch0.ru_utime + ch0.ru_stime
     n = max(1, len(lat))
     a = np.asarray(lat)
     return {"transport": transport, "clients": clients, "requests": len(lat),

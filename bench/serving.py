@@ -4,15 +4,19 @@ one run on this machine.
     python -m bench.serving [--bundle models/square_ph] [--also models/pusht] [--backend auto]
         [--requests 300] [--seconds 5] [--clients 1 4 16 32] [--out bench/results/serving.json]
 
-One request throughout: the bundle's default (its EDM policy, RAGDP-VE r = 0.875, 5 NFE) on an
-observation window from its knowledge base, body and message encoded once. Sections:
+One request throughout: the bundle's default (its default policy and request; for the shipped
+bundle ragdp-warm, 2 NFE, without a session) on an observation window from its knowledge base,
+body and message encoded once. Sections:
 
 - in-process: `Policy.act` on the server's backend at batch 1 (p50) and batch 16 (rows/s);
-- floors: a bare FastAPI/uvicorn echo of the same body with the same HTTP client, and a bare
-  grpc.aio echo with the same stub (bench/echo.py, its own process);
-- overhead: /act and gRPC Act one at a time against the server (its own process, batching off):
-  p50 minus the in-process p50, beside the echo floor;
-- batching: the 1-client p50 with batching on (max batch 16, max wait 2 ms) against off;
+- one at a time, four servers up at once and the requests sent to them in turn (so that drift
+  hits all four alike): the server with batching off and with it on (max batch 16, max wait
+  2 ms, --also loaded), and two floors (bench/echo.py, same HTTP client and gRPC stub): a bare
+  FastAPI/uvicorn and grpc.aio echo of the same body, and the same echo holding each request
+  for the in-process p50 in a worker thread (what any server that computes in a thread pays
+  on this machine beyond its computation);
+- overhead: the batching-off p50 minus the in-process p50, against both floors;
+- batching: the 1-client p50 with batching on against off;
 - throughput: closed-loop clients (--clients) on HTTP and gRPC with batching on: requests/s,
   p50 / p99 latency, mean batch, against 1 client and against the in-process batch-16 rows/s;
 - memory: the server's resident set with --bundle and --also loaded.
@@ -106,23 +110,36 @@ def server(bundles: list[str], backend: str, max_batch: int, max_wait_ms: float)
                           "RAGDP_BACKEND": backend, "RAGDP_MAX_CONNECTIONS": "4096"})
 
 
-def one_at_a_time(url: str, grpc_target: str, body: bytes, msg, n: int) -> dict:
-    http_ms, grpc_ms = [], []
-    with httpx.Client(base_url=url, timeout=30) as cl:
+def one_at_a_time(targets: dict[str, tuple[str, str]], body: bytes, msg, n: int) -> dict:
+    """p50 etc. of /act and gRPC Act per target (name -> (url, grpc target)), one request at
+    a time, the targets in turn (rotated each round)."""
+    names = list(targets)
+    http = {k: httpx.Client(base_url=targets[k][0], timeout=30) for k in names}
+    chans = {k: grpc.insecure_channel(targets[k][1]) for k in names}
+    stubs = {k: pb_grpc.PolicyServiceStub(ch) for k, ch in chans.items()}
+    ms: dict = {k: {"http": [], "grpc": [], "http_around": [], "grpc_around": []}
+                for k in names}
+    try:
         for i in range(n + 10):
-            t = time.perf_counter()
-            r = cl.post("/act", content=body, headers={"content-type": "application/json"})
-            if i >= 10:
-                http_ms.append((time.perf_counter() - t) * 1e3)
-            assert r.status_code == 200, r.text
-    with grpc.insecure_channel(grpc_target) as ch:
-        stub = pb_grpc.PolicyServiceStub(ch)
-        for i in range(n + 10):
-            t = time.perf_counter()
-            stub.Act(msg, timeout=30)
-            if i >= 10:
-                grpc_ms.append((time.perf_counter() - t) * 1e3)
-    return {"http": _stats(http_ms), "grpc": _stats(grpc_ms)}
+            for k in names[i % len(names):] + names[:i % len(names)]:
+                t = time.perf_counter()
+                r = http[k].post("/act", content=body, headers={"content-type": "application/json"})
+                dt = (time.perf_counter() - t) * 1e3
+                assert r.status_code == 200, r.text
+                t = time.perf_counter()
+                g = stubs[k].Act(msg, timeout=30)
+                gt = (time.perf_counter() - t) * 1e3
+                if i >= 10:                 # around: wall minus the server's own compute
+                    tm = r.json()["timing_ms"]
+                    ms[k]["http"].append(dt)
+                    ms[k]["grpc"].append(gt)
+                    ms[k]["http_around"].append(dt - tm["retrieve"] - tm["denoise"])
+                    ms[k]["grpc_around"].append(gt - g.timing_ms.retrieve - g.timing_ms.denoise)
+    finally:
+        for k in names:
+            http[k].close()
+            chans[k].close()
+    return {k: {tr: _stats(v) for tr, v in ms[k].items()} for k in names}
 
 
 async def _closed_loop(transport: str, proc: Process, body: bytes, msg, clients: int,
@@ -159,8 +176,14 @@ def targets(r: dict) -> dict:
     for tr, limit in (("http", 1.0), ("grpc", 0.5)):
         over = r["overhead"][tr]["p50_ms"] - ip
         floor = r["floors"][tr]["p50_ms"]
+        held = r["held_floors"][tr]["p50_ms"] - r["held_floors"]["hold_ms"]
+        around = r["overhead"][f"{tr}_around"]["p50_ms"]
         t[f"{tr}_overhead_within_{limit}_ms_of_floor"] = {
             "overhead_ms": over, "floor_ms": floor, "met": over - floor <= limit}
+        # what the server adds around its own computation, against an echo that holds each
+        # request as long in a worker thread
+        t[f"{tr}_around_compute_within_{limit}_ms_of_held_floor"] = {
+            "around_compute_ms": around, "held_floor_ms": held, "met": around - held <= limit}
     for tr in ("http", "grpc"):
         rows = {x["clients"]: x for x in r["throughput"][tr]}
         if 1 in rows and 16 in rows:
@@ -203,39 +226,39 @@ def main(argv: list[str] | None = None) -> int:
 
     print("in-process ...", file=sys.stderr)
     res["in_process"] = in_process(args.bundle, pname, args.backend, window, args.requests)
-    srv = server([args.bundle], args.backend, 1, 0.0)
+    hold_ms = res["in_process"]["batch_1"]["p50_ms"]
+    off = server([args.bundle], args.backend, 1, 0.0)
+    on = server([args.bundle, *args.also], args.backend, 16, 2.0)
+    procs = [off, on]
     try:
-        canned = httpx.post(f"{srv.url}/act", content=body,
+        res["rss_mib"] = on.rss_mib()
+        canned = httpx.post(f"{off.url}/act", content=body,
                             headers={"content-type": "application/json"}).content
-        print("overhead (batching off) ...", file=sys.stderr)
-        res["overhead"] = one_at_a_time(srv.url, f"127.0.0.1:{srv.grpc}", body, msg,
-                                        args.requests)
-    finally:
-        srv.close()
-    with tempfile.NamedTemporaryFile(suffix=".json") as f:
-        f.write(canned)
-        f.flush()
-        echo = Process(["bench.echo", "--http-port", "{http}", "--grpc-port", "{grpc}",
-                        "--response", f.name])
-        try:
-            print("floors (echo) ...", file=sys.stderr)
-            res["floors"] = one_at_a_time(echo.url, f"127.0.0.1:{echo.grpc}", body, msg,
-                                          args.requests)
-        finally:
-            echo.close()
-    srv = server([args.bundle, *args.also], args.backend, 16, 2.0)
-    try:
-        res["rss_mib"] = srv.rss_mib()
-        print("batching on, 1 client; throughput ...", file=sys.stderr)
-        on = one_at_a_time(srv.url, f"127.0.0.1:{srv.grpc}", body, msg, args.requests)
+        with tempfile.NamedTemporaryFile(suffix=".json") as f:
+            f.write(canned)
+            f.flush()
+            echo = ["bench.echo", "--http-port", "{http}", "--grpc-port", "{grpc}",
+                    "--response", f.name]
+            procs.append(Process(echo))
+            procs.append(Process([*echo, "--hold-ms", f"{hold_ms:.3f}"]))
+        targets_ = dict(zip(("off", "on", "echo", "held"),
+                            ((p.url, f"127.0.0.1:{p.grpc}") for p in procs)))
+        print("one at a time: batching off / on, echo floors ...", file=sys.stderr)
+        one = one_at_a_time(targets_, body, msg, args.requests)
+        res["overhead"], res["floors"] = one["off"], one["echo"]
+        res["held_floors"] = {**one["held"], "hold_ms": hold_ms}
         res["batching_1_client"] = {
-            tr: {"on_p50_ms": on[tr]["p50_ms"], "off_p50_ms": res["overhead"][tr]["p50_ms"]}
+            tr: {"on_p50_ms": one["on"][tr]["p50_ms"], "off_p50_ms": one["off"][tr]["p50_ms"]}
             for tr in ("http", "grpc")}
-        res["throughput"] = {tr: [asyncio.run(_closed_loop(tr, srv, body, msg, n, args.seconds))
+        for p in procs[:1] + procs[2:]:
+            p.close()
+        print("throughput ...", file=sys.stderr)
+        res["throughput"] = {tr: [asyncio.run(_closed_loop(tr, on, body, msg, n, args.seconds))
                                   for n in args.clients] for tr in ("http", "grpc")}
-        res["rss_mib_after_load"] = srv.rss_mib()
+        res["rss_mib_after_load"] = on.rss_mib()
     finally:
-        srv.close()
+        for p in procs:
+            p.close()
     res["targets"] = targets(res)
     _print(res)
     write_json(args.out, res)
@@ -248,8 +271,9 @@ def _print(r: dict) -> None:
           f"{ip['batch_16']['rows_per_s']:.0f} rows/s ({ip['backend'].get('kind')})")
     for tr in ("http", "grpc"):
         print(f"{tr:4s} one at a time p50 {r['overhead'][tr]['p50_ms']:.2f} ms "
-              f"(echo floor {r['floors'][tr]['p50_ms']:.2f} ms); batching on "
-              f"{r['batching_1_client'][tr]['on_p50_ms']:.2f} ms")
+              f"(echo floor {r['floors'][tr]['p50_ms']:.2f} ms, held "
+              f"{r['held_floors'][tr]['p50_ms']:.2f} ms for {r['held_floors']['hold_ms']:.2f}); "
+              f"batching on {r['batching_1_client'][tr]['on_p50_ms']:.2f} ms")
         for x in r["throughput"][tr]:
             print(f"     {x['clients']:3d} clients {x['rps']:7.1f} req/s  p50 {x['p50_ms']:6.1f} "
                   f"p99 {x['p99_ms']:6.1f} ms  mean batch {x['mean_batch']:.1f}")

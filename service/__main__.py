@@ -7,6 +7,8 @@ import logging
 import signal
 import sys
 
+import uvloop
+
 from ragdp.errors import cli
 
 from .config import Settings, load_settings
@@ -46,7 +48,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=settings.log_level.upper(),
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     check_bundles(settings.bundle_refs)
-    return asyncio.run(serve(settings))
+    return uvloop.run(serve(settings))      # grpc.aio and uvicorn on uvloop
 
 
 if __name__ == "__main__":

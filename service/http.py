@@ -14,6 +14,7 @@ import hmac
 import logging
 import math
 import re
+from collections.abc import Mapping
 
 import orjson
 from fastapi import FastAPI, Request
@@ -123,6 +124,11 @@ class GuardMiddleware:
             if len(body) > limit:
                 return await self._too_large(scope, receive, send, limit)
             more = msg.get("more_body", False)
+        if scope["path"] == "/act" and scope["method"] == "POST":
+            # the hot path, straight to the handler: FastAPI's routing and request objects
+            # cost a lone request ~0.3 ms (docs/serving.md)
+            r = await act_response(self.service, headers, bytes(body), receive, rid)
+            return await r(scope, receive, send)
         replayed = False
 
         async def replay() -> Message:
@@ -201,6 +207,45 @@ async def _client_gone(receive: Receive) -> None:
         pass
 
 
+async def act_response(service: PolicyService, headers: Mapping[str, str], body: bytes,
+                       receive: Receive, rid: str) -> Response:
+    """POST /act: the whole exchange, every outcome a response (an error is counted and
+    answered in the contract's form; a client that went away gets 499, its queued job
+    dropped). `headers` lower-cased."""
+    try:
+        try:
+            timeout_ms = header_timeout(headers.get("x-request-timeout-ms"))
+            req = decode_act(body)
+        except ServiceError as e:
+            service.refused("http", e.code)
+            raise
+        if req.timeout_ms is not None:
+            timeout_ms = req.timeout_ms
+        caller = None
+        if service.settings.api_key:
+            caller = headers.get("x-api-key") or headers.get("authorization")
+        work = asyncio.ensure_future(service.act(
+            req, "http", rid, None if timeout_ms is None else timeout_ms / 1e3, caller))
+        gone = asyncio.ensure_future(_client_gone(receive))
+        try:
+            await asyncio.wait({work, gone}, return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            gone.cancel()
+        if not work.done():                  # dropped from the queue if it had not started
+            work.cancel()
+            return Response(status_code=499)
+        out = work.result()
+    except ServiceError as e:
+        return _error(e.code, e.message, rid)
+    except Exception as e:  # noqa: BLE001 - a bug: 500 internal, logged, counted
+        log.error("request %s: unhandled %s", rid, type(e).__name__, exc_info=e)
+        service.refused("http", Code.INTERNAL)
+        return _error(Code.INTERNAL, f"internal error ({type(e).__name__}); request {rid} is "
+                                     f"in the server log", rid)
+    return Response(encode_response(out), media_type="application/json",
+                    headers={"X-Request-Id": rid})
+
+
 def _openapi_extras(app: FastAPI) -> None:
     """The /act request body and the error body in the schema (the route reads raw bytes)."""
     base = app.openapi
@@ -252,31 +297,10 @@ def create_app(service: PolicyService) -> FastAPI:
                   "application/json": {"schema": {
                       "$ref": "#/components/schemas/ActRequest"}}}}})
     async def act(request: Request) -> Response:
-        rid = _request_id(request.scope)
-        try:
-            timeout_ms = header_timeout(request.headers.get("x-request-timeout-ms"))
-            req = decode_act(await request.body())
-        except ServiceError as e:
-            service.refused("http", e.code)
-            raise
-        if req.timeout_ms is not None:
-            timeout_ms = req.timeout_ms
-        caller = None
-        if service.settings.api_key:
-            caller = request.headers.get("x-api-key") or request.headers.get("authorization")
-        work = asyncio.ensure_future(service.act(
-            req, "http", rid, None if timeout_ms is None else timeout_ms / 1e3, caller))
-        gone = asyncio.ensure_future(_client_gone(request.receive))
-        try:
-            await asyncio.wait({work, gone}, return_when=asyncio.FIRST_COMPLETED)
-        finally:
-            gone.cancel()
-        if not work.done():                  # dropped from the queue if it had not started
-            work.cancel()
-            return Response(status_code=499)
-        out = work.result()
-        return Response(encode_response(out), media_type="application/json",
-                        headers={"X-Request-Id": rid})
+        # served by GuardMiddleware before routing; declared here for the schema and reached
+        # only by an app stack without the guard
+        return await act_response(service, request.headers, await request.body(),
+                                  request.receive, _request_id(request.scope))
 
     @app.get("/v1/policies", response_model=PolicyListModel,
              summary="The policies being served")

@@ -14,6 +14,7 @@ import threading
 
 import grpc
 import uvicorn
+import uvloop
 
 from .config import Settings
 from .connections import protocol_class
@@ -110,7 +111,7 @@ class BackgroundServer:
 
     def __init__(self, settings: Settings, loader: Loader | None = None):
         self.server = Server(settings, loader)
-        self._loop = asyncio.new_event_loop()
+        self._loop = uvloop.new_event_loop()          # as python -m service runs
         self._started = threading.Event()
         self._error: BaseException | None = None
         self._thread = threading.Thread(target=self._run, name="ragdp-server", daemon=True)
