@@ -11,10 +11,30 @@ from collections.abc import Callable
 from pathlib import Path
 
 
+def cpu_model() -> dict:
+    """The CPU's model name and the vector / matrix extensions that change which backend and
+    precision win (the VM's host CPU differs between sessions: Intel with AMX and AVX-512 on
+    one day, AMD with AVX2 only on another)."""
+    name, flags = "", set()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            key, _, value = line.partition(":")
+            if key.strip() == "model name" and not name:
+                name = value.strip()
+            elif key.strip() == "flags" and not flags:
+                flags = set(value.split())
+    except OSError:
+        pass
+    isa = [f for f in ("avx2", "fma", "avx512f", "avx512_bf16", "avx512_vnni", "amx_bf16",
+                       "amx_tile") if f in flags]
+    return {"model": name or platform.processor() or platform.machine(), "isa": isa}
+
+
 def machine() -> dict:
     import torch
     return {
         "cpu": platform.processor() or platform.machine(),
+        "cpu_model": cpu_model(),
         "cores": os.cpu_count(),
         "torch": torch.__version__,
         "torch_threads": torch.get_num_threads(),

@@ -129,7 +129,7 @@ def one_at_a_time(targets: dict[str, tuple[str, str]], body: bytes, msg, n: int)
                 t = time.perf_counter()
                 g = stubs[k].Act(msg, timeout=30)
                 gt = (time.perf_counter() - t) * 1e3
-                if i >= 10:                 # around: wall minus the server's own compute
+                if i >= 10:     # around: wall minus the server's compute (servers only)
                     tm = r.json()["timing_ms"]
                     ms[k]["http"].append(dt)
                     ms[k]["grpc"].append(gt)
@@ -143,9 +143,10 @@ def one_at_a_time(targets: dict[str, tuple[str, str]], body: bytes, msg, n: int)
 
 
 async def _closed_loop(transport: str, proc: Process, body: bytes, msg, clients: int,
-                       seconds: float) -> dict:
+                       seconds: float, processes: int | None = None) -> dict:
     lat, batch, wall = await closed_loop(transport, proc.url, f"127.0.0.1:{proc.grpc}", body,
-                                         msg, clients, seconds, timeout_s=30)
+                                         msg, clients, seconds, timeout_s=30,
+                                         processes=processes)
     return {"clients": clients, "requests": len(lat), "rps": len(lat) / wall,
             "mean_batch": float(np.mean(batch)), **_stats(lat)}
 
@@ -209,6 +210,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--requests", type=int, default=300)
     ap.add_argument("--seconds", type=float, default=5.0)
     ap.add_argument("--clients", type=int, nargs="+", default=[1, 4, 16, 32])
+    ap.add_argument("--client-processes", type=int, default=None,
+                    help="client processes for the throughput runs (default: one per 8 clients)")
     ap.add_argument("--out", default="bench/results/serving.json")
     args = ap.parse_args(argv)
     b = load_bundle(args.bundle)
@@ -253,7 +256,8 @@ def main(argv: list[str] | None = None) -> int:
         for p in procs[:1] + procs[2:]:
             p.close()
         print("throughput ...", file=sys.stderr)
-        res["throughput"] = {tr: [asyncio.run(_closed_loop(tr, on, body, msg, n, args.seconds))
+        res["throughput"] = {tr: [asyncio.run(_closed_loop(tr, on, body, msg, n, args.seconds,
+                                                           args.client_processes))
                                   for n in args.clients] for tr in ("http", "grpc")}
         res["rss_mib_after_load"] = on.rss_mib()
     finally:
