@@ -110,15 +110,18 @@ def server(bundles: list[str], backend: str, max_batch: int, max_wait_ms: float)
                           "RAGDP_BACKEND": backend, "RAGDP_MAX_CONNECTIONS": "4096"})
 
 
-def one_at_a_time(targets: dict[str, tuple[str, str]], body: bytes, msg, n: int) -> dict:
+def one_at_a_time(targets: dict[str, tuple[str, str]], body: bytes, msg, n: int,
+                  servers: tuple[str, ...] = ()) -> dict:
     """p50 etc. of /act and gRPC Act per target (name -> (url, grpc target)), one request at
-    a time, the targets in turn (rotated each round)."""
+    a time, the targets in turn (rotated each round). For the `servers` (not the echoes, whose
+    timings are canned), also per transport: `_compute` (the server's retrieve + denoise),
+    `_around` (wall minus compute), `_transport` (wall minus the server's total) and `_service`
+    (total minus compute)."""
     names = list(targets)
     http = {k: httpx.Client(base_url=targets[k][0], timeout=30) for k in names}
     chans = {k: grpc.insecure_channel(targets[k][1]) for k in names}
     stubs = {k: pb_grpc.PolicyServiceStub(ch) for k, ch in chans.items()}
-    ms: dict = {k: {"http": [], "grpc": [], "http_around": [], "grpc_around": []}
-                for k in names}
+    rows: dict = {k: {"http": [], "grpc": []} for k in names}      # (wall, total, compute)
     try:
         for i in range(n + 10):
             for k in names[i % len(names):] + names[:i % len(names)]:
@@ -129,17 +132,25 @@ def one_at_a_time(targets: dict[str, tuple[str, str]], body: bytes, msg, n: int)
                 t = time.perf_counter()
                 g = stubs[k].Act(msg, timeout=30)
                 gt = (time.perf_counter() - t) * 1e3
-                if i >= 10:     # around: wall minus the server's compute (servers only)
-                    tm = r.json()["timing_ms"]
-                    ms[k]["http"].append(dt)
-                    ms[k]["grpc"].append(gt)
-                    ms[k]["http_around"].append(dt - tm["retrieve"] - tm["denoise"])
-                    ms[k]["grpc_around"].append(gt - g.timing_ms.retrieve - g.timing_ms.denoise)
+                if i >= 10:
+                    tm, gm = r.json()["timing_ms"], g.timing_ms
+                    rows[k]["http"].append((dt, tm["total"], tm["retrieve"] + tm["denoise"]))
+                    rows[k]["grpc"].append((gt, gm.total, gm.retrieve + gm.denoise))
     finally:
         for k in names:
             http[k].close()
             chans[k].close()
-    return {k: {tr: _stats(v) for tr, v in ms[k].items()} for k in names}
+    out: dict = {}
+    for k in names:
+        out[k] = {}
+        for tr, rr in rows[k].items():
+            out[k][tr] = _stats([w for w, _, _ in rr])
+            if k in servers:
+                out[k][f"{tr}_compute"] = _stats([c for _, _, c in rr])
+                out[k][f"{tr}_around"] = _stats([w - c for w, _, c in rr])
+                out[k][f"{tr}_transport"] = _stats([w - t for w, t, _ in rr])
+                out[k][f"{tr}_service"] = _stats([t - c for _, t, c in rr])
+    return out
 
 
 async def _closed_loop(transport: str, proc: Process, body: bytes, msg, clients: int,
@@ -247,7 +258,7 @@ def main(argv: list[str] | None = None) -> int:
         targets_ = dict(zip(("off", "on", "echo", "held"),
                             ((p.url, f"127.0.0.1:{p.grpc}") for p in procs)))
         print("one at a time: batching off / on, echo floors ...", file=sys.stderr)
-        one = one_at_a_time(targets_, body, msg, args.requests)
+        one = one_at_a_time(targets_, body, msg, args.requests, servers=("off", "on"))
         res["overhead"], res["floors"] = one["off"], one["echo"]
         res["held_floors"] = {**one["held"], "hold_ms": hold_ms}
         res["batching_1_client"] = {
@@ -278,6 +289,11 @@ def _print(r: dict) -> None:
               f"(echo floor {r['floors'][tr]['p50_ms']:.2f} ms, held "
               f"{r['held_floors'][tr]['p50_ms']:.2f} ms for {r['held_floors']['hold_ms']:.2f}); "
               f"batching on {r['batching_1_client'][tr]['on_p50_ms']:.2f} ms")
+        o, h = r["overhead"], r["held_floors"]
+        print(f"     split (p50): transport {o[tr + '_transport']['p50_ms']:.2f} ms (held echo "
+              f"minus its hold {h[tr]['p50_ms'] - h['hold_ms']:.2f}), service "
+              f"{o[tr + '_service']['p50_ms']:.2f}, compute {o[tr + '_compute']['p50_ms']:.2f} "
+              f"(in-process {ip['batch_1']['p50_ms']:.2f})")
         for x in r["throughput"][tr]:
             print(f"     {x['clients']:3d} clients {x['rps']:7.1f} req/s  p50 {x['p50_ms']:6.1f} "
                   f"p99 {x['p99_ms']:6.1f} ms  mean batch {x['mean_batch']:.1f}")

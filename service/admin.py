@@ -19,7 +19,7 @@ from proto.contract import AddDemonstrations, KnowledgeBaseUpdate
 from ragdp.bundle import BundleError, policy_fingerprint, read_manifest
 from ragdp.dataset import DemoSet
 from ragdp.errors import ConfigError
-from ragdp.kb.grow import DemoNameTaken, grow_bundle, kb_files
+from ragdp.kb.grow import DemoNameTaken, check_demos, grow_bundle, kb_files
 
 from .errors import Code, ServiceError, invalid
 from .registry import Entry, Registry
@@ -34,6 +34,7 @@ def demo_set(body: AddDemonstrations, entry: Entry) -> DemoSet:
     """The request's demonstrations as arrays in the policy's observation key order."""
     p = entry.policy
     keys, dims = list(p.observation.keys), p.observation.dims
+    manifest = read_manifest(entry.bundle)
     if not body.demonstrations:
         raise invalid("demonstrations: at least one")
     if len(body.demonstrations) > MAX_DEMONSTRATIONS:
@@ -57,14 +58,9 @@ def demo_set(body: AddDemonstrations, entry: Entry) -> DemoSet:
                           f"{[len(a) for a in parts]}")
         o = np.concatenate(parts, axis=1)
         a = np.asarray(d.actions, dtype=np.float32)
-        if a.ndim != 2 or a.shape[1] != p.action_dim:
-            raise invalid(f"{where}.actions: rows of {p.action_dim} values, got shape {a.shape}")
-        shortest = p.horizons.window.min_length
-        if len(a) != len(o) or not shortest <= len(o) <= MAX_STEPS:
-            raise invalid(f"{where}: {len(o)} observation rows and {len(a)} action rows; they "
-                          f"must be equal and in [{shortest}, {MAX_STEPS}] (a window's worth)")
-        if not (np.isfinite(o).all() and np.isfinite(a).all()):
-            raise invalid(f"{where}: NaN and infinity are not allowed")
+        if len(o) > MAX_STEPS:
+            raise invalid(f"{where}: {len(o)} steps, at most {MAX_STEPS}")
+        check_demos(DemoSet([d.name], [o], [a]), manifest, what=where, error=invalid)
         names.append(d.name)
         obs.append(o)
         actions.append(a)

@@ -129,7 +129,7 @@ def test_bad_demonstrations_are_refused_with_where(bundle, new_demo):
                 "observation": {k: v[:5] for k, v in new_demo["observation"].items()}}
         nan = {**new_demo, "actions": [[float("nan")] * 7] + new_demo["actions"][1:]}
         for demo, words in ((bad_key, "observes"), (short, "must be equal"),
-                            (wide, "rows of 7 values"), (tiny, "a window's worth"),
+                            (wide, "(steps, 7)"), (tiny, "a window's worth"),
                             (nan, "NaN")):
             r = cl.post("/v1/admin/knowledge-base", content=json.dumps({"demonstrations": [demo]}))
             assert r.status_code == 422, r.text
