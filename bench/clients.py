@@ -12,6 +12,7 @@ from concurrent.futures import ProcessPoolExecutor
 import grpc
 import httpx
 
+from proto.ragdp.v1 import policy_pb2 as pb
 from proto.ragdp.v1 import policy_pb2_grpc as pb_grpc
 
 
@@ -78,7 +79,6 @@ async def _closed_loop(transport: str, http_url: str, grpc_target: str, body: by
                        timeout_s: float) -> tuple[list[float], list[int], float]:
     """One process's clients; from `start` (perf_counter; None: now) for `seconds`: (latencies,
     batch sizes, seconds from start to the last answer)."""
-    from proto.ragdp.v1 import policy_pb2 as pb
     request = pb.ActRequest.FromString(msg)
     lat: list[float] = []
     batch: list[int] = []

@@ -64,14 +64,15 @@ def _stats(ms: list[float]) -> dict:
 class Process:
     """A server (python -m service) or an echo (python -m bench.echo) on free ports."""
 
-    def __init__(self, argv: list[str], env: dict[str, str] | None = None):
+    def __init__(self, argv: list[str], env: dict[str, str] | None = None, tree: Path = ROOT):
+        """`tree`: the source tree to run from (bench.ab_servers runs two)."""
         self.http, self.grpc = free_port(), free_port()
-        env = {**os.environ, "PYTHONPATH": str(ROOT), "RAGDP_LOG_LEVEL": "warning",
+        env = {**os.environ, "PYTHONPATH": str(tree), "RAGDP_LOG_LEVEL": "warning",
                "RAGDP_HTTP_PORT": str(self.http), "RAGDP_GRPC_PORT": str(self.grpc),
                **(env or {})}
         argv = [a.replace("{http}", str(self.http)).replace("{grpc}", str(self.grpc))
                 for a in argv]
-        self.proc = subprocess.Popen([sys.executable, "-m", *argv], cwd=ROOT, env=env)
+        self.proc = subprocess.Popen([sys.executable, "-m", *argv], cwd=tree, env=env)
         deadline = time.monotonic() + 300
         while time.monotonic() < deadline:
             try:
@@ -103,6 +104,20 @@ class Process:
             self.proc.kill()
 
 
+def default_request(bundle: str) -> tuple:
+    """(policy, served name, window, HTTP body, gRPC message): the bundle's default policy and
+    request on the knowledge base's middle window, seed 0, encoded once."""
+    b = load_bundle(bundle)
+    policy = b.policies[b.manifest.default or next(iter(b.policies))]
+    kb = policy.kb
+    key = kb.keys[len(kb) // 2].reshape(policy.horizons.n_obs_steps, -1)
+    window = np.asarray(kb.embed.unnormalize(key), dtype=np.float32)
+    served = f"{b.manifest.task}-{policy.name}"
+    req = c.ActRequest(observation=window, policy=served, seed=0)
+    return policy, served, window, json.dumps(to_json(req, drop_unset=True)).encode(), \
+        to_message(req)
+
+
 def server(bundles: list[str], backend: str, max_batch: int, max_wait_ms: float) -> Process:
     args = ["service"] + [a for b in bundles for a in ("--bundle", b)]
     return Process(args, {"RAGDP_MAX_BATCH": str(max_batch), "RAGDP_MAX_WAIT_MS": str(max_wait_ms),
@@ -111,19 +126,19 @@ def server(bundles: list[str], backend: str, max_batch: int, max_wait_ms: float)
 
 
 def one_at_a_time(targets: dict[str, tuple[str, str]], body: bytes, msg, n: int,
-                  servers: tuple[str, ...] = ()) -> dict:
+                  servers: tuple[str, ...] = (), warmup: int = 10) -> dict:
     """p50 etc. of /act and gRPC Act per target (name -> (url, grpc target)), one request at
     a time, the targets in turn (rotated each round). For the `servers` (not the echoes, whose
-    timings are canned), also per transport: `_compute` (the server's retrieve + denoise),
-    `_around` (wall minus compute), `_transport` (wall minus the server's total) and `_service`
-    (total minus compute)."""
+    timings are canned), also per transport: `_total` (the server's `timing_ms.total`),
+    `_compute` (its retrieve + denoise), `_around` (wall minus compute), `_transport` (wall
+    minus total) and `_service` (total minus compute)."""
     names = list(targets)
     http = {k: httpx.Client(base_url=targets[k][0], timeout=30) for k in names}
     chans = {k: grpc.insecure_channel(targets[k][1]) for k in names}
     stubs = {k: pb_grpc.PolicyServiceStub(ch) for k, ch in chans.items()}
     rows: dict = {k: {"http": [], "grpc": []} for k in names}      # (wall, total, compute)
     try:
-        for i in range(n + 10):
+        for i in range(n + warmup):
             for k in names[i % len(names):] + names[:i % len(names)]:
                 t = time.perf_counter()
                 r = http[k].post("/act", content=body, headers={"content-type": "application/json"})
@@ -132,7 +147,7 @@ def one_at_a_time(targets: dict[str, tuple[str, str]], body: bytes, msg, n: int,
                 t = time.perf_counter()
                 g = stubs[k].Act(msg, timeout=30)
                 gt = (time.perf_counter() - t) * 1e3
-                if i >= 10:
+                if i >= warmup:
                     tm, gm = r.json()["timing_ms"], g.timing_ms
                     rows[k]["http"].append((dt, tm["total"], tm["retrieve"] + tm["denoise"]))
                     rows[k]["grpc"].append((gt, gm.total, gm.retrieve + gm.denoise))
@@ -146,6 +161,7 @@ def one_at_a_time(targets: dict[str, tuple[str, str]], body: bytes, msg, n: int,
         for tr, rr in rows[k].items():
             out[k][tr] = _stats([w for w, _, _ in rr])
             if k in servers:
+                out[k][f"{tr}_total"] = _stats([t for _, t, _ in rr])
                 out[k][f"{tr}_compute"] = _stats([c for _, _, c in rr])
                 out[k][f"{tr}_around"] = _stats([w - c for w, _, c in rr])
                 out[k][f"{tr}_transport"] = _stats([w - t for w, t, _ in rr])
@@ -225,15 +241,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="client processes for the throughput runs (default: one per 8 clients)")
     ap.add_argument("--out", default="bench/results/serving.json")
     args = ap.parse_args(argv)
-    b = load_bundle(args.bundle)
-    pname = b.manifest.default
-    policy = b.policies[pname]
-    kb = policy.kb
-    key = kb.keys[len(kb) // 2].reshape(policy.horizons.n_obs_steps, -1)
-    window = np.asarray(kb.embed.unnormalize(key), dtype=np.float32)
-    served = f"{b.manifest.task}-{pname}"
-    req = c.ActRequest(observation=window, policy=served, seed=0)
-    body, msg = json.dumps(to_json(req, drop_unset=True)).encode(), to_message(req)
+    policy, served, window, body, msg = default_request(args.bundle)
+    pname = policy.name
     res: dict = {"machine": machine(), "bundle": args.bundle, "policy": served,
                  "request": policy.describe()["defaults"], "backend_setting": args.backend,
                  "clients_share_the_cores": os.cpu_count()}
