@@ -78,6 +78,26 @@ class VEConfig:
     max_steps: int = 1000
 
 
+def karras_ramp(n: int, sigma_hi: float, sigma_lo: float, rho: float) -> torch.Tensor:
+    """n sigmas from sigma_hi to sigma_lo, evenly spaced in sigma^(1/rho) (Karras et al. 2022),
+    then 0, in float64."""
+    ramp = torch.linspace(0, 1, n, dtype=torch.float64) if n > 1 else \
+        torch.zeros(1, dtype=torch.float64)
+    inv_rho = 1.0 / rho
+    sig = (sigma_hi**inv_rho + ramp * (sigma_lo**inv_rho - sigma_hi**inv_rho)) ** rho
+    return torch.cat([sig, sig.new_zeros(1)])
+
+
+def partial_ramp(n: int, sigma_hi: float, sigma_lo: float, rho: float) -> torch.Tensor:
+    """An n-step run that starts part-way down the noise range (SDEdit): n + 1 Karras sigmas
+    from `sigma_hi` to `sigma_lo` whose last is replaced by 0, so that every step moves (a
+    plain n-step ramp would spend its last evaluation at sigma_lo, where the sample no longer
+    changes): n = 1 is sigma_hi -> 0, n = 2 goes through the ramp's midpoint."""
+    ramp = karras_ramp(n + 1, sigma_hi, sigma_lo, rho)[:-2]
+    ramp[0] = sigma_hi                  # exactly the start, not its round trip through rho
+    return torch.cat([ramp, torch.zeros(1, dtype=torch.float64)])
+
+
 def _per_row(v: torch.Tensor, batch: int) -> torch.Tensor:
     """A scalar or per-row step input as the network's (B,) vector."""
     v = v.reshape(-1)
@@ -120,6 +140,26 @@ class VPNoiseModel:
     @property
     def sigma_max(self) -> float:
         return float(self.train_sigmas[-1])
+
+    @property
+    def sigma_min(self) -> float:
+        return float(self.train_sigmas[0])
+
+    PARTIAL_RHO = 7.0
+    """The Karras spacing of partial runs (ragdp-sde / ragdp-warm) on a DDPM model, as
+    k-diffusion and diffusers (use_karras_sigmas) space the sigmas of discrete models."""
+
+    def schedule_from(self, n: int, sigma_hi: float) -> torch.Tensor:
+        """An n-step run from `sigma_hi`, inside the trained range [sigma(t=0), sigma(t=T-1)],
+        on a Karras ramp down to sigma(t=0) whose last point is 0 (`partial_ramp`). The
+        network sees the fractional timesteps of these sigmas (`sigma_to_t`, exact on the
+        trained grid), as k-diffusion evaluates a discrete epsilon model between its steps."""
+        if not 1 <= n <= self.cfg.num_train_steps:
+            raise ValueError(f"num_steps must be in [1, {self.cfg.num_train_steps}], got {n}")
+        if not self.sigma_min < sigma_hi <= self.sigma_max:
+            raise ValueError(f"start_sigma must be in ({self.sigma_min:.4g}, "
+                             f"{self.sigma_max:.4g}], got {sigma_hi}")
+        return partial_ramp(n, sigma_hi, self.sigma_min, self.PARTIAL_RHO)
 
     def timesteps(self, n: int) -> torch.Tensor:
         """The n decreasing timesteps of an n-step run (diffusers' spacing conventions)."""
@@ -224,28 +264,22 @@ class VENoiseModel:
                              f"model, got {n}")
         return self._karras(n)
 
+    @property
+    def sigma_min(self) -> float:
+        return self.cfg.sigma_min
+
     def _karras(self, n: int, sigma_hi: float | None = None) -> torch.Tensor:
         c = self.cfg
-        hi = c.sigma_max if sigma_hi is None else sigma_hi
-        ramp = torch.linspace(0, 1, n, dtype=torch.float64) if n > 1 else \
-            torch.zeros(1, dtype=torch.float64)
-        inv_rho = 1.0 / c.rho
-        sig = (hi**inv_rho + ramp * (c.sigma_min**inv_rho - hi**inv_rho)) ** c.rho
-        return torch.cat([sig, sig.new_zeros(1)])
+        return karras_ramp(n, c.sigma_max if sigma_hi is None else sigma_hi, c.sigma_min, c.rho)
 
     def schedule_from(self, n: int, sigma_hi: float) -> torch.Tensor:
-        """An n-step run that starts part-way down the noise range (SDEdit on a VE model):
-        n + 1 Karras sigmas from `sigma_hi` to sigma_min whose last is replaced by 0, so that
-        every step moves (a plain n-step Karras ramp would spend its last evaluation at
-        sigma_min, where the sample no longer changes: n = 1 is sigma_hi -> 0, n = 2 goes
-        through the ramp's midpoint)."""
+        """An n-step run from `sigma_hi` down (SDEdit on a VE model, `partial_ramp`)."""
         if not 1 <= n <= self.cfg.max_steps:
             raise ValueError(f"num_steps must be in [1, {self.cfg.max_steps}], got {n}")
         if not self.cfg.sigma_min < sigma_hi <= self.cfg.sigma_max:
             raise ValueError(f"start_sigma must be in ({self.cfg.sigma_min}, "
                              f"{self.cfg.sigma_max}], got {sigma_hi}")
-        return torch.cat([self._karras(n + 1, sigma_hi)[:-2],
-                          torch.zeros(1, dtype=torch.float64)])
+        return partial_ramp(n, sigma_hi, self.cfg.sigma_min, self.cfg.rho)
 
     def preconditioning(self, sigma: torch.Tensor) -> tuple[torch.Tensor, ...]:
         sd = self.cfg.sigma_data
@@ -341,7 +375,7 @@ class CTMNoiseModel(VENoiseModel):
         if not 1 <= n <= self.cfg.max_steps:
             raise ValueError(f"num_steps must be in [1, {self.cfg.max_steps}] for this CTM "
                              f"model, got {n}")
-        return torch.cat([self._karras(n + 1)[:-2], torch.zeros(1, dtype=torch.float64)])
+        return partial_ramp(n, self.cfg.sigma_max, self.cfg.sigma_min, self.cfg.rho)
 
     def target_input(self, s: torch.Tensor) -> torch.Tensor:
         """The network's input for the target sigma (sigma_min stands in for 0)."""

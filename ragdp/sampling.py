@@ -13,9 +13,13 @@ every row carries its own seed and, for RAGDP, its own retrieved chunk.
   noise the retrieved chunk to step tau* = floor((1 - r) T) and run the remaining tau* steps.
   r = 0 is the plain sampler, tau* = 0 returns the retrieved chunk. Valid for VP and VE models.
 - `ragdp-ve` (Algorithm 2): start at sigma_max from the retrieved chunk plus sigma_max noise and
-  take n = floor((1 - r) T) coarse steps across the full T-step sigma schedule. VE models only.
+  take n = floor((1 - r) T) coarse steps across the full T-step sigma schedule. Written for VE
+  models; on a DDPM model sigma_max is the last trained timestep's (~2000 for 100 cosine
+  steps), where the chunk is lost in the noise: it is the base sampler on coarse steps.
 
-Beyond the paper (VE models): starts that carry information, for 1-2 network evaluations.
+Beyond the paper: starts that carry information, for 1-2 network evaluations, on EDM and
+DDPM models alike (a DDPM model through its sigma view: sigma_t = sqrt((1 - abar_t) / abar_t),
+fractional timesteps between the trained ones, as k-diffusion wraps a discrete model).
 
 - `ragdp-sde`: SDEdit at the right noise level: the retrieved chunk (or the distance-weighted
   mean of the k nearest, `retrieval_k`) plus `start_sigma` noise, then `num_steps` steps of a
@@ -25,9 +29,9 @@ Beyond the paper (VE models): starts that carry information, for 1-2 network eva
   chunk shifted by the T_a executed steps, its missing last T_a steps taken from the retrieved
   chunk (`ragdp.warm`). A row without a usable previous chunk (first call, reset, a jump in the
   observation) starts like `ragdp-sde`.
-- `ragdp-auto`: adaptive compute over ragdp-warm: a row whose warm start agrees with its
-  retrieved chunk, close to the knowledge base, gets 1 step from start_sigma; any other row
-  `num_steps` steps from a higher sigma (`ragdp.policy.Policy.tier`).
+- `ragdp-auto` (EDM models only): adaptive compute over ragdp-warm: a row whose warm start
+  agrees with its retrieved chunk, close to the knowledge base, gets 1 step from start_sigma;
+  any other row `num_steps` steps from a higher sigma (`ragdp.policy.Policy.tier`).
 """
 
 from __future__ import annotations
@@ -61,17 +65,19 @@ BASE_SAMPLERS: dict[str, SamplerInfo] = {
 }
 RAGDP_SAMPLERS: dict[str, frozenset[str]] = {
     "ragdp-vp": frozenset({"vp", "ve"}),
-    "ragdp-ve": frozenset({"ve"}),
-    "ragdp-sde": frozenset({"ve"}),
-    "ragdp-warm": frozenset({"ve"}),
+    "ragdp-ve": frozenset({"vp", "ve"}),
+    "ragdp-sde": frozenset({"vp", "ve"}),
+    "ragdp-warm": frozenset({"vp", "ve"}),
     "ragdp-auto": frozenset({"ve"}),
 }
 # samplers that start part-way down the noise range: their defaults and their bounds
 PARTIAL_SAMPLERS = ("ragdp-sde", "ragdp-warm", "ragdp-auto")
-# measured on development seeds (docs/results.md): 2 steps from sigma 2 hold the base's
-# success on square_ph and pusht; ragdp-auto's easy rows take 1 step from sigma 0.5
-DEFAULT_START_SIGMA = 2.0
-DEFAULT_PARTIAL_STEPS = 2
+# (num_steps, start_sigma) of ragdp-sde / ragdp-warm per noise-model kind, measured on
+# development seeds, never on the evaluation seeds (docs/results.md): on EDM models 2 steps
+# from sigma 2 hold the base's success on square_ph and pusht
+PARTIAL_DEFAULTS: dict[str, tuple[int, float]] = {"ve": (2, 2.0), "vp": (2, 2.0)}
+DEFAULT_PARTIAL_STEPS, DEFAULT_START_SIGMA = PARTIAL_DEFAULTS["ve"]
+PARTIAL_BASE = "dpmpp"   # the default solver of a partial run (at <= 2 steps it is DDIM)
 AUTO_EASY_SIGMA = 0.5
 AUTO_HARD_STEPS, AUTO_HARD_SIGMA = 2, 2.0    # ragdp-auto's hard rows (num_steps, sigma floor)
 MAX_RETRIEVAL_K = 64
@@ -203,22 +209,25 @@ def make_plan(model: NoiseModel, sampler: str, num_steps: int | None = None,
 def _partial_plan(model: NoiseModel, sampler: str, num_steps: int | None,
                   leap_ratio: float | None, base: str | None, start_sigma: float | None,
                   k: int) -> SamplingPlan:
-    """ragdp-sde / ragdp-warm: `num_steps` steps of a Karras ramp from start_sigma down."""
+    """ragdp-sde / ragdp-warm: `num_steps` steps of a Karras ramp from start_sigma down, on
+    any noise model (a DDPM model through its sigma view, `VPNoiseModel.schedule_from`)."""
     if leap_ratio not in (None, 0, 0.0):
         raise SamplingError(f"{sampler!r} starts at start_sigma, not at a leap ratio")
     auto = sampler == "ragdp-auto"
-    n = (AUTO_HARD_STEPS if auto else DEFAULT_PARTIAL_STEPS) if num_steps is None \
-        else int(num_steps)
-    s = (AUTO_EASY_SIGMA if auto else DEFAULT_START_SIGMA) if start_sigma is None \
+    steps, sigma = PARTIAL_DEFAULTS.get(model.kind, PARTIAL_DEFAULTS["ve"])
+    lo, hi = model.sigma_min, model.sigma_max
+    n = (AUTO_HARD_STEPS if auto else steps) if num_steps is None else int(num_steps)
+    # a default start beyond a model's range (a short linear-beta DDPM) starts at its top
+    s = (AUTO_EASY_SIGMA if auto else min(sigma, hi)) if start_sigma is None \
         else float(start_sigma)
-    hi = model.cfg.sigma_max
-    if not (model.cfg.sigma_min < s <= hi) or math.isnan(s):
-        raise SamplingError(f"start_sigma must be in ({model.cfg.sigma_min}, {hi}], got "
-                            f"{start_sigma}")
-    base = base or model.cfg.default_sampler
-    if base not in BASE_SAMPLERS or "ve" not in BASE_SAMPLERS[base].models:
-        raise SamplingError(f"base sampler {base!r} is not valid for {sampler!r}; valid: "
-                            f"{', '.join(b for b, i in BASE_SAMPLERS.items() if 've' in i.models)}")
+    if not (lo < s <= hi) or math.isnan(s):
+        raise SamplingError(f"start_sigma must be in ({lo:.4g}, {hi:.4g}] for this "
+                            f"{model.kind.upper()} model, got {start_sigma}")
+    base = base or PARTIAL_BASE
+    valid = [b for b, i in BASE_SAMPLERS.items() if model.kind in i.models and b != "ctm"]
+    if base not in valid:
+        raise SamplingError(f"base sampler {base!r} is not valid for {sampler!r} on a "
+                            f"{model.kind.upper()} model; valid: {', '.join(valid)}")
     if auto:
         easy = _partial_plan(model, "ragdp-warm", 1, None, base, s, k)
         hard = _partial_plan(model, "ragdp-warm", n, None, base,

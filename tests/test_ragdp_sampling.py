@@ -68,6 +68,18 @@ def test_ragdp_ve_with_zero_chunk_and_all_steps_equals_plain_ve_sampler():
         assert torch.equal(rag.x, plain.x), base
 
 
+def test_ragdp_ve_on_a_ddpm_model_is_its_sampler_on_coarse_steps():
+    """On a DDPM model sigma_max (the last timestep's, ~2000) drowns the chunk: a zero chunk at
+    r = 0 is the plain sampler (its prior is N(0, 1 + sigma_max^2) in these coordinates)."""
+    for base in ("ddim", "dpmpp"):
+        plain = run(VP, base, num_steps=20)
+        rag = run(VP, "ragdp-ve", chunks(0.0), num_steps=20, leap_ratio=0.0, base=base)
+        torch.testing.assert_close(rag.x, plain.x, rtol=0, atol=1e-5)
+    plan = make_plan(VP, "ragdp-ve", num_steps=100, leap_ratio=0.9)
+    assert plan.expected_nfe == 10 and plan.base == "ddpm"
+    assert torch.equal(plan.sigmas, VP.schedule(100)[::10])
+
+
 @pytest.mark.parametrize("r,nfe", [(0.75, 10), (0.875, 5), (0.95, 2), (0.99, 0)])
 def test_ragdp_ve_takes_coarse_steps_over_the_full_range(r, nfe):
     plan = make_plan(VE, "ragdp-ve", num_steps=40, leap_ratio=r)
@@ -88,7 +100,7 @@ def test_heun_base_counts_two_evaluations_per_step_but_the_last():
 
 @pytest.mark.parametrize("model,kw,match", [
     (VP, dict(sampler="heun"), "not valid for a VP model"),
-    (VP, dict(sampler="ragdp-ve"), "not valid for a VP model"),
+    (VP, dict(sampler="ragdp-auto"), "not valid for a VP model"),
     (VE, dict(sampler="ddpm"), "not valid for a VE model"),
     (VP, dict(sampler="nope"), "unknown sampler 'nope'"),
     (VP, dict(sampler="ddpm", num_steps=101), r"num_steps must be in \[1, 100\]"),

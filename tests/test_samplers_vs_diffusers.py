@@ -103,3 +103,49 @@ def test_edm_dpmpp_matches_diffusers(steps):
         traj.append(x)
     ref = torch.stack(traj)
     torch.testing.assert_close(_ours(model, net, "dpmpp", steps, 5), ref, rtol=1e-4, atol=2e-5)
+
+
+def vp_sample_net(gmm: GaussianMixture, model: VPNoiseModel):
+    """The exact sample-prediction (x0) network of a VP model for this target."""
+    eps_net = vp_epsilon_net(gmm, model)
+
+    def net(x_vp, t, cond=None):
+        sigma = model.train_sigmas.log()
+        tt = torch.as_tensor(t).double().reshape(-1)[0]
+        lo = int(tt.floor().clamp(0, model.cfg.num_train_steps - 1))
+        hi = min(lo + 1, model.cfg.num_train_steps - 1)
+        s = ((1 - (tt - lo)) * sigma[lo] + (tt - lo) * sigma[hi]).exp()
+        x = x_vp.double() * torch.sqrt(1 + s**2)
+        return (x - s * eps_net(x_vp, t).double()).to(x_vp.dtype)
+    return net
+
+
+# ragdp-sde / ragdp-warm on a DDPM model: SDEdit from a chunk at start_sigma on a Karras ramp
+# whose network inputs are fractional timesteps, which is what diffusers' EulerDiscreteScheduler
+# does with custom sigmas (img2img's add_noise = chunk + sigma * noise, x / sqrt(1 + sigma^2)
+# into the network, log-sigma interpolated timesteps).
+@pytest.mark.parametrize("prediction", ["epsilon", "sample"])
+@pytest.mark.parametrize("steps,start_sigma", [(1, 0.5), (2, 2.0), (4, 2.0), (3, 0.9)])
+def test_vp_partial_start_matches_diffusers_euler(prediction, steps, start_sigma):
+    from diffusers import EulerDiscreteScheduler
+    model = VPNoiseModel(VPConfig(clip_sample=False, prediction_type=prediction))
+    net = (vp_epsilon_net if prediction == "epsilon" else vp_sample_net)(GMM, model)
+    chunk = GMM.mu[1][None].double() + 0.05
+    plan = make_plan(model, "ragdp-sde", steps, start_sigma=start_sigma, base="ddim")
+    assert plan.expected_nfe == steps and float(plan.sigmas[0]) == start_sigma
+    traj = []
+    run_plan(plan, model, model.denoiser(net, torch.zeros(1, 1)),
+             RowNoise([6], SHAPE, dtype=torch.float64), retrieved=chunk,
+             callback=lambda i, x: traj.append(x.double()))
+    sched = EulerDiscreteScheduler(num_train_timesteps=100, beta_schedule="squaredcos_cap_v2",
+                                   prediction_type=prediction)
+    sched.set_timesteps(sigmas=plan.sigmas.tolist())
+    g = torch.Generator().manual_seed(6)
+    x = chunk + torch.randn((1, *SHAPE), generator=g, dtype=torch.float64) * float(
+        sched.sigmas[0])
+    ref = []
+    for t in sched.timesteps:
+        out = net(sched.scale_model_input(x, t), torch.tensor([float(t)]))
+        x = sched.step(out, t, x).prev_sample
+        ref.append(x)
+    torch.testing.assert_close(torch.stack(traj), torch.stack(ref), rtol=1e-4, atol=2e-5)

@@ -13,8 +13,8 @@ from test_service_support import flat, running, windows
 
 from proto import contract as c
 from ragdp.bundle import load_bundle
-from ragdp.noise import VENoiseModel
-from ragdp.sampling import SamplingError, make_plan
+from ragdp.noise import VENoiseModel, VPConfig, VPNoiseModel
+from ragdp.sampling import PARTIAL_DEFAULTS, RowNoise, SamplingError, make_plan, run_plan
 from ragdp.warm import Previous, guess
 from ragdp_client import GrpcTransport, HttpTransport
 from service.sessions import SessionStore
@@ -22,14 +22,25 @@ from service.sessions import SessionStore
 EDM = "square_ph-edm"
 
 
-@pytest.fixture(scope="module")
-def edm(tiny_bundle):
-    return load_bundle(tiny_bundle).policies["edm"]
+@pytest.fixture(scope="module", params=["edm", "ddpm"])
+def edm(tiny_bundle, request):
+    """Each policy of the tiny bundle: the partial starts run on EDM and DDPM models alike."""
+    return load_bundle(tiny_bundle).policies[request.param]
 
 
 @pytest.fixture(scope="module")
 def wins(square_demos):
     return [flat(w) for w in windows(square_demos, 6)]
+
+
+def _lowest(policy) -> float:
+    """A start sigma just above the model's lowest (EDM 0.002, DDPM 100-step cosine 0.025)."""
+    return policy.noise_model.sigma_min * 1.05
+
+
+def _tolerance(policy) -> float:
+    """How far one step from `_lowest` may move an (untrained) network's start: its noise."""
+    return max(2e-2, 6 * _lowest(policy))
 
 
 def test_the_partial_schedule_moves_at_every_step():
@@ -53,12 +64,79 @@ def test_the_partial_schedule_moves_at_every_step():
         make_plan(model, "dpmpp", 4, start_sigma=1.0)
 
 
+def test_the_partial_schedule_of_a_ddpm_model_stays_in_its_trained_range():
+    model = VPNoiseModel()                       # 100 cosine steps: sigma 0.025 .. 2029
+    lo, hi = model.sigma_min, model.sigma_max
+    assert lo == pytest.approx(float(model.train_sigmas[0])) and hi > 2000
+    for n, s in ((1, 0.5), (2, 2.0), (4, 2.0), (10, hi)):
+        sig = model.schedule_from(n, s)
+        assert len(sig) == n + 1 and sig[0] == s and sig[-1] == 0 and (sig[:-1] > sig[1:]).all()
+        assert (sig[:-1] > lo).all()
+        t = model.sigma_to_t(sig[:-1])          # fractional timesteps, inside [0, T - 1]
+        assert ((t >= 0) & (t <= 99)).all() and (t[:-1] > t[1:]).all()
+    # on the trained grid the timestep is the trained one, between two it is in between
+    assert float(model.sigma_to_t(model.train_sigmas[70])) == pytest.approx(70, abs=1e-9)
+    mid = (model.train_sigmas[70] * model.train_sigmas[71]).sqrt()
+    assert float(model.sigma_to_t(mid)) == pytest.approx(70.5, abs=1e-9)
+    for bad in (lo, lo / 2, hi * 1.01):
+        with pytest.raises(SamplingError, match="start_sigma must be in"):
+            make_plan(model, "ragdp-sde", 1, start_sigma=bad)
+    for sampler in ("ragdp-sde", "ragdp-warm"):
+        plan = make_plan(model, sampler)
+        assert (plan.num_steps, plan.start_sigma, plan.base) == (*PARTIAL_DEFAULTS["vp"],
+                                                                 "dpmpp")
+        assert plan.warm == (sampler == "ragdp-warm") and plan.expected_nfe == plan.num_steps
+        with pytest.raises(SamplingError, match="valid: ddpm, ddim, dpmpp"):
+            make_plan(model, sampler, 2, base="heun")
+    # a short linear-beta model tops out below the default start: its default starts at the top
+    short = VPNoiseModel(VPConfig(beta_schedule="linear"))
+    assert short.sigma_max < PARTIAL_DEFAULTS["vp"][1]
+    assert make_plan(short, "ragdp-sde").start_sigma == short.sigma_max
+    with pytest.raises(SamplingError, match="not valid for a VP model"):
+        make_plan(model, "ragdp-auto")
+
+
+@pytest.mark.parametrize("prediction", ["epsilon", "sample"])
+@pytest.mark.parametrize("steps", [1, 2])
+def test_one_gaussian_partial_start_is_the_closed_form_posterior_mean(prediction, steps):
+    """Data N(mu, s^2 I), whose exact denoiser is mu + s^2 / (s^2 + sigma^2) (x - mu): ragdp-sde
+    on a DDPM model (epsilon or sample prediction, fractional timesteps) from a chunk returns,
+    in 1 step, the posterior mean of the noised chunk, and in 2 DDIM steps the Euler chain on
+    that denoiser over the plan's sigmas."""
+    import torch
+    from gmm import GaussianMixture, vp_epsilon_net
+    mu, sd, shape = 0.3, 0.2, (16, 2)
+    g1 = GaussianMixture([1.0], torch.full((1, *shape), mu), [sd])
+    model = VPNoiseModel(VPConfig(clip_sample=False, prediction_type=prediction))
+    eps_net = vp_epsilon_net(g1, model)
+    if prediction == "epsilon":
+        net = eps_net
+    else:
+        def net(x_vp, t, cond=None):
+            s = (model.train_sigmas.log()[int(t.floor())] * (1 - (t - t.floor())) +
+                 model.train_sigmas.log()[min(int(t.floor()) + 1, 99)] * (t - t.floor())).exp()
+            return x_vp * torch.sqrt(1 + s**2) - s * eps_net(x_vp, t)
+    chunk = torch.full((1, *shape), -0.1, dtype=torch.float64)
+    plan = make_plan(model, "ragdp-sde", steps, start_sigma=1.5, base="ddim")
+    out = run_plan(plan, model, model.denoiser(net, torch.zeros(1, 1)),
+                   RowNoise([3], shape, dtype=torch.float64), retrieved=chunk).x
+    eps = torch.randn(shape, generator=torch.Generator().manual_seed(3), dtype=torch.float64)
+    x = chunk + 1.5 * eps
+    sig = plan.sigmas.tolist()
+    for a, b in zip(sig[:-1], sig[1:]):         # Euler (= DDIM) on the exact denoiser
+        d = mu + sd**2 / (sd**2 + a**2) * (x - mu)
+        x = x + (x - d) / a * (b - a)
+    if steps == 1:                              # one step is the posterior mean itself
+        torch.testing.assert_close(x, mu + sd**2 / (sd**2 + 1.5**2) * (chunk + 1.5 * eps - mu))
+    torch.testing.assert_close(out, x, rtol=1e-5, atol=1e-6)
+
+
 def test_sde_from_sigma_max_with_a_zero_chunk_is_sampling_from_the_prior(edm, wins):
     """SDEdit of a zero chunk from sigma_max is the plain solver from pure noise on the same
     sigmas."""
     import dataclasses
     obs = np.stack(wins[:3])
-    sde_plan = edm.plan("ragdp-sde", 5, start_sigma=edm.noise_model.cfg.sigma_max)
+    sde_plan = edm.plan("ragdp-sde", 5, start_sigma=edm.noise_model.sigma_max)
     values = edm.kb.values
     try:
         edm.kb.values = np.zeros_like(values)
@@ -67,14 +145,16 @@ def test_sde_from_sigma_max_with_a_zero_chunk_is_sampling_from_the_prior(edm, wi
         edm.kb.values = values
     prior = dataclasses.replace(edm.plan("dpmpp", 5), sigmas=sde_plan.sigmas)
     plain = edm.act(obs, prior, [1, 2, 3])
-    np.testing.assert_allclose(sde.chunks, plain.chunks, atol=1e-6)
+    # (on a DDPM model the prior is N(0, 1 + sigma_max^2): 1 + 2e-7 times sigma_max's noise)
+    np.testing.assert_allclose(sde.chunks, plain.chunks, atol=1e-5)
 
 
 def test_almost_no_start_noise_returns_the_start_chunk(edm, wins):
     obs = np.stack(wins[:2])
-    r = edm.act(obs, edm.plan("ragdp-sde", 1, start_sigma=0.0021), [4, 5])
+    r = edm.act(obs, edm.plan("ragdp-sde", 1, start_sigma=_lowest(edm)), [4, 5])
     retrieved = edm.kb.retrieve(edm.quat.apply(obs) if edm.quat else obs).chunks[:, 0]
-    np.testing.assert_allclose(r.chunks, edm.action_norm.unnormalize(retrieved), atol=2e-2)
+    np.testing.assert_allclose(r.chunks, edm.action_norm.unnormalize(retrieved),
+                               atol=_tolerance(edm))
 
 
 def test_top_k_blends_the_nearest_chunks_by_distance(edm, wins):
@@ -108,10 +188,10 @@ def test_warm_start_shifts_the_previous_chunk_and_fills_from_retrieval(edm, wins
     np.testing.assert_allclose(both.chunks[1], alone1.chunks[0], atol=1e-5)
     assert not np.allclose(both.chunks[0], edm.act(nxt[:1], plan, [9]).chunks[0], atol=1e-4)
     # with almost no noise the warm start returns the shifted previous chunk
-    low = edm.plan("ragdp-warm", 1, start_sigma=0.0021)
+    low = edm.plan("ragdp-warm", 1, start_sigma=_lowest(edm))
     r = edm.act(nxt[:1], low, [9], previous=[first.previous[0]])
     np.testing.assert_allclose(r.chunks[0][:8], edm.action_norm.unnormalize(
-        first.previous[0].chunk[8:]), atol=2e-2)
+        first.previous[0].chunk[8:]), atol=_tolerance(edm))
 
 
 def test_a_jump_in_the_observation_is_a_new_episode(edm, wins):
@@ -192,10 +272,11 @@ def test_a_grpc_stream_is_a_session_and_act_takes_one(tiny_bundle, wins):
             t.close()
 
 
-def test_auto_gives_familiar_rows_one_step_and_the_others_more(edm):
+def test_auto_gives_familiar_rows_one_step_and_the_others_more(tiny_bundle):
     """ragdp-auto: a row whose warm start agrees with its retrieved chunk, at a knowledge-base
     window, takes the 1-step tier; a row without a previous chunk the costlier one; each row
-    equals its tier's plan run alone."""
+    equals its tier's plan run alone (EDM models only)."""
+    edm = load_bundle(tiny_bundle).policies["edm"]
     kb = edm.kb
     raw = kb.embed.unnormalize(kb.keys[[10, 40]].reshape(2, edm.horizons.n_obs_steps, -1))
     obs = np.asarray(raw, np.float32)
