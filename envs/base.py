@@ -7,6 +7,7 @@ state through the env and return one action per control step.
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
@@ -40,10 +41,53 @@ class TaskSpec:
     control_freq: int                      # Hz
     action_normalization: str = "identity"  # "identity" (delta actions in [-1,1]) or "minmax"
     env_kwargs: dict[str, Any] = field(default_factory=dict, hash=False, compare=False)
+    # LeRobot's feature names for this task's observations: feature -> the task's keys
+    # concatenated into it, in LeRobot's conditioning order (observation.state first). The one
+    # statement of the mapping: envs.to_lerobot names a dataset's columns by it, ragdp.convert
+    # checks a converted policy against it, client.rollout and envs.evaluate feed a policy
+    # that observes LeRobot's features by it (`observation_index`).
+    lerobot_features: Mapping[str, tuple[str, ...]] = field(default_factory=dict, hash=False,
+                                                            compare=False)
 
     @property
     def obs_dim(self) -> int:
         return sum(self.obs_dims[k] for k in self.obs_keys)
+
+    def feature_dims(self) -> dict[str, int]:
+        """Every name a policy's observation key may have for this task, with its size: the
+        task's own keys and its LeRobot features."""
+        return {**{k: self.obs_dims[k] for k in self.obs_keys},
+                **{f: sum(self.obs_dims[k] for k in keys)
+                   for f, keys in self.lerobot_features.items()}}
+
+    def observation_index(self, keys: Sequence[str], dims: Mapping[str, int]) -> np.ndarray | None:
+        """Where a policy observing `keys` (of sizes `dims`, in its flat order) finds its values
+        in this task's flat observation: None when they are the task's own keys in its order
+        (nothing to rearrange), else the index array `flat[..., index]` that gives the policy's
+        flat observation. A ValueError that says what differs when the policy's keys are
+        neither the task's keys nor its LeRobot features, or do not cover the task's
+        observation exactly once."""
+        keys = list(keys)
+        known = self.feature_dims()
+        wrong = {k: int(dims[k]) for k in keys if k in known and int(dims[k]) != known[k]}
+        unknown = [k for k in keys if k not in known]
+        if keys == list(self.obs_keys) and not wrong:
+            return None
+        parts = [self.lerobot_features.get(k, (k,)) for k in keys]
+        covered = [t for p in parts for t in p]
+        if unknown or wrong or sorted(covered) != sorted(self.obs_keys):
+            lerobot = {f: list(t) for f, t in self.lerobot_features.items()}
+            why = (f"unknown to the task: {unknown}" if unknown else
+                   f"sizes differ: {wrong}, the task's {dict((k, known[k]) for k in wrong)}"
+                   if wrong else f"they cover {covered}, not each of {list(self.obs_keys)} once")
+            raise ValueError(
+                f"observes {keys} {dict(dims)}, but task {self.name!r} provides "
+                f"{list(self.obs_keys)} {self.obs_dims}"
+                + (f" (as LeRobot features {lerobot})" if lerobot else "") + f": {why}")
+        offsets = np.cumsum([0, *(self.obs_dims[k] for k in self.obs_keys)])
+        where = {k: np.arange(offsets[i], offsets[i + 1]) for i, k in enumerate(self.obs_keys)}
+        index = np.concatenate([where[t] for t in covered])
+        return None if np.array_equal(index, np.arange(self.obs_dim)) else index
 
     def flatten_obs(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         """Concatenate an observation dict into the flat vector in `obs_keys` order."""

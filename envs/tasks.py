@@ -16,6 +16,10 @@ import numpy as np
 from envs.base import Expert, TaskEnv, TaskSpec
 
 _ROBOT_DIMS = {"robot0_eef_pos": 3, "robot0_eef_quat": 4, "robot0_gripper_qpos": 2}
+# LeRobot's names: the robot's own state is observation.state, what it observes of the world
+# observation.environment_state (LeRobot's Push-T keypoint datasets: agent position and the
+# T's keypoints); LeRobot conditions on state first.
+LEROBOT_STATE, LEROBOT_ENV = "observation.state", "observation.environment_state"
 _ROBOSUITE_KWARGS: dict[str, Any] = dict(
     robots="Panda", control_freq=20, reward_shaping=False, ignore_done=True,
     has_renderer=False, has_offscreen_renderer=False, use_camera_obs=False,
@@ -27,7 +31,8 @@ def _robosuite_spec(name: str, env_name: str, object_dim: int, horizon: int) -> 
         name=name, env_name=env_name, env_type=1,
         obs_keys=("object", *_ROBOT_DIMS), obs_dims={"object": object_dim, **_ROBOT_DIMS},
         action_dim=7, horizon=horizon, control_freq=20, action_normalization="identity",
-        env_kwargs=dict(_ROBOSUITE_KWARGS))
+        env_kwargs=dict(_ROBOSUITE_KWARGS),
+        lerobot_features={LEROBOT_STATE: tuple(_ROBOT_DIMS), LEROBOT_ENV: ("object",)})
 
 
 TASKS: Mapping[str, TaskSpec] = MappingProxyType({
@@ -39,7 +44,8 @@ TASKS: Mapping[str, TaskSpec] = MappingProxyType({
         obs_keys=("agent_pos", "environment_state"),
         obs_dims={"agent_pos": 2, "environment_state": 16},
         action_dim=2, horizon=300, control_freq=10, action_normalization="minmax",
-        env_kwargs={"obs_type": "environment_state_agent_pos"}),
+        env_kwargs={"obs_type": "environment_state_agent_pos"},
+        lerobot_features={LEROBOT_STATE: ("agent_pos",), LEROBOT_ENV: ("environment_state",)}),
 })
 
 # task name -> (module, class) of its env and expert; imported only when asked for.

@@ -26,6 +26,7 @@ from .errors import ConfigError
 
 VERSIONS = ("v2.0", "v2.1", "v3.0")
 INFO = Path("meta") / "info.json"
+SOURCE = Path("meta") / "ragdp_source.json"     # python -m envs.to_lerobot: the ragdp task
 ACTION = "action"
 _NON_STATE_DTYPES = ("video", "image", "string")
 
@@ -78,6 +79,18 @@ class LeRobotDataset:
         self.fps = self.info.get("fps")
 
     # -- metadata -------------------------------------------------------------------------------
+    def source_task(self) -> str | None:
+        """The ragdp task whose demonstrations the dataset holds: meta/ragdp_source.json's
+        "task", written by `python -m envs.to_lerobot`; None for other datasets."""
+        path = self.root / SOURCE
+        if not path.is_file():
+            return None
+        try:
+            task = json.loads(path.read_text()).get("task")
+        except (json.JSONDecodeError, UnicodeDecodeError, AttributeError):
+            raise LeRobotDatasetError(f"{path}: not a JSON object") from None
+        return task if isinstance(task, str) and task else None
+
     def dim(self, key: str) -> int:
         ft = self._feature(key)
         return int(np.prod(ft.get("shape") or [1]))

@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # A separate venv with LeRobot 0.4.4, used only to write the parity fixtures under
-# tests/fixtures/lerobot/ (scripts/lerobot_fixtures.py). CI and the project's .venv never
-# install LeRobot: the committed fixtures are all the tests need.
+# tests/fixtures/lerobot/ (scripts/lerobot_fixtures.py) and for the LeRobot walk-through
+# (scripts/lerobot_pusht.py: train, roll out with LeRobot's own loop). CI and the project's
+# .venv never install LeRobot: the committed fixtures are all the tests need.
 #
 # LeRobot 0.4.4 pins torch < 2.11 and needs torchvision; the registry's torchvision wheels do
 # not load beside the project's CPU torch 2.13.0, so this venv takes torch 2.14.1 with its
@@ -24,6 +25,11 @@ PIP="$VENV/bin/pip"
 "$PIP" install 'diffusers<0.36' einops draccus==0.10.0 datasets accelerate imageio pyserial \
     deepdiff av pynput termcolor jsonlines gymnasium opencv-python-headless \
     safetensors numpy pyarrow h5py
+# The Push-T simulator, so LeRobot's own select_action loop runs on ragdp's env wrapper
+# (envs/pusht_env.py, on PYTHONPATH) with the same seeds as client.rollout
+# (scripts/lerobot_pusht.py). gym-pusht asks for opencv-python; the headless build above does.
+"$PIP" install --no-deps gym-pusht==0.1.8
+"$PIP" install 'pymunk>=6.6,<7' 'shapely>=2' 'pygame>=2.5.2,<2.7'
 "$PIP" install -q --no-deps --target "$VENV/lerobot-0.3.3" lerobot==0.3.3
-"$VENV/bin/python" -c "import torch, torchvision, lerobot; print('torch', torch.__version__, \
-'torchvision', torchvision.__version__, 'lerobot ok')"
+"$VENV/bin/python" -c "import torch, torchvision, lerobot, gym_pusht; print('torch', \
+torch.__version__, 'torchvision', torchvision.__version__, 'lerobot and gym-pusht ok')"

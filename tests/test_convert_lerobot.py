@@ -22,7 +22,7 @@ from safetensors.torch import load_file, save_file
 
 from ragdp.bundle import load_bundle
 from ragdp.convert import ConversionError, convert
-from ragdp.sampling import make_plan, run_plan
+from ragdp.sampling import PARTIAL_DEFAULTS, make_plan, run_plan
 
 ROOT = Path(__file__).resolve().parents[1]
 FIXTURES = Path(__file__).parent / "fixtures" / "lerobot"
@@ -71,9 +71,16 @@ def assert_actions_close(p, got: np.ndarray, want: np.ndarray) -> None:
     assert (err <= tol).all(), f"max error {err.max():.3g} (tolerance {tol.min():.3g}..)"
 
 
+def lerobot_plan(p):
+    """The plan of the checkpoint's own scheduler (the noise model's sampler and steps; the
+    bundle's default request is ragdp-warm where it has a knowledge base)."""
+    cfg = p.noise_model.cfg
+    return p.plan(cfg.default_sampler, cfg.default_steps)
+
+
 def run_like_lerobot(p, ref, meta) -> torch.Tensor:
-    """ragdp's run of the policy's default sampler, from LeRobot's conditioning and noise."""
-    plan = make_plan(p.noise_model, p.spec.defaults.sampler, p.spec.defaults.num_steps)
+    """ragdp's run of the checkpoint's own scheduler, from LeRobot's conditioning and noise."""
+    plan = lerobot_plan(p)
     cond = ref["run.global_cond"]
     noise = SharedGeneratorNoise(meta["run_seed"], (len(cond), p.horizons.horizon, p.action_dim))
     with torch.inference_mode():
@@ -108,8 +115,8 @@ def test_full_sampling_run_matches_lerobot(bundles, name):
     normalised chunk, the un-normalised chunk and the executed slice are LeRobot's."""
     ref, meta = reference(name)
     p = policy(bundles, name)
-    assert p.spec.defaults.sampler == meta["scheduler"].lower()
-    assert p.spec.defaults.num_steps == meta["num_inference_steps"]
+    assert p.noise_model.cfg.default_sampler == meta["scheduler"].lower()
+    assert p.noise_model.cfg.default_steps == meta["num_inference_steps"]
     x = run_like_lerobot(p, ref, meta)
     torch.testing.assert_close(x, ref["run.chunk_normalized"], rtol=0, atol=1e-4)
     chunk = p.action_norm.unnormalize(x.numpy())
@@ -126,7 +133,7 @@ def test_policy_act_executes_lerobots_actions(bundles, name):
     p = policy(bundles, name)
     frames, executed = ref["episode.frames"].numpy(), ref["episode.actions"].numpy()
     To, Ta = p.horizons.n_obs_steps, p.horizons.n_action_steps
-    plan = p.plan()
+    plan = lerobot_plan(p)
     for c, seed in enumerate(meta["episode_seeds"]):
         start = c * Ta
         window = frames[[max(j, 0) for j in range(start - To + 1, start + 1)]]
@@ -152,7 +159,7 @@ def test_ddim_with_clipping_steps_with_the_clipped_epsilon(bundles):
 
 def test_converted_bundle_serves_every_vp_sampler_and_retrieval(bundles):
     p = policy(bundles, "pusht_ddpm")
-    assert p.samplers == ["ddpm", "ddim", "dpmpp", "ragdp-vp"]
+    assert {"ddpm", "ddim", "dpmpp", "ragdp-vp", "ragdp-warm"} <= set(p.samplers)
     ref, _ = reference("pusht_ddpm")
     window = ref["episode.frames"].numpy()[:2][None]
     for sampler, steps, leap in [("ddpm", 10, None), ("ddim", 10, None), ("dpmpp", 5, None),
@@ -161,6 +168,64 @@ def test_converted_bundle_serves_every_vp_sampler_and_retrieval(bundles):
         assert r.actions.shape == (1, 8, 2) and np.isfinite(r.actions).all()
         assert r.nfe == (5 if sampler == "ragdp-vp" else steps)
     assert r.retrieval    # ragdp-vp started from a retrieved chunk
+
+
+def test_default_request_is_ragdp_warm_with_a_knowledge_base(bundles):
+    """With a knowledge base the default request is ragdp-warm at the VP defaults of this
+    code (PARTIAL_DEFAULTS["vp"]), the leap samplers a leap ratio of 0.9 (10 of LeRobot's 100
+    steps, not all 100); without one, the checkpoint's own scheduler, and the provenance says
+    why."""
+    p = policy(bundles, "pusht_ddpm")
+    steps, sigma = PARTIAL_DEFAULTS["vp"]
+    d = p.spec.defaults
+    assert (d.sampler, d.num_steps, d.start_sigma) == ("ragdp-warm", steps,
+                                                       min(sigma, p.noise_model.sigma_max))
+    assert p.plan().expected_nfe == steps and p.plan().warm
+    assert p.plan("ragdp-vp").expected_nfe == 10 and p.plan("ragdp-ve").expected_nfe == 10
+    assert "PARTIAL_DEFAULTS" in p.spec.provenance["default_request"]
+    ref, _ = reference("pusht_ddpm")
+    window = ref["episode.frames"].numpy()[:2][None]
+    r = p.act(window, p.plan(), [0])
+    assert r.nfe == steps and r.retrieval and np.isfinite(r.actions).all()
+    plain = policy(bundles, "eps_cos_ddim")
+    assert (plain.spec.defaults.sampler, plain.spec.defaults.num_steps) == ("ddim", 10)
+    assert "without a knowledge base" in plain.spec.provenance["default_request"]
+
+
+def test_cli_says_what_the_default_request_is_and_why(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "ragdp.convert", "lerobot", "--checkpoint",
+                           str(FIXTURES / "eps_cos_ddim" / "checkpoint"), "--out",
+                           str(tmp_path / "b")], check=False, capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert "default request: ddim at 10 steps" in proc.stderr
+    assert "convert with --data" in proc.stderr
+    # a task outside ragdp's registry converts, with a note that client.rollout won't find it
+    assert "'checkpoint', which is none of ragdp's tasks" in proc.stderr
+    assert json.loads(proc.stderr.strip().splitlines()[-1])["default_nfe"] == 10
+
+
+def test_a_registered_task_checks_the_features_and_records_the_mapping(tmp_path):
+    """--task pusht: the policy's observation.state / observation.environment_state are
+    Push-T's agent_pos / environment_state (envs.tasks' one mapping); --task square_ph, whose
+    features are 9 + 14 values, is refused before anything is written."""
+    ckpt = FIXTURES / "pusht_ddpm" / "checkpoint"
+    p = load_bundle(convert(ckpt, tmp_path / "b", task="pusht")).policies["diffusion"]
+    assert p.task == "pusht"
+    assert p.spec.provenance["task_features"] == {
+        "observation.state": ["agent_pos"], "observation.environment_state": ["environment_state"]}
+    with pytest.raises(ConversionError, match="task 'square_ph' provides"):
+        convert(ckpt, tmp_path / "c", task="square_ph")
+    assert not (tmp_path / "c").exists()
+
+
+def test_an_unnormalised_environment_state_is_noted(bundles):
+    """LeRobot's default mapping leaves ENV features raw (sample_linear_ddpm keeps it): the
+    bundle serves them raw too, and says so."""
+    notes = policy(bundles, "sample_linear_ddpm").spec.provenance["notes"]
+    assert any(n.startswith("observation.environment_state is not normalised") for n in notes)
+    assert not any("is not normalised" in n
+                   for n in policy(bundles, "eps_cos_ddim").spec.provenance["notes"])
 
 
 def test_cli_converts_and_loads(tmp_path):
@@ -230,8 +295,13 @@ def test_missing_statistics_are_refused_unless_the_dataset_gives_them(tmp_path):
     ckpt = _copy(tmp_path, "pusht_ddpm")
     for f in ckpt.glob("policy_*processor*"):
         f.unlink()
-    with pytest.raises(ConversionError, match="pass --data"):
+    with pytest.raises(ConversionError, match="pass --data") as e:
         convert(ckpt, tmp_path / "out")
+    # the message names what lerobot-train writes and save_pretrained alone does not
+    for name in ("policy_preprocessor.json", "policy_postprocessor.json",
+                 "policy_preprocessor_step_*_normalizer_processor.safetensors",
+                 "make_diffusion_pre_post_processors"):
+        assert name in str(e.value)
     # the dataset's meta/stats.json are the statistics LeRobot's processors were made from
     with_stats = convert(ckpt, tmp_path / "out", data=DATASET)
     ref, _ = reference("pusht_ddpm")

@@ -3,6 +3,12 @@
     python -m ragdp.convert lerobot --checkpoint DIR --out BUNDLE [--data DATASET_DIR]
         [--filter SPLIT] [--task NAME] [--name diffusion] [--index Flat]
 
+The bundle's default request is ragdp-warm at ragdp.sampling.PARTIAL_DEFAULTS["vp"] (2 network
+evaluations) when DATASET_DIR gives it a knowledge base, else the checkpoint's own scheduler
+(the ragdp samplers need a knowledge base); the command says which and why. With --task naming
+one of ragdp's tasks (or a dataset written by python -m envs.to_lerobot, whose task is the
+default) the policy's features are checked against the task's (TaskSpec.lerobot_features).
+
 DIR is the directory LeRobot's save_pretrained wrote (config.json, model.safetensors and its
 policy_preprocessor / policy_postprocessor files), of a state or an image (ResNet-18) policy;
 DATASET_DIR a LeRobotDataset directory (v2.x or v3.0) whose state features become the bundle's
@@ -20,7 +26,7 @@ import sys
 
 from ..bundle import load_bundle
 from ..errors import cli
-from .lerobot import convert
+from .lerobot import convert, registry_tasks
 
 
 @cli("python -m ragdp.convert")
@@ -41,11 +47,24 @@ def main(argv: list[str] | None = None) -> None:
     out = convert(args.checkpoint, args.out, data=args.data, task=args.task, name=args.name,
                   filter=args.filter, index=args.index, search_params=args.search_params)
     policy = load_bundle(out).policies[args.name]      # the written bundle loads and verifies
-    for note in policy.spec.provenance.get("notes", []):
+    prov = policy.spec.provenance
+    for note in prov.get("notes", []):
         print(f"python -m ragdp.convert: note: {note}", file=sys.stderr)
-    print(json.dumps({"bundle": str(out), "policy": policy.name, "samplers": policy.samplers,
-                      "default_sampler": policy.spec.defaults.sampler,
-                      "num_steps": policy.spec.defaults.num_steps,
+    tasks = registry_tasks()
+    if tasks is not None and policy.task not in tasks:
+        print(f"python -m ragdp.convert: note: the bundle's task is {policy.task!r}, which is "
+              f"none of ragdp's tasks ({', '.join(tasks)}): client.rollout --task NAME looks "
+              "policies up by task; pass --task NAME to convert for one", file=sys.stderr)
+    print(f"python -m ragdp.convert: default request: {prov.get('default_request')}",
+          file=sys.stderr)
+    d = policy.spec.defaults
+    print(json.dumps({"bundle": str(out), "task": policy.task, "policy": policy.name,
+                      "samplers": policy.samplers,
+                      "default_sampler": d.sampler, "num_steps": d.num_steps,
+                      "start_sigma": d.start_sigma, "leap_ratio": d.leap_ratio,
+                      "default_nfe": policy.plan().expected_nfe,
+                      **({"task_features": prov["task_features"]}
+                         if "task_features" in prov else {}),
                       "observation_dims": dict(policy.observation.dims),
                       "image_shapes": {k: list(s.shape) for k, s in policy.images.items()},
                       "action_dim": policy.action_dim,

@@ -339,9 +339,15 @@ def _norms(path: Path, cfg: dict, keys: list[str], types: dict[str, str], dims: 
             "checkpoint): convert it to processors first with LeRobot's "
             "lerobot/processor/migrate_policy_normalization.py, then convert the result")
     if data_stats is None:
-        raise ConversionError(f"{path}: no {PREPROCESSOR} / {POSTPROCESSOR} with normalisation "
-                              "statistics; pass --data with the policy's training dataset to "
-                              "take them from its meta/stats.json")
+        raise ConversionError(
+            f"{path}: no {PREPROCESSOR} / {POSTPROCESSOR} with normalisation statistics. "
+            "lerobot-train writes them beside config.json and model.safetensors (with "
+            f"{PREPROCESSOR.replace('.json', '_step_*_normalizer_processor.safetensors')} and "
+            f"{POSTPROCESSOR.replace('.json', '_step_*_unnormalizer_processor.safetensors')}); "
+            "DiffusionPolicy.save_pretrained alone does not: save the pipelines of "
+            "make_diffusion_pre_post_processors(config, dataset_stats) into the same directory "
+            "with their save_pretrained, or pass --data with the policy's training dataset to "
+            "take the statistics from its meta/stats.json")
     mapping = cfg["normalization_mapping"]
     norms = {key: _affine(mapping.get(types[key], "IDENTITY"), data_stats.get(key, {}),
                           DEFAULT_EPS, key, "the dataset's statistics", all_dims[key])
@@ -464,6 +470,70 @@ def action_normalizer(ckpt: LeRobotCheckpoint) -> Normalizer:
     return _concat([ckpt.norms[ACTION]])
 
 
+# The leap samplers' (ragdp-vp, ragdp-ve) default share of the scheduler's T when the default
+# request is ragdp-warm: 0.9 of LeRobot's 100 steps is 10 network evaluations.
+LEAP_RATIO = 0.9
+
+
+def default_request(ckpt: LeRobotCheckpoint, has_kb: bool) -> tuple[SamplerDefaults, str]:
+    """The converted policy's default request and why. With a knowledge base: ragdp-warm at
+    ragdp.sampling.PARTIAL_DEFAULTS["vp"] (read now, at conversion: the values chosen on
+    development seeds for VP models) and LEAP_RATIO for the leap samplers; without one (the
+    ragdp samplers need it): LeRobot's own scheduler."""
+    from ..sampling import PARTIAL_DEFAULTS, make_plan, samplers_for
+
+    own = ckpt.defaults
+    lerobot = f"{own.sampler} at {own.num_steps} steps (the checkpoint's own scheduler)"
+    if not has_kb:
+        return own, (f"{lerobot}: without a knowledge base the ragdp samplers are not served; "
+                     "convert with --data DATASET_DIR (the policy's training dataset) for "
+                     "ragdp-warm at a few network evaluations")
+    if "ragdp-warm" not in samplers_for("vp") or "vp" not in PARTIAL_DEFAULTS:
+        return own.model_copy(update={"leap_ratio": LEAP_RATIO}), (
+            f"{lerobot}: this ragdp serves no ragdp-warm for VP models")
+    steps, sigma = PARTIAL_DEFAULTS["vp"]
+    model = VPNoiseModel(ckpt.noise)
+    sigma = min(float(sigma), float(model.sigma_max))
+    defaults = SamplerDefaults(sampler="ragdp-warm", num_steps=steps, leap_ratio=LEAP_RATIO,
+                               start_sigma=sigma)
+    make_plan(model, "ragdp-warm", steps, None, None, start_sigma=sigma)   # valid here
+    return defaults, (
+        f"ragdp-warm, {steps} network evaluations from sigma {sigma:g} "
+        "(ragdp.sampling.PARTIAL_DEFAULTS['vp'] at conversion); ragdp-vp and ragdp-ve at leap "
+        f"ratio {LEAP_RATIO} of {ckpt.noise.default_steps} steps; the checkpoint's own "
+        f"scheduler is --sampler {own.sampler} ({own.num_steps} steps)")
+
+
+def task_features(task: str, ckpt: LeRobotCheckpoint) -> dict[str, list[str]] | None:
+    """For a task of ragdp's registry (envs.tasks, read lazily: torch-free, no simulator), the
+    task's observation keys behind each of the policy's features; a ConversionError when the
+    policy does not observe what the task provides. None for a name the registry does not
+    know (or where envs is not installed) and for image policies (no task provides images)."""
+    try:
+        from envs.tasks import TASKS
+    except ImportError:
+        return None
+    spec = TASKS.get(task)
+    if spec is None or ckpt.image_keys:
+        return None
+    try:
+        spec.observation_index(ckpt.obs_keys, ckpt.dims)
+    except ValueError as e:
+        raise ConversionError(f"{ckpt.path}: the policy {e}; pass another --task") from None
+    if spec.action_dim != ckpt.action_dim:
+        raise ConversionError(f"{ckpt.path}: the policy outputs {ckpt.action_dim}-d actions; "
+                              f"task {task!r} takes {spec.action_dim}; pass another --task")
+    return {k: list(spec.lerobot_features.get(k, (k,))) for k in ckpt.obs_keys}
+
+
+def registry_tasks() -> list[str] | None:
+    try:
+        from envs.tasks import task_names
+    except ImportError:
+        return None
+    return task_names()
+
+
 def convert(checkpoint: str | Path, out: str | Path, data: str | Path | None = None,
             task: str | None = None, name: str = "diffusion", filter: str | None = None,
             index: str = "Flat", search_params: str = "") -> Path:
@@ -471,7 +541,10 @@ def convert(checkpoint: str | Path, out: str | Path, data: str | Path | None = N
     LeRobotDataset directory) also its knowledge base, and the normalisation statistics when
     the checkpoint has none."""
     dataset = LeRobotDataset(data) if data is not None else None
-    ckpt = read_checkpoint(checkpoint, dataset.stats() if dataset is not None else None)
+    stats = dataset.stats() if dataset is not None else None
+    ckpt = read_checkpoint(checkpoint, stats)
+    task = task or _task_name(ckpt, dataset)
+    features = task_features(task, ckpt)
     obs_norm, action_norm = obs_normalizer(ckpt), action_normalizer(ckpt)
     kb, info = None, {}
     if dataset is not None:
@@ -484,21 +557,24 @@ def convert(checkpoint: str | Path, out: str | Path, data: str | Path | None = N
         info = {"path": str(dataset.root), "sha256": dataset.digest(), "format":
                 f"lerobot {dataset.version}", "train_filter": filter,
                 "episodes": len(episodes), "entries": len(kb)}
+    defaults, why = default_request(ckpt, kb is not None)
     provenance = {
         "source": "lerobot", "checkpoint": str(ckpt.path), "files": ckpt.files,
-        "notes": notes(ckpt),
+        "notes": notes(ckpt, stats),
+        "default_request": why,
+        **({"task_features": features} if features else {}),
         "lerobot_config": dict(ckpt.config),
         "normalization": {k: n.mode for k, n in ckpt.norms.items()},
         "rename_map": ckpt.rename_map,
     }
     images, encoder, state = image_parts(ckpt)
     spec = PolicySpec(name=name, preset="lerobot", network=ckpt.unet.to_dict(),
-                      noise=VPNoiseModel(ckpt.noise).to_dict(), defaults=ckpt.defaults,
+                      noise=VPNoiseModel(ckpt.noise).to_dict(), defaults=defaults,
                       weights=f"{name}.safetensors", provenance=provenance, encoder=encoder)
     spec_data = DataSpec(obs_normalization=obs_norm.mode, action_normalization=action_norm.mode,
                          canonical_quaternions=False)
     observation = ObservationSpec(keys=ckpt.obs_keys, dims=ckpt.dims)
-    return save_bundle(out, task=task or _task_name(ckpt, dataset), observation=observation,
+    return save_bundle(out, task=task, observation=observation,
                        action_dim=ckpt.action_dim, horizons=ckpt.horizons, data=spec_data,
                        obs_norm=obs_norm, action_norm=action_norm, policies=[(spec, state)],
                        kb=kb, dataset=info, images=images)
@@ -522,9 +598,21 @@ def image_parts(ckpt: LeRobotCheckpoint) -> tuple[dict[str, ImageSpec] | None,
     return images, encoder, state
 
 
-def notes(ckpt: LeRobotCheckpoint) -> list[str]:
-    """Where a ragdp sampler is not LeRobot's sampling step for step."""
+def notes(ckpt: LeRobotCheckpoint, stats: dict | None = None) -> list[str]:
+    """Where a ragdp sampler is not LeRobot's sampling step for step, and observations the
+    policy sees un-normalised (LeRobot's default for ENV features: `stats`, the dataset's
+    statistics, give their range)."""
     out = []
+    for key in ckpt.obs_keys:
+        if ckpt.norms[key].mode != "IDENTITY":
+            continue
+        st = (stats or {}).get(key, {})
+        span = (f" (the dataset's values span [{float(np.min(st['min'])):.4g}, "
+                f"{float(np.max(st['max'])):.4g}])" if "min" in st and "max" in st else "")
+        out.append(f"{key} is not normalised: its processor maps its feature type to IDENTITY "
+                   "(LeRobot's default for ENV features), so the network was trained on raw "
+                   f"values{span}; ragdp serves it the same way. If the policy acts poorly, "
+                   "retrain with normalization_mapping ENV: MIN_MAX")
     if ckpt.config["noise_scheduler_type"] == "DDIM" and ckpt.config["clip_sample"]:
         out.append(
             "LeRobot's DDIM scheduler with clip_sample steps with the network's unclipped "
@@ -546,7 +634,9 @@ def knowledge_base(episodes, window: WindowSpec, action_norm: Normalizer, index:
 
 
 def _task_name(ckpt: LeRobotCheckpoint, dataset: LeRobotDataset | None) -> str:
+    """The dataset's ragdp task (written by python -m envs.to_lerobot), else its directory's
+    name, else the checkpoint's."""
     if dataset is not None:
-        return dataset.root.name
+        return dataset.source_task() or dataset.root.name
     return ckpt.path.name if ckpt.path.name not in ("", ".", "pretrained_model") \
         else ckpt.path.parent.name or "lerobot"
