@@ -225,12 +225,14 @@ class Code(enum.Enum):
     may retry it (the request was not computed and may succeed later)."""
     #                     label                 HTTP  gRPC status          retryable
     MALFORMED_JSON = ("malformed_json", 400, "INVALID_ARGUMENT", False)
+    BAD_REQUEST = ("bad_request", 400, "INVALID_ARGUMENT", False)
     UNAUTHENTICATED = ("unauthenticated", 401, "UNAUTHENTICATED", False)
     PERMISSION_DENIED = ("permission_denied", 403, "PERMISSION_DENIED", False)
     NOT_FOUND = ("not_found", 404, "UNIMPLEMENTED", False)
     METHOD_NOT_ALLOWED = ("method_not_allowed", 405, "UNIMPLEMENTED", False)
     REQUEST_TIMEOUT = ("request_timeout", 408, "DEADLINE_EXCEEDED", False)
     PAYLOAD_TOO_LARGE = ("payload_too_large", 413, "RESOURCE_EXHAUSTED", False)
+    HEADERS_TOO_LARGE = ("headers_too_large", 431, "RESOURCE_EXHAUSTED", False)
     CONFLICT = ("conflict", 409, "FAILED_PRECONDITION", False)
     INVALID_ARGUMENT = ("invalid_argument", 422, "INVALID_ARGUMENT", False)
     INTERNAL = ("internal", 500, "INTERNAL", False)
@@ -261,14 +263,19 @@ class Code(enum.Enum):
 
 CODE_WHEN = {
     Code.MALFORMED_JSON: "the body is not JSON (bad syntax or UTF-8, nesting too deep)",
+    Code.BAD_REQUEST: "HTTP only: the request itself is malformed (framing, a bad or repeated "
+                      "Content-Length, a protocol upgrade); the connection is closed",
     Code.UNAUTHENTICATED: "API key missing or wrong (`Authorization: Bearer <key>` or "
                           "`x-api-key`; gRPC metadata the same)",
     Code.PERMISSION_DENIED: "admin calls: the admin key is missing or wrong, or the server "
                             "has none (RAGDP_ADMIN_KEY unset: admin calls are off)",
     Code.NOT_FOUND: "no such path",
     Code.METHOD_NOT_ALLOWED: "wrong HTTP method for the path",
-    Code.REQUEST_TIMEOUT: "HTTP only: the body did not arrive in time (the connection is closed)",
+    Code.REQUEST_TIMEOUT: "HTTP only: the whole body did not arrive within the server's body "
+                          "deadline (the connection is closed)",
     Code.PAYLOAD_TOO_LARGE: "body over the server's size limit",
+    Code.HEADERS_TOO_LARGE: "HTTP only: request line and headers over the server's limit "
+                            "(RAGDP_MAX_HEADER_BYTES); the connection is closed",
     Code.CONFLICT: "admin calls: the bundle cannot take the change now (not writable, "
                    "changed on disk since it was loaded, a demonstration name already in its "
                    "knowledge base)",
@@ -278,7 +285,9 @@ CODE_WHEN = {
     Code.INTERNAL: "a failure inside the server (logged with the request id, counted); also a "
                    "non-finite result, which is never returned as actions",
     Code.UNAVAILABLE: "still loading, or shutting down (`Retry-After: 1`)",
-    Code.RESOURCE_EXHAUSTED: "the queue is full: refused at once (`Retry-After: 1`)",
+    Code.RESOURCE_EXHAUSTED: "the queue is full, an admin call while two are in progress, or "
+                             "(HTTP) every connection the server allows has a request in "
+                             "progress: refused at once (`Retry-After: 1`)",
     Code.DEADLINE_EXCEEDED: "the request's deadline passed while it was queued: dropped, not "
                             "computed",
 }

@@ -9,7 +9,7 @@ import sys
 
 import uvloop
 
-from ragdp.errors import cli
+from ragdp.errors import ConfigError, cli
 
 from .config import Settings, load_settings
 from .registry import check_bundles
@@ -31,7 +31,9 @@ async def serve(settings: Settings) -> int:
     code = 0
     if loaded.done() and loaded.result() == "failed":
         log.error("exiting: %s", server.service.error)
-        code = 1
+        # a corrupted or edited bundle (a file off its digest) is a configuration error, as a
+        # missing one is: exit 2; anything else that fails to load: 1
+        code = 2 if isinstance(server.service.failure, ConfigError) else 1
     else:
         await stopped
         log.info("stopping")
@@ -43,7 +45,7 @@ async def serve(settings: Settings) -> int:
 @cli("python -m service")
 def main(argv: list[str] | None = None) -> int:
     """Exit status: 0 stopped by SIGTERM/SIGINT after answering every request; 1 a bundle
-    failed to load; 2 bad settings or a missing bundle."""
+    failed to load; 2 bad settings or a missing, corrupted or edited bundle."""
     settings = load_settings(argv)
     logging.basicConfig(level=settings.log_level.upper(),
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")

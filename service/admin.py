@@ -1,80 +1,57 @@
 """Growing a served bundle's knowledge base while serving (`POST /v1/admin/knowledge-base`).
 
-The new index is built off the event loop while the old one keeps serving; the bundle is
-rewritten on disk first (atomically: ragdp.kb.grow), and only then do its policies switch to the
-new index, between two batches (a batch running finishes on the old one). Calls are serialised;
-the policies' fingerprints change with the knowledge base and are reported. Authenticated by
-the admin key (RAGDP_ADMIN_KEY), apart from the API key: without one, admin calls are off.
+The work runs in a child process (`service.kb_worker`, at a lower CPU priority): it decodes
+and checks the body, cuts and keys the demonstrations, builds the new index and rewrites the
+bundle on disk (atomically: ragdp.kb.grow). The server then loads the new knowledge base back
+in a thread, in pieces that leave the GIL to /act (file reads, FAISS), and only then do the
+bundle's policies switch to it, between two batches (a batch running finishes on the old one).
+One call runs at a time and one more may wait (each holds its body, at most
+RAGDP_MAX_ADMIN_BODY_BYTES); more are refused at once (503, retryable) before their body is
+read. The policies' fingerprints change with the knowledge base and are reported.
+Authenticated by the admin key (RAGDP_ADMIN_KEY), apart from the API key: without one, admin
+calls are off.
 """
 
 from __future__ import annotations
 
 import asyncio
+import json
 import logging
+import os
+import sys
 import time
+from pathlib import Path
 
-import numpy as np
+from proto.contract import KnowledgeBaseUpdate
+from ragdp.bundle import policy_fingerprint, read_manifest
+from ragdp.digest import KB_DIR
+from ragdp.kb.grow import kb_files
+from ragdp.kb.store import KnowledgeBase
 
-from proto.contract import AddDemonstrations, KnowledgeBaseUpdate
-from ragdp.bundle import BundleError, policy_fingerprint, read_manifest
-from ragdp.dataset import DemoSet
-from ragdp.errors import ConfigError
-from ragdp.kb.grow import DemoNameTaken, check_demos, grow_bundle, kb_files
-
-from .errors import Code, ServiceError, invalid
+from .errors import Code, ServiceError
 from .registry import Entry, Registry
 
 log = logging.getLogger("service.admin")
 
-MAX_DEMONSTRATIONS = 10_000       # per call
-MAX_STEPS = 100_000               # per demonstration
-
-
-def demo_set(body: AddDemonstrations, entry: Entry) -> DemoSet:
-    """The request's demonstrations as arrays in the policy's observation key order."""
-    p = entry.policy
-    keys, dims = list(p.observation.keys), p.observation.dims
-    manifest = read_manifest(entry.bundle)
-    if not body.demonstrations:
-        raise invalid("demonstrations: at least one")
-    if len(body.demonstrations) > MAX_DEMONSTRATIONS:
-        raise invalid(f"demonstrations: at most {MAX_DEMONSTRATIONS} per call, got "
-                      f"{len(body.demonstrations)}")
-    names, obs, actions = [], [], []
-    for i, d in enumerate(body.demonstrations):
-        where = f"demonstrations[{i}] ({d.name!r})"
-        if set(d.observation) != set(keys):
-            raise invalid(f"{where}.observation: keys {sorted(d.observation)}, the policy "
-                          f"observes {keys}")
-        parts = []
-        for k in keys:
-            a = np.asarray(d.observation[k], dtype=np.float32)
-            if a.ndim != 2 or a.shape[1] != dims[k]:
-                raise invalid(f"{where}.observation[{k!r}]: rows of {dims[k]} values, got "
-                              f"shape {a.shape}")
-            parts.append(a)
-        if len({len(a) for a in parts}) != 1:
-            raise invalid(f"{where}.observation: keys have different step counts "
-                          f"{[len(a) for a in parts]}")
-        o = np.concatenate(parts, axis=1)
-        a = np.asarray(d.actions, dtype=np.float32)
-        if len(o) > MAX_STEPS:
-            raise invalid(f"{where}: {len(o)} steps, at most {MAX_STEPS}")
-        check_demos(DemoSet([d.name], [o], [a]), manifest, what=where, error=invalid)
-        names.append(d.name)
-        obs.append(o)
-        actions.append(a)
-    if len(set(names)) != len(names):
-        raise invalid("demonstrations: names must be unique within the call")
-    return DemoSet(names, obs, actions)
+MAX_CALLS = 2                 # running + waiting admin calls; more are refused at once
+WORKER_TIMEOUT_S = 1800.0     # a child that has not answered by then is killed
+# the child: lower priority first, then its imports (torch among them)
+_LAUNCH = "import os, sys; os.nice(int(sys.argv[1])); from service.kb_worker import main; " \
+          "sys.exit(main(sys.argv[2:]))"
 
 
 class KnowledgeBaseAdmin:
-    def __init__(self, registry: Registry):
-        self.registry = registry
+    def __init__(self, registry: Registry, nice: int = 10):
+        self.registry, self.nice = registry, nice
         self._lock = asyncio.Lock()
+        self._calls = 0
         self._loaded: dict[str, dict[str, str]] = {}   # bundle -> the kb files being served
         self.refuse: str | None = None      # why this server takes no admin calls, if it does not
+
+    @property
+    def full(self) -> bool:
+        """As many admin calls as allowed are running or waiting."""
+        return self._calls >= MAX_CALLS
 
     def remember(self, entries: list[Entry]) -> None:
         """Record the knowledge base files each bundle was loaded with."""
@@ -83,45 +60,85 @@ class KnowledgeBaseAdmin:
             if key not in self._loaded and e.policy.kb is not None:
                 self._loaded[key] = kb_files(read_manifest(e.bundle))
 
-    async def add(self, body: AddDemonstrations) -> KnowledgeBaseUpdate:
+    def _job(self) -> dict:
+        entries = self.registry.entries()
+        default = self.registry.default()
+        return {"served": {e.name: str(e.bundle) for e in entries if e.policy.kb is not None},
+                "default": default.name if default is not None and default.policy.kb is not None
+                else None, "loaded": self._loaded}
+
+    async def add(self, body: bytes) -> KnowledgeBaseUpdate:
+        """Add the demonstrations of an admin call's body (its raw JSON)."""
         if self.refuse:
             raise ServiceError(Code.CONFLICT, self.refuse)
-        entry = self.registry.lookup(body.policy)
-        bundles = {str(e.bundle): e for e in self.registry.entries()}
-        if entry is None and body.policy is None and len(bundles) == 1:
-            entry = next(iter(bundles.values()))          # one bundle: no choice to make
-        if entry is None:
-            raise invalid(f"policy: unknown {body.policy!r}; the server serves "
-                          f"{self.registry.names()}" if body.policy else
-                          "policy: required: the server serves several bundles and none is "
-                          f"the default; name one of {self.registry.names()}")
-        if entry.policy.kb is None:
-            raise invalid(f"policy {entry.name!r} has no knowledge base to grow")
-        demos = await asyncio.to_thread(demo_set, body, entry)    # large: off the event loop
-        async with self._lock:
-            t = time.perf_counter()
-            kb = entry.policy.kb
-            source = {"via": "admin", "source": body.source or "",
-                      "names": demos.names[:20] + (["..."] if len(demos) > 20 else [])}
-            key = str(entry.bundle)
-            try:
-                new, manifest = await asyncio.to_thread(grow_bundle, entry.bundle, kb, demos,
-                                                        source, self._loaded.get(key))
-            except (BundleError, DemoNameTaken, OSError) as e:
-                raise ServiceError(Code.CONFLICT, f"{entry.bundle}: {e}") from None
-            except ConfigError as e:
-                raise invalid(str(e)) from None
-            self._loaded[key] = kb_files(manifest)
-            specs = {s.name: s for s in manifest.policies}
-            fingerprints = {}
-            for e in self.registry.entries():
-                if e.bundle == entry.bundle and e.policy.name in specs:
-                    fp = policy_fingerprint(manifest, specs[e.policy.name])
-                    e.policy.swap_knowledge_base(new, fp)
-                    fingerprints[e.name] = fp
-            ms = (time.perf_counter() - t) * 1e3
-            log.info("knowledge base of %s: %d -> %d entries (%d demonstrations) in %.0f ms",
-                     entry.bundle, len(kb), len(new), len(demos), ms)
-            return KnowledgeBaseUpdate(bundle=key, demonstrations_added=len(demos),
-                                       entries_before=len(kb), entries=len(new),
-                                       fingerprints=fingerprints, ms=ms)
+        if self.full:
+            raise busy()
+        self._calls += 1
+        try:
+            async with self._lock:
+                t = time.perf_counter()
+                out = await run_worker(body, self._job(), self.nice)
+                del body
+                bundle = out["bundle"]
+                new, manifest = await asyncio.to_thread(_reload, Path(bundle), out["kb_files"])
+                self._loaded[bundle] = kb_files(manifest)
+                specs = {s.name: s for s in manifest.policies}
+                fingerprints = {}
+                for e in self.registry.entries():
+                    if str(e.bundle) == bundle and e.policy.name in specs:
+                        fp = policy_fingerprint(manifest, specs[e.policy.name])
+                        e.policy.swap_knowledge_base(new, fp)
+                        fingerprints[e.name] = fp
+                ms = (time.perf_counter() - t) * 1e3
+                log.info("knowledge base of %s: %d -> %d entries (%d demonstrations, index %s) "
+                         "in %.0f ms", bundle, out["entries_before"], out["entries"],
+                         out["demonstrations_added"], new.index_factory, ms)
+                return KnowledgeBaseUpdate(
+                    bundle=bundle, demonstrations_added=out["demonstrations_added"],
+                    entries_before=out["entries_before"], entries=out["entries"],
+                    fingerprints=fingerprints, ms=ms)
+        finally:
+            self._calls -= 1
+
+
+def busy() -> ServiceError:
+    return ServiceError(Code.RESOURCE_EXHAUSTED, "a knowledge-base update is running and another "
+                        "is waiting: retry when they end")
+
+
+def _reload(bundle: Path, files: dict[str, str]) -> tuple[KnowledgeBase, object]:
+    """The bundle's new knowledge base (as the child wrote it) and manifest."""
+    manifest = read_manifest(bundle)
+    if kb_files(manifest) != files:
+        raise ServiceError(Code.CONFLICT, f"{bundle}: changed on disk during the update: "
+                           "reload it")
+    return KnowledgeBase.load(bundle / KB_DIR), manifest
+
+
+async def run_worker(body: bytes, job: dict, nice: int) -> dict:
+    """Run service.kb_worker on `body`; its answer, or its error as a ServiceError."""
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    proc = await asyncio.create_subprocess_exec(
+        sys.executable, "-c", _LAUNCH, str(nice), json.dumps(job),
+        stdin=asyncio.subprocess.PIPE, stdout=asyncio.subprocess.PIPE,
+        stderr=asyncio.subprocess.PIPE, env=env, cwd=Path(__file__).resolve().parents[1])
+    try:
+        out, err = await asyncio.wait_for(proc.communicate(body), WORKER_TIMEOUT_S)
+    except BaseException:
+        if proc.returncode is None:
+            proc.kill()
+            await proc.wait()
+        raise
+    try:
+        answer = json.loads(out) if proc.returncode == 0 else None
+    except ValueError:
+        answer = None
+    if not isinstance(answer, dict):
+        log.error("knowledge-base worker failed (exit %s): %s", proc.returncode,
+                  err.decode(errors="replace")[-2000:])
+        raise ServiceError(Code.INTERNAL, f"the knowledge-base update failed inside the server "
+                           f"(worker exit {proc.returncode}); nothing was changed")
+    if "error" in answer:
+        code = Code.from_label(answer["error"].get("code")) or Code.INTERNAL
+        raise ServiceError(code, str(answer["error"].get("detail", "")))
+    return answer

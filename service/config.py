@@ -7,7 +7,7 @@ import os
 from collections.abc import Mapping
 from pathlib import Path
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from proto.contract import MAX_IMAGE_BYTES, MAX_IMAGE_PIXELS
 
@@ -42,7 +42,8 @@ class Settings(BaseModel):
     api_key: str | None = None
     # admin calls (growing a knowledge base): off unless set (RAGDP_ADMIN_KEY; no flag)
     admin_key: str | None = None
-    max_admin_body_bytes: int = Field(256 << 20, ge=1024)    # an admin call's body limit
+    max_admin_body_bytes: int = Field(64 << 20, ge=1024)     # an admin call's body limit
+    admin_nice: int = Field(10, ge=0, le=19)         # niceness of the knowledge-base builder
     max_batch: int = Field(16, ge=1, le=1024)        # requests merged into one forward pass
     max_wait_ms: float = Field(5.0, ge=0, le=1000)   # longest wait for expected company
     queue_size: int = Field(64, ge=1)                # waiting requests before 503
@@ -54,13 +55,24 @@ class Settings(BaseModel):
     max_image_pixels: int = Field(MAX_IMAGE_PIXELS, ge=1)
     max_image_bytes: int = Field(MAX_IMAGE_BYTES, ge=1)
     max_sessions: int = Field(4096, ge=1)            # warm-start sessions kept (LRU)
+    max_sessions_per_caller: int = Field(256, ge=1)  # of which one caller may hold
     session_ttl_s: float = Field(60.0, gt=0)         # a session unused this long is forgotten
-    # HTTP connection limits: a client that sends nothing, or headers or a body too slowly,
-    # is disconnected (slowloris); an idle kept-alive connection is closed
+    # HTTP connection limits (service/connections.py): a client that sends nothing, or its
+    # headers or body too slowly (total deadlines), is disconnected (slowloris); an idle
+    # kept-alive connection is closed; at the connection limits the longest-waiting
+    # connection gives way
     header_timeout_s: float = Field(10.0, gt=0)
     body_timeout_s: float = Field(10.0, gt=0)
+    admin_body_timeout_s: float = Field(120.0, gt=0)
     keep_alive_s: float = Field(5.0, gt=0)
+    max_header_bytes: int = Field(16384, ge=1024)
     max_connections: int = Field(1024, ge=1)
+    max_connections_per_client: int = Field(128, ge=1)
+    # TLS (both transports): certificate chain and key files (PEM); with a client CA file,
+    # clients must present a certificate it signed (mutual TLS)
+    tls_cert_file: Path | None = None
+    tls_key_file: Path | None = None
+    tls_client_ca_file: Path | None = None
     device: str = "cpu"
     # what runs the networks (ragdp.runtime): auto measures the built engines per batch bucket
     # at start-up and keeps the fastest; exports and the measured table are cached in cache_dir
@@ -74,6 +86,26 @@ class Settings(BaseModel):
     @classmethod
     def _empty_key_is_none(cls, v: str | None) -> str | None:
         return v or None
+
+    @model_validator(mode="after")
+    def _keys_and_tls(self) -> Settings:
+        if self.admin_key and self.api_key and self.admin_key == self.api_key:
+            raise ValueError("RAGDP_ADMIN_KEY must differ from RAGDP_API_KEY (a robot's key "
+                             "must not grow the knowledge base)")
+        if (self.tls_cert_file is None) != (self.tls_key_file is None):
+            raise ValueError("TLS needs both RAGDP_TLS_CERT_FILE and RAGDP_TLS_KEY_FILE")
+        if self.tls_client_ca_file is not None and self.tls_cert_file is None:
+            raise ValueError("RAGDP_TLS_CLIENT_CA_FILE (mutual TLS) needs the server's own "
+                             "certificate (RAGDP_TLS_CERT_FILE, RAGDP_TLS_KEY_FILE)")
+        for name in ("tls_cert_file", "tls_key_file", "tls_client_ca_file"):
+            path = getattr(self, name)
+            if path is not None and not path.is_file():
+                raise ValueError(f"RAGDP_{name.upper()}: no file at {path}")
+        return self
+
+    @property
+    def tls(self) -> bool:
+        return self.tls_cert_file is not None
 
     @field_validator("backend")
     @classmethod
@@ -169,6 +201,7 @@ def load_settings(argv: list[str] | None = None,
         return Settings(**raw)
     except ValidationError as e:
         lines = [f"  {_ENV_FIELDS.get(str(err['loc'][0]), err['loc'][0])} / "
-                 f"--{str(err['loc'][0]).replace('_', '-')}: {err['msg']}" for err in e.errors()]
+                 f"--{str(err['loc'][0]).replace('_', '-')}: {err['msg']}" if err["loc"] else
+                 f"  {err['msg'].removeprefix('Value error, ')}" for err in e.errors()]
         ap.error("invalid settings:\n" + "\n".join(lines))
         raise  # unreachable

@@ -1,60 +1,230 @@
-"""HTTP connection limits uvicorn lacks: a connection must start a request (send its complete
-headers) within `header_timeout_s` of opening or of its last response, or it is closed. This
-ends idle sockets and half-sent headers (slowloris); a body sent too slowly is cut by
-`service.http.GuardMiddleware`, an idle kept-alive connection by uvicorn's keep-alive
-timeout."""
+"""HTTP connection protection that uvicorn lacks, in its own HTTP/1.1 protocol (httptools):
+
+- a header deadline: a connection must send a request's complete headers within
+  `header_timeout_s` of opening or of its last response, else it is closed (idle sockets,
+  half-sent headers: slowloris); the body's total deadline is the guard middleware's
+  (`service.http.GuardMiddleware`), an idle kept-alive connection is closed by uvicorn's
+  keep-alive timeout;
+- a header size cap: a request whose request line and headers exceed `max_header_bytes` is
+  answered `431 headers_too_large` and the connection closed, whether the headers end or are
+  still streaming (httptools itself has no limit: one connection once sent 62 MB of header);
+- connection limits that never lock a good client out: at most `max_connections` open and
+  `max_per_client` per client address. A new connection over either limit closes the one that
+  has been *waiting* longest (idle, sending headers or sending a body), of that client first:
+  a connection waits only between a response and the next complete request, which takes a
+  well-behaved client microseconds and a slow attacker seconds, so the attacker's connections
+  go first and /act, /healthz and /readyz keep answering however many sockets it opens. Only
+  when every open connection has a complete request in the server is the new one answered
+  `503 resource_exhausted` (JSON, like every refusal here);
+- malformed HTTP is `400 bad_request` in the contract's JSON, not uvicorn's text/plain.
+"""
 
 from __future__ import annotations
 
 import asyncio
-import functools
+import secrets
+from collections import Counter
+from collections.abc import Callable
 
-from uvicorn.protocols.http.h11_impl import H11Protocol
+import httptools
+import orjson
+from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
 
-try:
-    from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
-except ImportError:  # pragma: no cover - httptools is a `serve` dependency
-    HttpToolsProtocol = None
+from proto.contract import Code
+
+# an answer written by the protocol itself (no request cycle): status line, headers, JSON
+_REASONS = {400: "Bad Request", 431: "Request Header Fields Too Large",
+            503: "Service Unavailable"}
+MAX_LIMBO = 64          # refused connections kept until their headers come (to answer 503)
 
 
-class HeaderDeadline:
-    """Mixin for uvicorn's HTTP/1.1 protocols. Both create a new `cycle` when a request's
-    headers are complete, so "no new cycle since the timer was armed" means "no request
-    started"."""
+def raw_error(code: Code, detail: str) -> bytes:
+    """A complete HTTP/1.1 error response in the contract's form, closing the connection."""
+    rid = secrets.token_hex(8)
+    body = orjson.dumps({"detail": detail, "code": code.label, "request_id": rid})
+    status = code.http_status
+    extra = b"retry-after: 1\r\n" if code.retryable else b""
+    return (f"HTTP/1.1 {status} {_REASONS.get(status, '')}\r\n".encode()
+            + b"content-type: application/json\r\nconnection: close\r\n" + extra
+            + f"x-request-id: {rid}\r\ncontent-length: {len(body)}\r\n\r\n".encode() + body)
 
-    header_timeout_s: float = 10.0
 
-    def _arm_header_deadline(self) -> None:
-        timer = getattr(self, "_header_timer", None)
-        if timer is not None:
-            timer.cancel()
-        armed_for = self.cycle
-        self._header_timer = self.loop.call_later(
-            self.header_timeout_s, self._header_deadline_passed, armed_for)
+class ConnectionGuard:
+    """The open connections of one HTTP server, shared by its protocol instances (used on the
+    event loop only). `waiting` is ordered by when each connection started waiting."""
 
-    def _header_deadline_passed(self, armed_for) -> None:
-        if self.cycle is armed_for and not self.transport.is_closing():
-            self.transport.close()
+    def __init__(self, max_connections: int = 1024, max_per_client: int = 128,
+                 header_timeout_s: float = 10.0, max_header_bytes: int = 16384,
+                 on_event: Callable[[str], None] | None = None):
+        self.max_connections, self.max_per_client = max_connections, max_per_client
+        self.header_timeout_s, self.max_header_bytes = header_timeout_s, max_header_bytes
+        self.on_event = on_event or (lambda event: None)
+        self.open: set[GuardedProtocol] = set()
+        self.waiting: dict[GuardedProtocol, None] = {}
+        self.per_client: Counter[str] = Counter()
+        self.limbo = 0
+
+    def event(self, name: str) -> None:
+        self.on_event(name)
+
+    def admit(self, conn: GuardedProtocol) -> bool:
+        """Make room for `conn` (closing the longest-waiting connection where a limit is
+        reached); False when no connection can give way."""
+        host = conn.host
+        if self.per_client[host] >= self.max_per_client:
+            victim = next((c for c in self.waiting if c.host == host), None)
+            if victim is None:
+                return False
+            self.evict(victim)
+        if len(self.open) >= self.max_connections:
+            victim = next(iter(self.waiting), None)
+            if victim is None:
+                return False
+            self.evict(victim)
+        self.open.add(conn)
+        self.per_client[host] += 1
+        self.wait(conn)
+        return True
+
+    def evict(self, conn: GuardedProtocol) -> None:
+        self.forget(conn)
+        conn.transport.abort()
+        self.event("evicted")
+
+    def wait(self, conn: GuardedProtocol) -> None:
+        """`conn` waits for its next request (or for the rest of this one)."""
+        if conn in self.open:
+            self.waiting.pop(conn, None)
+            self.waiting[conn] = None
+
+    def busy(self, conn: GuardedProtocol) -> None:
+        """`conn`'s request is complete: it is the server's turn."""
+        self.waiting.pop(conn, None)
+
+    def forget(self, conn: GuardedProtocol) -> None:
+        if conn in self.open:
+            self.open.discard(conn)
+            self.waiting.pop(conn, None)
+            self.per_client[conn.host] -= 1
+            if self.per_client[conn.host] <= 0:
+                del self.per_client[conn.host]
+
+
+class _HeadersTooLarge(Exception):
+    pass
+
+
+class GuardedProtocol(HttpToolsProtocol):
+    """uvicorn's httptools protocol under a ConnectionGuard (`guard`, set per server by
+    `protocol_class`)."""
+
+    guard: ConnectionGuard
 
     def connection_made(self, transport: asyncio.Transport) -> None:
         super().connection_made(transport)
+        self.host = self.client[0] if self.client else ""
+        self._header_bytes, self._in_headers, self._refused = 0, True, False
+        self._header_timer = None
+        if not self.guard.admit(self):
+            self._refused = True
+            self.guard.event("refused")
+            if self.guard.limbo >= MAX_LIMBO:
+                transport.abort()
+                return
+            self.guard.limbo += 1
         self._arm_header_deadline()
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        if self._header_timer is not None:
+            self._header_timer.cancel()
+        if self._refused:
+            self._refused = False
+            self.guard.limbo -= 1
+        self.guard.forget(self)
+        super().connection_lost(exc)
+
+    # -- the header deadline ------------------------------------------------------------------
+    def _arm_header_deadline(self) -> None:
+        if self._header_timer is not None:
+            self._header_timer.cancel()
+        self._header_timer = self.loop.call_later(
+            self.guard.header_timeout_s, self._header_deadline_passed, self.cycle)
+
+    def _header_deadline_passed(self, armed_for) -> None:
+        if self.cycle is armed_for and not self.transport.is_closing():
+            self.guard.event("header_timeout")
+            self.guard.forget(self)
+            self.transport.abort()
+
+    # -- parsing ------------------------------------------------------------------------------
+    def data_received(self, data: bytes) -> None:
+        self._unset_keepalive_if_required()
+        if self._in_headers:
+            self._header_bytes += len(data)
+        try:
+            self.parser.feed_data(data)
+        except httptools.HttpParserUpgrade:
+            self._refuse(Code.BAD_REQUEST, "protocol upgrades are not supported")
+            return
+        except httptools.HttpParserError as e:
+            if isinstance(e.__context__, _HeadersTooLarge):
+                self._headers_too_large()
+            else:
+                self._refuse(Code.BAD_REQUEST, f"malformed HTTP request ({_reason(e)})")
+            return
+        if self._in_headers and self._header_bytes > self.guard.max_header_bytes:
+            self._headers_too_large()          # still streaming headers past the cap
+
+    def _headers_too_large(self) -> None:
+        self._refuse(Code.HEADERS_TOO_LARGE, f"request line and headers over the "
+                     f"{self.guard.max_header_bytes}-byte limit")
+
+    def _refuse(self, code: Code, detail: str) -> None:
+        """Answer in the contract's JSON and close (no request cycle runs)."""
+        if self.transport.is_closing():
+            return
+        self.guard.event(code.label)
+        self.guard.forget(self)
+        self.transport.write(raw_error(code, detail))
+        self.transport.close()
+
+    def on_message_begin(self) -> None:
+        super().on_message_begin()
+        if not self._in_headers:            # pipelined: a new message right after the last
+            self._in_headers, self._header_bytes = True, 0
+
+    def on_headers_complete(self) -> None:
+        size = len(self.url) + sum(len(k) + len(v) + 4 for k, v in self.headers)
+        if size > self.guard.max_header_bytes:
+            raise _HeadersTooLarge()
+        self._in_headers = False
+        if self._refused:
+            self._refuse(Code.RESOURCE_EXHAUSTED, "the server's HTTP connections are all busy "
+                         "with requests; retry shortly")
+            raise _Refused()
+        super().on_headers_complete()
+
+    def on_message_complete(self) -> None:
+        self.guard.busy(self)
+        super().on_message_complete()
 
     def on_response_complete(self) -> None:
         super().on_response_complete()
         if not self.transport.is_closing():
+            self._in_headers, self._header_bytes = True, 0
+            self.guard.wait(self)
             self._arm_header_deadline()
 
-    def connection_lost(self, exc: Exception | None) -> None:
-        timer = getattr(self, "_header_timer", None)
-        if timer is not None:
-            timer.cancel()
-        super().connection_lost(exc)
+
+class _Refused(Exception):
+    """Stops the parser after a refusal was written (its error is then ignored)."""
 
 
-@functools.cache
-def protocol_class(header_timeout_s: float) -> type[asyncio.Protocol]:
-    """uvicorn's fastest HTTP/1.1 protocol with the header deadline."""
-    base = HttpToolsProtocol or H11Protocol
-    return type(f"Guarded{base.__name__}", (HeaderDeadline, base),
-                {"header_timeout_s": header_timeout_s})
+def _reason(e: Exception) -> str:
+    text = str(e) or type(e).__name__
+    return text[:120]
+
+
+def protocol_class(guard: ConnectionGuard) -> type[asyncio.Protocol]:
+    """uvicorn's HTTP/1.1 protocol under `guard` (one class per server)."""
+    return type("GuardedHttpToolsProtocol", (GuardedProtocol,), {"guard": guard})

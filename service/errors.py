@@ -5,11 +5,21 @@ from __future__ import annotations
 
 from proto.contract import Code
 
-__all__ = ["Code", "ServiceError", "invalid"]
+__all__ = ["Code", "ServiceError", "bounded", "invalid"]
+
+MAX_DETAIL = 2000          # characters of an error's message: a client's text is echoed cut
+
+
+def bounded(text: str, limit: int = MAX_DETAIL) -> str:
+    """`text` cut to `limit` characters (an error never echoes a client's megabyte back)."""
+    if len(text) <= limit:
+        return text
+    return f"{text[:limit]}... ({len(text) - limit} more characters)"
 
 
 class ServiceError(Exception):
     def __init__(self, code: Code, message: str):
+        message = bounded(message)
         super().__init__(message)
         self.code, self.message = code, message
 

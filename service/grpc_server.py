@@ -17,7 +17,7 @@ from proto.ragdp.v1 import policy_pb2 as pb
 from proto.ragdp.v1 import policy_pb2_grpc as pb_grpc
 from proto.wire import WireError, from_message, to_message
 
-from .errors import Code, ServiceError
+from .errors import Code, ServiceError, bounded
 from .service import PolicyService, new_request_id
 
 log = logging.getLogger("service.grpc")
@@ -46,10 +46,20 @@ def stream_session(req: ActRequest) -> ActRequest:
     return dataclasses.replace(req, session=f"stream-{new_request_id()}", reset=True)
 
 
-def _caller(context) -> str | None:
-    md = {k.lower(): v for k, v in (context.invocation_metadata() or ())}
-    given = md.get("x-api-key") or md.get("authorization")
-    return given if isinstance(given, str) else None
+def peer_host(peer: str | None) -> str:
+    """The address part of a gRPC peer ("ipv4:127.0.0.1:5123", "ipv6:[::1]:5123")."""
+    if not peer:
+        return ""
+    kind, _, rest = peer.partition(":")
+    if kind in ("ipv4", "ipv6"):
+        return rest.rsplit(":", 1)[0].strip("[]")
+    return peer
+
+
+def _caller(context, authenticated: bool) -> str:
+    """Who is asking, for the session store (as service.http.caller_of): the authenticated
+    key, not the metadata's text, at the peer's address."""
+    return f"{'key' if authenticated else ''}@{peer_host(context.peer())}"
 
 
 def _metadata_id(context) -> str:
@@ -65,10 +75,11 @@ class PolicyServicer(pb_grpc.PolicyServiceServicer):
 
     def __init__(self, service: PolicyService):
         self.service = service
+        self.authenticated = service.settings.api_key is not None
 
     async def _abort(self, context, code: Code, message: str, rid: str) -> None:
         context.set_trailing_metadata(((ERROR_CODE_KEY, code.label), (REQUEST_ID_KEY, rid)))
-        await context.abort(grpc.StatusCode[code.grpc_name], message)
+        await context.abort(grpc.StatusCode[code.grpc_name], bounded(message))
 
     async def _act(self, msg: pb.ActRequest, context, first: ActRequest | None = None,
                    index: int = 0, stream: bool = False) -> tuple[ActRequest, pb.ActResponse]:
@@ -77,15 +88,18 @@ class PolicyServicer(pb_grpc.PolicyServiceServicer):
         try:
             try:
                 req = from_message(msg, ActRequest)
-            except WireError as e:
+            except (WireError, ValueError, OverflowError, MemoryError) as e:
+                # an impossible tensor (e.g. shape [2**62, 2**62, 0] passes the size check
+                # and numpy cannot make it): the client's fault, not a bug to log
                 self.service.refused("grpc", Code.INVALID_ARGUMENT)
-                raise ServiceError(Code.INVALID_ARGUMENT, str(e)) from None
+                raise ServiceError(Code.INVALID_ARGUMENT, str(e) if isinstance(e, WireError)
+                                   else f"impossible tensor: {e}") from None
             if first is not None:
                 req = inherit(first, req, index)
             elif stream:
                 req = stream_session(req)
             out = await self.service.act(req, "grpc", rid, context.time_remaining(),
-                                         caller=_caller(context))
+                                         caller=_caller(context, self.authenticated))
             return req, to_message(out)
         except ServiceError as e:
             await self._abort(context, e.code, e.message, rid)
@@ -160,6 +174,17 @@ def _deny(handler: grpc.RpcMethodHandler) -> grpc.RpcMethodHandler:
     return grpc.unary_unary_rpc_method_handler(abort, **kw)
 
 
+def server_credentials(s) -> grpc.ServerCredentials | None:
+    """TLS credentials from the settings' certificate files (None without TLS); with a client
+    CA, clients must present a certificate it signed."""
+    if not s.tls:
+        return None
+    ca = s.tls_client_ca_file.read_bytes() if s.tls_client_ca_file else None
+    return grpc.ssl_server_credentials(
+        [(s.tls_key_file.read_bytes(), s.tls_cert_file.read_bytes())],
+        root_certificates=ca, require_client_auth=ca is not None)
+
+
 async def start_grpc(service: PolicyService, host: str, port: int) -> tuple[grpc.aio.Server, int]:
     """Start the gRPC server; returns it and the bound port. Health says NOT_SERVING until the
     service is ready."""
@@ -183,7 +208,9 @@ async def start_grpc(service: PolicyService, host: str, port: int) -> tuple[grpc
     await set_health(service.ready)
     service.on_ready_change(set_health)
     address = f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
-    bound = server.add_insecure_port(address)
+    credentials = server_credentials(s)
+    bound = server.add_secure_port(address, credentials) if credentials else \
+        server.add_insecure_port(address)
     if bound == 0:
         raise OSError(f"gRPC could not bind {address}")
     await server.start()

@@ -26,7 +26,8 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from proto import contract as c
 from ragdp import __version__
 
-from .errors import Code, ServiceError
+from .admin import busy
+from .errors import Code, ServiceError, bounded
 from .schemas import (
     ActRequestModel,
     ActResponseModel,
@@ -34,6 +35,7 @@ from .schemas import (
     ErrorModel,
     KnowledgeBaseUpdateModel,
     PolicyListModel,
+    validation_error,
 )
 from .service import PolicyService, new_request_id
 
@@ -43,22 +45,33 @@ OPEN_PATHS = frozenset({"/healthz", "/readyz"})
 ADMIN_PREFIX = "/v1/admin/"          # authenticated by the admin key, not the API key
 ERROR_STATUSES = sorted({code.http_status for code in Code})
 REQUEST_ID = "ragdp.request_id"          # where the middleware puts the id in the ASGI scope
+CALLER = "ragdp.caller"                  # and who is asking (caller_of)
+
 _ID_OK = re.compile(r"^[A-Za-z0-9._:-]{1,64}$")
 _STATUS_CODE = {413: Code.PAYLOAD_TOO_LARGE, 404: Code.NOT_FOUND, 405: Code.METHOD_NOT_ALLOWED}
 
 
 def _error(code: Code, detail: str, request_id: str | None = None,
-           status: int | None = None) -> Response:
-    headers = {"Retry-After": "1"} if code.retryable and code != Code.DEADLINE_EXCEEDED else {}
+           status: int | None = None, headers: Mapping[str, str] | None = None) -> Response:
+    headers = dict(headers or {})
+    if code.retryable and code != Code.DEADLINE_EXCEEDED:
+        headers["Retry-After"] = "1"
     if request_id:
         headers["X-Request-Id"] = request_id
-    body = {"detail": detail, "code": code.label, "request_id": request_id}
+    body = {"detail": bounded(detail), "code": code.label, "request_id": request_id}
     return Response(orjson.dumps(body), status or code.http_status, headers=headers,
                     media_type="application/json")
 
 
 def _request_id(scope: Scope) -> str:
     return scope.get(REQUEST_ID) or ""
+
+
+def caller_of(scope: Scope, authenticated: bool) -> str:
+    """Who is asking, for the session store: the authenticated key (not the header's text:
+    `Bearer K` and `x-api-key K` are one caller) at the client's address."""
+    client = scope.get("client")
+    return f"{'key' if authenticated else ''}@{client[0] if client else ''}"
 
 
 def check_key(expected: str, authorization: str | None, x_api_key: str | None) -> bool:
@@ -79,6 +92,7 @@ class GuardMiddleware:
         self.app, self.service = app, service
         self.api_key, self.limit, self.body_timeout = s.api_key, s.max_body_bytes, s.body_timeout_s
         self.admin_key, self.admin_limit = s.admin_key, s.max_admin_body_bytes
+        self.admin_body_timeout = s.admin_body_timeout_s
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
@@ -96,6 +110,10 @@ class GuardMiddleware:
                 "'x-admin-key: <admin key>'") if self.admin_key else (
                 "admin calls are off: the server has no admin key (set RAGDP_ADMIN_KEY)"),
                 rid)(scope, receive, send)
+        if admin and self.service.admin.full:        # before its body is read and held
+            self.service.refused("http", Code.RESOURCE_EXHAUSTED)
+            return await _error(Code.RESOURCE_EXHAUSTED, busy().message, rid,
+                                headers={"Connection": "close"})(scope, receive, send)
         limit = self.admin_limit if admin else self.limit
         if self.api_key and not admin and scope["path"] not in OPEN_PATHS and not check_key(
                 self.api_key, headers.get("authorization"), headers.get("x-api-key")):
@@ -107,28 +125,38 @@ class GuardMiddleware:
         length = headers.get("content-length")
         if length is not None and length.isdigit() and int(length) > limit:
             return await self._too_large(scope, receive, send, limit)
-        body = bytearray()
-        more = True
+        # the whole body within the deadline (a trickle of one byte every few seconds is cut)
+        timeout = self.admin_body_timeout if admin else self.body_timeout
+        loop = asyncio.get_running_loop()
+        end = loop.time() + timeout
+        chunks: list[bytes] = []
+        size, more = 0, True
         while more:
             try:
-                msg = await asyncio.wait_for(receive(), self.body_timeout)
+                msg = await asyncio.wait_for(receive(), max(0.0, end - loop.time()))
             except TimeoutError:
                 self.service.refused("http", Code.REQUEST_TIMEOUT)
                 r = _error(Code.REQUEST_TIMEOUT, f"request body not received within "
-                           f"{self.body_timeout:g} s", rid)
-                r.headers["Connection"] = "close"
+                           f"{timeout:g} s", rid, headers={"Connection": "close"})
                 return await r(scope, receive, send)
             if msg["type"] != "http.request":       # the client went away
                 return
-            body += msg.get("body", b"")
-            if len(body) > limit:
+            chunk = msg.get("body", b"")
+            if chunk:
+                chunks.append(chunk)
+                size += len(chunk)
+            if size > limit:
                 return await self._too_large(scope, receive, send, limit)
             more = msg.get("more_body", False)
+        body = chunks[0] if len(chunks) == 1 else b"".join(chunks)
+        del chunks
         if scope["path"] == "/act" and scope["method"] == "POST":
             # the hot path, straight to the handler: FastAPI's routing and request objects
             # cost a lone request ~0.3 ms (docs/serving.md)
-            r = await act_response(self.service, headers, bytes(body), receive, rid)
+            caller = caller_of(scope, self.api_key is not None)
+            r = await act_response(self.service, headers, body, receive, rid, caller)
             return await r(scope, receive, send)
+        scope[CALLER] = caller_of(scope, self.api_key is not None)
         replayed = False
 
         async def replay() -> Message:
@@ -136,7 +164,7 @@ class GuardMiddleware:
             if replayed:
                 return await receive()
             replayed = True
-            return {"type": "http.request", "body": bytes(body), "more_body": False}
+            return {"type": "http.request", "body": body, "more_body": False}
 
         await self.app(scope, replay, send)
 
@@ -148,22 +176,6 @@ class GuardMiddleware:
         await r(scope, receive, send)
 
 
-def validation_error(e: ValidationError, needs: str = "observation") -> tuple[Code, str]:
-    errors = e.errors()
-    bad_json = next((x for x in errors if x.get("type") == "json_invalid"), None)
-    if bad_json is not None:
-        return Code.MALFORMED_JSON, \
-            f"malformed JSON body: {bad_json.get('ctx', {}).get('error', bad_json.get('msg'))}"
-    if any(x.get("type") == "model_type" and not x.get("loc") for x in errors):
-        return Code.INVALID_ARGUMENT, f"body: must be a JSON object with `{needs}`"
-    parts = []
-    for x in errors[:6]:
-        loc = ".".join(str(p) for p in x.get("loc", ()))
-        parts.append(f"{loc or 'body'}: {x.get('msg')}")
-    more = f" (+{len(errors) - 6} more)" if len(errors) > 6 else ""
-    return Code.INVALID_ARGUMENT, "; ".join(parts) + more
-
-
 def decode_act(body: bytes) -> c.ActRequest:
     """An /act body as the contract request; ServiceError when it is not one."""
     try:
@@ -172,16 +184,6 @@ def decode_act(body: bytes) -> c.ActRequest:
         code, detail = validation_error(e)
         raise ServiceError(code, detail) from None
     return c.ActRequest(**{k: getattr(m, k) for k in type(m).model_fields})
-
-
-def decode_add(body: bytes) -> c.AddDemonstrations:
-    """An admin knowledge-base body as the contract message; ServiceError when it is not one."""
-    try:
-        d = AddDemonstrationsModel.model_validate_json(body).model_dump()
-    except ValidationError as e:
-        raise ServiceError(*validation_error(e, "demonstrations")) from None
-    return c.AddDemonstrations(**{**d, "demonstrations": [
-        c.Demonstration(**x) for x in d["demonstrations"]]})
 
 
 def header_timeout(value: str | None) -> float | None:
@@ -208,7 +210,7 @@ async def _client_gone(receive: Receive) -> None:
 
 
 async def act_response(service: PolicyService, headers: Mapping[str, str], body: bytes,
-                       receive: Receive, rid: str) -> Response:
+                       receive: Receive, rid: str, caller: str | None = None) -> Response:
     """POST /act: the whole exchange, every outcome a response (an error is counted and
     answered in the contract's form; a client that went away gets 499, its queued job
     dropped). `headers` lower-cased."""
@@ -221,9 +223,6 @@ async def act_response(service: PolicyService, headers: Mapping[str, str], body:
             raise
         if req.timeout_ms is not None:
             timeout_ms = req.timeout_ms
-        caller = None
-        if service.settings.api_key:
-            caller = headers.get("x-api-key") or headers.get("authorization")
         work = asyncio.ensure_future(service.act(
             req, "http", rid, None if timeout_ms is None else timeout_ms / 1e3, caller))
         gone = asyncio.ensure_future(_client_gone(receive))
@@ -255,7 +254,7 @@ def _openapi_extras(app: FastAPI) -> None:
             return app.openapi_schema
         schema = base()
         comps = schema.setdefault("components", {}).setdefault("schemas", {})
-        for model in (ActRequestModel, ErrorModel):
+        for model in (ActRequestModel, AddDemonstrationsModel, ErrorModel):
             js = model.model_json_schema(ref_template="#/components/schemas/{model}")
             comps.update(js.pop("$defs", {}))
             comps[model.__name__] = js
@@ -281,7 +280,8 @@ def create_app(service: PolicyService) -> FastAPI:
     async def _on_http_error(request: Request, e: StarletteHTTPException) -> Response:
         code = _STATUS_CODE.get(e.status_code, Code.INVALID_ARGUMENT)
         service.refused("http", code)
-        return _error(code, str(e.detail), _request_id(request.scope), status=e.status_code)
+        return _error(code, str(e.detail), _request_id(request.scope), status=e.status_code,
+                      headers=e.headers)       # 405 keeps its Allow
 
     @app.exception_handler(Exception)
     async def _on_bug(request: Request, e: Exception) -> Response:
@@ -300,7 +300,8 @@ def create_app(service: PolicyService) -> FastAPI:
         # served by GuardMiddleware before routing; declared here for the schema and reached
         # only by an app stack without the guard
         return await act_response(service, request.headers, await request.body(),
-                                  request.receive, _request_id(request.scope))
+                                  request.receive, _request_id(request.scope),
+                                  request.scope.get(CALLER))
 
     @app.get("/v1/policies", response_model=PolicyListModel,
              summary="The policies being served")
@@ -310,24 +311,27 @@ def create_app(service: PolicyService) -> FastAPI:
 
     @app.post("/v1/admin/knowledge-base", response_model=KnowledgeBaseUpdateModel,
               responses=errors, summary="Add demonstrations to a served bundle's knowledge "
-                                        "base (admin key)")
+                                        "base (admin key)",
+              openapi_extra={"requestBody": {"required": True, "content": {
+                  "application/json": {"schema": {
+                      "$ref": "#/components/schemas/AddDemonstrations"}}}}})
     async def add_demonstrations(request: Request) -> Response:
         try:
             if not service.ready:
                 raise ServiceError(Code.UNAVAILABLE, f"not ready: {service.state}")
-            body = await asyncio.to_thread(decode_add, await request.body())   # up to 256 MiB
-            out = await service.admin.add(body)
+            # decoded, checked and built in a child process (service/admin.py)
+            out = await service.admin.add(await request.body())
         except ServiceError as e:
             service.refused("http", e.code)
             raise
         return Response(orjson.dumps(out), media_type="application/json")
 
-    @app.get("/healthz", summary="Liveness: the process answers")
+    @app.get("/healthz", summary="Liveness: the process answers (HEAD too)")
     async def healthz() -> dict:
         return {"status": "alive", "state": service.state}
 
-    @app.get("/readyz", summary="Readiness: 503 until every policy is loaded and warmed up",
-             responses={503: {"model": ErrorModel}})
+    @app.get("/readyz", summary="Readiness: 503 until every policy is loaded and warmed up "
+                                "(HEAD too)", responses={503: {"model": ErrorModel}})
     async def readyz(request: Request) -> Response:
         if service.ready:
             return JSONResponse({"status": "ready", "policies": service.registry.names()})
@@ -339,5 +343,7 @@ def create_app(service: PolicyService) -> FastAPI:
     async def metrics() -> Response:
         return Response(service.metrics.render(), media_type=service.metrics.content_type)
 
+    for path, fn in (("/healthz", healthz), ("/readyz", readyz)):   # probes that send HEAD
+        app.add_api_route(path, fn, methods=["HEAD"], include_in_schema=False)
     _openapi_extras(app)
     return app

@@ -10,6 +10,7 @@ import base64
 import binascii
 import io
 import re
+import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -109,7 +110,18 @@ def _decode(text: str, what: str, shape: tuple[int, int, int],
                       "the serve extra); send the frame as C x H x W integers") from None
     C, H, W = shape
     try:
-        with Image.open(io.BytesIO(raw), formats=("PNG", "JPEG")) as im:
+        with warnings.catch_warnings():
+            # Pillow's own bomb check (a warning, then an error, far above our limit) runs
+            # before ours can read the size: both are this request's fault
+            warnings.simplefilter("error", Image.DecompressionBombWarning)
+            im = Image.open(io.BytesIO(raw), formats=("PNG", "JPEG"))
+    except (Image.DecompressionBombError, Image.DecompressionBombWarning):
+        raise invalid(f"{what}: a decompression bomb: its header claims more pixels than the "
+                      f"server's limit of {limits.max_pixels} per frame") from None
+    except (OSError, SyntaxError, ValueError) as e:     # PIL.UnidentifiedImageError is OSError
+        raise invalid(f"{what}: not a PNG or JPEG image that decodes ({e})") from None
+    try:
+        with im:
             w, h = im.size                  # from the header: nothing decoded yet
             _pixels((h, w), what, limits)
             if (h, w) != (H, W):

@@ -51,6 +51,12 @@ class Metrics(RuntimeHooks):
         self.ready = Gauge("ragdp_ready", "1 once every policy is loaded and warmed up.",
                            registry=r)
         self.policies = Gauge("ragdp_policies_loaded", "Policies being served.", registry=r)
+        self.connection_events = Counter(
+            "ragdp_http_connection_events", "HTTP connections closed or refused by the "
+            "connection guard (evicted, refused, header_timeout, headers_too_large, "
+            "bad_request, resource_exhausted).", ["event"], registry=r)
+        self.connections = Gauge("ragdp_http_connections", "Open HTTP connections.",
+                                 registry=r)
 
     # RuntimeHooks
     def queue_depth(self, depth: int) -> None:

@@ -10,9 +10,11 @@ import types
 import typing
 from typing import Any, Union
 
-from pydantic import BaseModel, ConfigDict, Field, create_model
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model
 
 from proto import contract as c
+
+from .errors import Code
 
 # The contract's bounds as JSON Schema keywords: shown in the OpenAPI schema, checked by the
 # one validation path (service/requests.py) so that both transports give the same message.
@@ -61,3 +63,23 @@ PolicyListModel = model_for(c.PolicyList)
 ErrorModel = model_for(c.ErrorBody)
 AddDemonstrationsModel = model_for(c.AddDemonstrations)
 KnowledgeBaseUpdateModel = model_for(c.KnowledgeBaseUpdate)
+
+
+def validation_error(e: ValidationError, needs: str = "observation") -> tuple[Code, str]:
+    errors = e.errors()
+    bad_json = next((x for x in errors if x.get("type") == "json_invalid"), None)
+    if bad_json is not None:
+        return Code.MALFORMED_JSON, \
+            f"malformed JSON body: {bad_json.get('ctx', {}).get('error', bad_json.get('msg'))}"
+    if any(x.get("type") == "model_type" and not x.get("loc") for x in errors):
+        return Code.INVALID_ARGUMENT, f"body: must be a JSON object with `{needs}`"
+    parts = []
+    for x in errors[:6]:
+        loc = ".".join(_clip(str(p)) for p in x.get("loc", ()))   # keys are client text
+        parts.append(f"{loc or 'body'}: {x.get('msg')}")
+    more = f" (+{len(errors) - 6} more)" if len(errors) > 6 else ""
+    return Code.INVALID_ARGUMENT, "; ".join(parts) + more
+
+
+def _clip(text: str, limit: int = 64) -> str:
+    return text if len(text) <= limit else f"{text[:limit]}..."

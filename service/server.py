@@ -9,7 +9,9 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import resource
 import socket
+import ssl
 import threading
 
 import grpc
@@ -17,7 +19,7 @@ import uvicorn
 import uvloop
 
 from .config import Settings
-from .connections import protocol_class
+from .connections import ConnectionGuard, protocol_class
 from .grpc_server import start_grpc
 from .http import create_app
 from .registry import Loader
@@ -47,6 +49,26 @@ def _bind(host: str, port: int) -> socket.socket:
     return sock
 
 
+def raise_open_files(needed: int) -> None:
+    """Raise the soft limit on open files towards the hard one when `needed` is more (each
+    HTTP connection is a file; the usual soft limit of 1024 is the connection limit)."""
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    if soft != resource.RLIM_INFINITY and soft < needed:
+        target = needed if hard == resource.RLIM_INFINITY else min(hard, needed)
+        with contextlib.suppress(ValueError, OSError):
+            resource.setrlimit(resource.RLIMIT_NOFILE, (target, hard))
+
+
+def tls_options(s: Settings) -> dict:
+    """uvicorn's TLS settings from ours (none without a certificate)."""
+    if not s.tls:
+        return {}
+    opts = {"ssl_certfile": str(s.tls_cert_file), "ssl_keyfile": str(s.tls_key_file)}
+    if s.tls_client_ca_file is not None:
+        opts.update(ssl_ca_certs=str(s.tls_client_ca_file), ssl_cert_reqs=ssl.CERT_REQUIRED)
+    return opts
+
+
 class Server:
     def __init__(self, settings: Settings, loader: Loader | None = None):
         self.settings = settings
@@ -62,15 +84,21 @@ class Server:
         self._grpc, self.grpc_port = await start_grpc(self.service, s.host, s.grpc_port)
         sock = _bind(s.host, s.http_port)
         self.http_port = sock.getsockname()[1]
+        raise_open_files(s.max_connections + 256)
+        metrics = self.service.metrics
+        self.guard = ConnectionGuard(
+            s.max_connections, s.max_connections_per_client, s.header_timeout_s,
+            s.max_header_bytes, on_event=lambda e: metrics.connection_events.labels(e).inc())
+        metrics.connections.set_function(lambda: len(self.guard.open))
         config = uvicorn.Config(
             create_app(self.service), log_level=s.log_level.lower(), access_log=False,
-            lifespan="off", http=protocol_class(s.header_timeout_s),
+            lifespan="off", http=protocol_class(self.guard),
             timeout_keep_alive=max(1, round(s.keep_alive_s)),
-            limit_concurrency=s.max_connections,
-            h11_max_incomplete_event_size=16 * 1024,
+            limit_concurrency=None,             # the guard's limits (service/connections.py)
             # every request is answered before the ports close (service.close), so this only
             # bounds how long a stuck connection can hold the exit
-            timeout_graceful_shutdown=max(1, int(s.shutdown_grace_s)))
+            timeout_graceful_shutdown=max(1, int(s.shutdown_grace_s)),
+            **tls_options(s))
         self._uvicorn = _Uvicorn(config)
         self._tasks.append(asyncio.create_task(self._uvicorn.serve(sockets=[sock])))
         while not self._uvicorn.started:
@@ -122,7 +150,8 @@ class BackgroundServer:
 
     @property
     def http_url(self) -> str:
-        return f"http://{self.server.settings.host}:{self.server.http_port}"
+        scheme = "https" if self.server.settings.tls else "http"
+        return f"{scheme}://{self.server.settings.host}:{self.server.http_port}"
 
     @property
     def grpc_target(self) -> str:

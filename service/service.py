@@ -59,16 +59,18 @@ class PolicyService:
         self.loader = loader or bundle_loader(settings.bundle_refs, settings.device)
         self.metrics = metrics or Metrics()
         self.registry = Registry()
-        self.admin = KnowledgeBaseAdmin(self.registry)
+        self.admin = KnowledgeBaseAdmin(self.registry, settings.admin_nice)
         # torch's OpenMP thread count is per thread: each inference thread sets its own (left
         # at the default, its torch ops ran on every core against the backend: 3x slower)
         self.runtime = Runtime(settings.max_batch, settings.max_wait_ms / 1e3,
                                settings.queue_size, settings.workers, hooks=self.metrics,
                                thread_init=lambda: set_threads(settings.torch_threads))
-        self.sessions = SessionStore(settings.max_sessions, settings.session_ttl_s)
+        self.sessions = SessionStore(settings.max_sessions, settings.session_ttl_s,
+                                     settings.max_sessions_per_caller)
         self.image_limits = ImageLimits.of(settings)
         self.state = "loading"           # loading -> ready | failed; -> stopping
         self.error: str | None = None
+        self.failure: BaseException | None = None     # what made loading fail
         self._ready_listeners: list[Callable[[bool], object]] = []
 
     # -- life cycle ---------------------------------------------------------------------------
@@ -92,6 +94,7 @@ class PolicyService:
         try:
             await asyncio.to_thread(self._load_sync)
         except Exception as e:  # noqa: BLE001 - reported on /readyz and by the process exit
+            self.failure = e
             self.error = f"{type(e).__name__}: {e}"
             log.error("loading failed: %s", self.error)
             await self._set_state("failed")

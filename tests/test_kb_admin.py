@@ -130,7 +130,9 @@ def test_bad_demonstrations_are_refused_with_where(bundle, new_demo):
         nan = {**new_demo, "actions": [[float("nan")] * 7] + new_demo["actions"][1:]}
         for demo, words in ((bad_key, "observes"), (short, "must be equal"),
                             (wide, "(steps, 7)"), (tiny, "a window's worth"),
-                            (nan, "NaN")):
+                            (nan, "NaN"), ({**new_demo, "name": ""}, "printable"),
+                            ({**new_demo, "name": "  "}, "not only spaces"),
+                            ({**new_demo, "name": "a\nb"}, "printable")):
             r = cl.post("/v1/admin/knowledge-base", content=json.dumps({"demonstrations": [demo]}))
             assert r.status_code == 422, r.text
             assert words in r.json()["detail"] and "demonstrations[0]" in r.json()["detail"]

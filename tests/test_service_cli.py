@@ -47,6 +47,22 @@ def test_missing_bundle_is_a_clear_error(tmp_path):
         assert p.returncode == 2 and "shipped default bundle" in p.stderr
 
 
+def test_a_corrupted_bundle_and_equal_keys_exit_2(tiny_bundle, tmp_path):
+    import shutil
+    bundle = tmp_path / "square_ph"
+    shutil.copytree(tiny_bundle, bundle)
+    with open(bundle / "edm.safetensors", "ab") as f:
+        f.write(b"\0")
+    p = subprocess.run([sys.executable, "-m", "service", "--bundle", str(bundle),
+                        "--http-port", "0", "--grpc-port", "0"], cwd=ROOT, env=_env(),
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2 and "does not match its sha256" in p.stderr, p.stderr[-2000:]
+    p = subprocess.run([sys.executable, "-m", "service", "--bundle", str(tiny_bundle)],
+                       cwd=ROOT, env=_env(RAGDP_API_KEY="same", RAGDP_ADMIN_KEY="same"),
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2 and "RAGDP_ADMIN_KEY must differ" in p.stderr, p.stderr[-2000:]
+
+
 def test_process_serves_named_bundle_and_stops_on_sigterm(tiny_bundle):
     http, grpc_port = free_port(), free_port()
     proc = subprocess.Popen(

@@ -162,7 +162,7 @@ def test_grpc_impossible_tensors_are_invalid_argument_and_not_retried(server, wi
     before = metric(httpx.get(f"{server.http_url}/metrics").text, "ragdp_requests_total",
                     policy="unknown", sampler="invalid", transport="grpc",
                     status="invalid_argument")
-    for shape, data in (([1] * 40, [0.0]), ([2**40, 2**40], [0.0])):
+    for shape, data in (([1] * 40, [0.0]), ([2**40, 2**40], [0.0]), ([2**62, 2**62, 0], [])):
         ch = grpc.insecure_channel(server.grpc_target)
         from proto.ragdp.v1 import policy_pb2_grpc
         stub = policy_pb2_grpc.PolicyServiceStub(ch)
@@ -180,7 +180,65 @@ def test_grpc_impossible_tensors_are_invalid_argument_and_not_retried(server, wi
     after = metric(httpx.get(f"{server.http_url}/metrics").text, "ragdp_requests_total",
                    policy="unknown", sampler="invalid", transport="grpc",
                    status="invalid_argument")
-    assert after == before + 2
+    assert after == before + 3
+
+
+def test_impossible_tensors_log_no_traceback(server, caplog):
+    from proto.ragdp.v1 import policy_pb2_grpc
+    ch = grpc.insecure_channel(server.grpc_target)
+    stub = policy_pb2_grpc.PolicyServiceStub(ch)
+    with caplog.at_level("INFO"):
+        for _ in range(5):
+            with pytest.raises(grpc.RpcError) as e:
+                stub.Act(pb.ActRequest(policy=EDM, flat=pb.Tensor(shape=[2**62, 2**62, 0])),
+                         timeout=10)
+            assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+            assert "impossible tensor" in e.value.details()
+    ch.close()
+    assert not [r for r in caplog.records if r.exc_info or r.levelname == "ERROR"]
+
+
+def test_error_details_echo_client_text_bounded(server, window):
+    huge = "x" * 900_000
+    r = httpx.post(f"{server.http_url}/act", timeout=60,
+                   json={"policy": huge, "observation": window.tolist()})
+    assert r.status_code == 422 and len(r.json()["detail"]) < 2100
+    assert "more characters" in r.json()["detail"]
+    r = httpx.post(f"{server.http_url}/act", timeout=60,
+                   json={"policy": EDM, "observation": {huge: [[0.0]] * 2}})
+    assert r.status_code == 422 and len(r.json()["detail"]) < 2100
+    from proto.ragdp.v1 import policy_pb2_grpc
+    ch = grpc.insecure_channel(server.grpc_target)
+    with pytest.raises(grpc.RpcError) as e:
+        policy_pb2_grpc.PolicyServiceStub(ch).Act(
+            pb.ActRequest(policy=huge, flat=array_to_tensor(window)), timeout=10)
+    ch.close()
+    assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT and len(e.value.details()) < 2100
+
+
+def test_sessions_belong_to_the_authenticated_caller_not_the_header_text(tiny_bundle, window):
+    warm = {"policy": EDM, "sampler": "ragdp-warm", "num_steps": 1,
+            "observation": window.tolist(), "session": "robot-1", "seed": 1}
+    with running(tiny_bundle, api_key="K") as srv, \
+            httpx.Client(base_url=srv.http_url, timeout=60) as cl:
+        first = cl.post("/act", json=warm, headers={"Authorization": "Bearer K"})
+        again = cl.post("/act", json=warm, headers={"x-api-key": "K"})
+        assert first.status_code == again.status_code == 200
+        assert first.json()["start"] != "warm" and again.json()["start"] == "warm"
+        assert len(srv.service.sessions) == 1
+
+
+def test_one_caller_cannot_evict_another_callers_sessions():
+    from ragdp.warm import Previous
+    from service.sessions import SessionStore
+    store = SessionStore(capacity=100, ttl_s=60, per_caller=3)
+    robot = SessionStore.key("s", EDM, "key@10.0.0.7")
+    store.put(robot, Previous(np.zeros((16, 7), np.float32), np.zeros(46, np.float32)))
+    for i in range(50):
+        store.put(SessionStore.key(f"flood-{i}", EDM, "key@10.0.0.99"),
+                  Previous(np.zeros((16, 7), np.float32), np.zeros(46, np.float32)))
+    assert store.get(robot) is not None and len(store) == 4
+    assert store.owned("key@10.0.0.99") == 3 and store.owned("key@10.0.0.7") == 1
 
 
 def _raw(port: int, data: bytes) -> socket.socket:

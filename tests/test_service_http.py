@@ -36,7 +36,8 @@ def test_policies_listing(client):
     assert edm["observation_keys"] == KEYS and edm["obs_dim"] == 23 and edm["action_dim"] == 7
     assert set(edm["samplers"]) == {"euler", "heun", "dpmpp", "ragdp-vp", "ragdp-ve", "ragdp-sde",
                                    "ragdp-warm", "ragdp-auto"}
-    assert set(by_name[DDPM]["samplers"]) == {"ddpm", "ddim", "dpmpp", "ragdp-vp"}
+    assert set(by_name[DDPM]["samplers"]) == {"ddpm", "ddim", "dpmpp", "ragdp-vp", "ragdp-ve",
+                                              "ragdp-sde", "ragdp-warm"}
     assert len(edm["fingerprint"]) == 64 and edm["fingerprint"] != by_name[DDPM]["fingerprint"]
 
 
@@ -106,8 +107,8 @@ def test_bad_inputs(client, window):
          "unknown sampler 'magic'")
     _err(post({"policy": EDM, "observation": obs, "sampler": "ddim"}), 422,
          "'ddim' is not valid for a VE model")
-    _err(post({"policy": DDPM, "observation": obs, "sampler": "ragdp-ve"}), 422,
-         "'ragdp-ve' is not valid for a VP model")
+    _err(post({"policy": DDPM, "observation": obs, "sampler": "heun"}), 422,
+         "'heun' is not valid for a VP model")
     for r in (1.0, -0.1, 1.5):
         _err(post({"policy": EDM, "observation": obs, "sampler": "ragdp-ve", "leap_ratio": r}),
              422, "leap_ratio must be in [0, 1)")

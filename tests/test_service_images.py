@@ -85,7 +85,7 @@ def test_an_image_request_answers_identically_on_both_transports(server, transpo
     as_png = dataclasses.replace(req, images={k: [png(f) for f in v] for k, v in images.items()})
     a, b, p = http.act(req), grpc_.act(req), http.act(as_png)
     assert comparable(a) == comparable(b) == comparable(p)
-    assert (a.retrieval is not None) == (sampler == "ragdp-vp")
+    assert (a.retrieval is not None) == a.sampler.startswith("ragdp")
     # the policy's own answer (in this thread: equal up to float rounding across threads)
     policy = server.service.registry.lookup(name).policy
     own = policy.act(obs[None], policy.plan(sampler, steps, leap), [11],
@@ -197,3 +197,32 @@ def test_image_limits_are_the_settings_and_bound_every_frame(server, transports)
     as_png = dataclasses.replace(req, images={k: [png(f) for f in v] for k, v in images.items()})
     with pytest.raises(Exception, match="over the 100-byte limit"):
         prepare(registry, as_png, limits=ImageLimits(max_bytes=100))
+
+
+def bomb_png(width: int, height: int) -> str:
+    """A small PNG whose header claims width x height pixels (a decompression bomb)."""
+    import struct
+    import zlib
+    buf = io.BytesIO()
+    Image.new("L", (4, 4)).save(buf, "PNG")
+    raw = bytearray(buf.getvalue())
+    ihdr = raw.index(b"IHDR")
+    raw[ihdr + 4:ihdr + 12] = struct.pack(">II", width, height)
+    raw[ihdr + 17:ihdr + 21] = struct.pack(">I", zlib.crc32(bytes(raw[ihdr:ihdr + 17])))
+    return base64.b64encode(bytes(raw)).decode()
+
+
+def test_a_decompression_bomb_png_is_422_not_500(server, transports):
+    info = next(p for p in transports[0].policies() if p.name == CAM)
+    obs, images = inputs(info, seed=0)
+    key = next(iter(images))
+    # 13 400 x 13 400 trips Pillow's own error, 10 000 x 10 000 its warning: both before our
+    # pixel check could read the size
+    for side in (13_400, 10_000):
+        frames = [bomb_png(side, side)] * info.n_obs_steps
+        r = httpx.post(f"{server.http_url}/act", timeout=60, json={
+            "observation": obs.tolist(), "policy": CAM, "images": {**{
+                k: [png(f) for f in v] for k, v in images.items()}, key: frames}})
+        assert r.status_code == 422, r.text
+        assert r.json()["code"] == "invalid_argument"
+        assert "decompression bomb" in r.json()["detail"] and key in r.json()["detail"]

@@ -19,7 +19,7 @@ from ..dataset import DemoSet
 from ..digest import KB_DIR
 from ..errors import ConfigError
 from ..normalize import Normalizer
-from .store import KnowledgeBase, embed_windows
+from .store import KnowledgeBase, auto_index, embed_windows
 
 
 class DemoNameTaken(ConfigError):
@@ -60,12 +60,15 @@ def demo_entries(demos: DemoSet, manifest: Manifest, embed: Normalizer
 
 
 def extended(kb: KnowledgeBase, demos: DemoSet, manifest: Manifest) -> KnowledgeBase:
-    """A new knowledge base: `kb`'s entries followed by those of `demos`."""
+    """A new knowledge base: `kb`'s entries followed by those of `demos`. An exact index
+    becomes an approximate one once the keys pass APPROX_MIN_FLOATS (`auto_index`)."""
     keys, values, origins = demo_entries(demos, manifest, kb.embed)
+    factory, params = auto_index(len(kb) + len(keys), kb.keys.shape[1], kb.index_factory,
+                                 kb.search_params)
     return KnowledgeBase(np.concatenate([kb.keys, keys]), np.concatenate([kb.values, values]),
                          np.concatenate([kb.origins, origins + np.array([len(kb.demo_names), 0])]),
                          kb.embed, kb.n_obs_steps, kb.demo_names + list(demos.names),
-                         index_factory=kb.index_factory, search_params=kb.search_params)
+                         index_factory=factory, search_params=params)
 
 
 def kb_files(manifest: Manifest) -> dict[str, str]:

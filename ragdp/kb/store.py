@@ -22,13 +22,70 @@ from pathlib import Path
 
 import faiss
 import numpy as np
-from safetensors.numpy import load_file, save_file
+from safetensors.numpy import save_file
 
 from ..digest import sha256_file, write_atomic
 from ..normalize import Normalizer
 
 FORMAT = "ragdp.kb/1"
 FLAT = "Flat"
+# An exact search reads every key: at 2**22 key floats (91k entries of a 46-dim key) one query
+# costs ~1.5 ms on a 2-core VM (`python -m bench.kb_index`), as much as the HTTP or gRPC round
+# trip around it and more than half a network evaluation. From there a knowledge base that
+# grows gets an inverted-file index (`auto_index`), whose measured recall@1 is >= 0.999.
+APPROX_MIN_FLOATS = 1 << 22
+APPROX_NPROBE = 16
+_CHUNK = 4 << 20                 # bytes per read when loading arrays (the GIL is free meanwhile)
+_DTYPES = {"F32": np.float32, "F64": np.float64, "I64": np.int64, "I32": np.int32}
+
+
+def auto_index(entries: int, key_dim: int, factory: str = FLAT, search_params: str = ""
+               ) -> tuple[str, str]:
+    """The index a knowledge base of `entries` keys should have: an explicit approximate
+    `factory` is kept; an exact one is replaced by "IVF<nlist>,Flat" (nlist the power of two
+    nearest below 4 sqrt(entries), nprobe 16) from APPROX_MIN_FLOATS key floats on."""
+    if factory != FLAT or entries * key_dim < APPROX_MIN_FLOATS:
+        return factory, search_params
+    nlist = 1 << max(4, int(np.log2(4 * np.sqrt(entries))))
+    return f"IVF{nlist},Flat", f"nprobe={APPROX_NPROBE}"
+
+
+def read_arrays(path: str | Path) -> dict[str, np.ndarray]:
+    """A safetensors file's arrays, read in 4 MiB pieces straight into the arrays: unlike
+    safetensors' own loader (which held the GIL for 81 ms on a 100 MB file), this leaves the
+    interpreter to other threads between reads, so a server reloading its knowledge base keeps
+    answering."""
+    path = Path(path)
+    size = path.stat().st_size
+    with open(path, "rb", buffering=0) as f:
+        n = int.from_bytes(f.read(8), "little")
+        if not 2 <= n <= min(size - 8, 100 << 20):
+            raise ValueError(f"{path}: not a safetensors file (header length {n})")
+        header = json.loads(f.read(n))
+        base = 8 + n
+        out = {}
+        for name, spec in header.items():
+            if name == "__metadata__":
+                continue
+            dtype = _DTYPES.get(spec.get("dtype"))
+            if dtype is None:
+                raise ValueError(f"{path}: {name}: unsupported dtype {spec.get('dtype')!r}")
+            begin, end = (int(x) for x in spec["data_offsets"])
+            shape = tuple(int(x) for x in spec["shape"])
+            a = np.empty(shape, dtype)
+            if end - begin != a.nbytes or base + end > size or begin < 0:
+                raise ValueError(f"{path}: {name}: offsets {begin}..{end} do not fit shape "
+                                 f"{list(shape)} in a {size}-byte file")
+            f.seek(base + begin)
+            view = memoryview(a.reshape(-1).view(np.uint8)) if a.nbytes else memoryview(b"")
+            done = 0
+            while done < a.nbytes:
+                got = f.readinto(view[done:done + _CHUNK])
+                if not got:
+                    raise ValueError(f"{path}: {name}: file ends early")
+                done += got
+            out[name] = a
+        return out
 
 
 @dataclass
@@ -167,7 +224,7 @@ class KnowledgeBase:
             if sha256_file(path) != digest:
                 raise ValueError(f"knowledge base file {path} does not match its sha256 in "
                                  f"kb.json: corrupted or replaced")
-        arrays = load_file(str(directory / "kb.safetensors"))
+        arrays = read_arrays(directory / "kb.safetensors")
         kb = cls.__new__(cls)
         kb.keys, kb.values, kb.origins = arrays["keys"], arrays["values"], arrays["origins"]
         kb.embed = Normalizer.from_dict(meta["embed"])
