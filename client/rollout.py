@@ -62,9 +62,12 @@ class GrowKB:
     task: str
     keys: tuple[str, ...]         # the policy's observation keys and dims, in the flat order
     dims: tuple[int, ...]
+    index: tuple[int, ...] | None = None   # the policy's flat order in the task's (None: same)
 
     def add(self, seed: int, observations, actions) -> None:
         """Post one episode; a failure is reported on stderr, never fails the episode."""
+        if self.index is not None:
+            observations = observations[:, list(self.index)]
         bounds = np.cumsum((0, *self.dims))
         demo = {"name": f"client.rollout:{self.task}:seed-{seed}:{uuid.uuid4().hex[:8]}",
                 "observation": {k: observations[:, bounds[i]:bounds[i + 1]].tolist()
@@ -83,12 +86,15 @@ class GrowKB:
 
 
 class RemoteAct:
-    """An act-function over the network; per-call seeds derive from the episode seed."""
+    """An act-function over the network; per-call seeds derive from the episode seed. `index`
+    (observation_index) puts the task's flat observation into the policy's order."""
 
     def __init__(self, server: str, api_key: str | None, timeout_s: float, budget_s: float,
-                 request: Request, grow: GrowKB | None = None):
+                 request: Request, grow: GrowKB | None = None,
+                 index: tuple[int, ...] | None = None):
         self.transport = connect(server, api_key, timeout_s, RetryPolicy(budget_s=budget_s))
         self.request, self.grow = request, grow
+        self.index = None if index is None else np.asarray(index)
         self.episode_seed, self.calls = 0, 0
         self.session = ""
 
@@ -98,6 +104,8 @@ class RemoteAct:
         self.session = f"rollout-{uuid.uuid4().hex[:12]}-{seed}"
 
     def __call__(self, obs) -> Chunk:
+        if self.index is not None:
+            obs = obs[..., self.index]
         r = self.transport.act(ActRequest(observation=obs,
                                           seed=call_seed(self.episode_seed, self.calls),
                                           session=self.session, reset=self.calls == 0,
@@ -121,18 +129,41 @@ def choose_policy(policies: list[PolicyInfo], task: str, request: Request) -> Po
     try:
         return select_policy(policies, task, request.policy, request.sampler)
     except PolicyChoiceError as e:
+        by_name = {p.name: p for p in policies}
+        offering = [n for n in e.choices if n in by_name
+                    and (request.sampler is None or request.sampler in by_name[n].samplers)]
+        if request.sampler and e.choices and not offering:
+            # no policy offers the sampler: the commands that would work name what each serves
+            cmds = "\n".join(
+                f"  python -m client.rollout --task {task} --policy {n} --sampler "
+                f"{{{','.join(by_name[n].samplers)}}}" for n in e.choices if n in by_name)
+            why = ("" if not request.sampler.startswith("ragdp") or any(
+                by_name[n].knowledge_base_entries for n in e.choices if n in by_name) else
+                f"\n{request.sampler} needs a knowledge base, which none of these policies has "
+                "(a converted LeRobot policy gets one from ragdp.convert lerobot --data "
+                "DATASET_DIR, or later from ragdp.kb build)")
+            raise ConfigError(f"{e}{why}\nwhat they serve instead:\n{cmds}") from None
         flag = f" --sampler {request.sampler}" if request.sampler else ""
         cmds = "\n".join(f"  python -m client.rollout --task {task} --policy {n}{flag}"
-                         for n in e.choices)
+                         for n in (offering or e.choices))
         raise ConfigError(f"{e}\nchoose one:\n{cmds}") from None
+
+
+def observation_index(policy: PolicyInfo, task: str) -> tuple[int, ...] | None:
+    """Where the policy's flat observation is in the task's (None: the same order): a policy
+    observes the task's own keys, or LeRobot's feature names for them (TaskSpec.lerobot_features,
+    e.g. a converted LeRobot policy's observation.state and observation.environment_state)."""
+    try:
+        index = get_task(task).observation_index(list(policy.observation_keys),
+                                                 dict(policy.observation_dims))
+    except ValueError as e:
+        raise ConfigError(f"policy {policy.name!r} {e}") from None
+    return None if index is None else tuple(int(i) for i in index)
 
 
 def check_compatible(policy: PolicyInfo, task: str) -> None:
     spec = get_task(task)
-    keys, dims = list(policy.observation_keys), dict(policy.observation_dims)
-    if keys != list(spec.obs_keys) or any(int(dims[k]) != spec.obs_dims[k] for k in keys):
-        raise ConfigError(f"policy {policy.name!r} observes {keys} {dims}, but task {task!r} "
-                          f"provides {list(spec.obs_keys)} {spec.obs_dims}")
+    observation_index(policy, task)
     if policy.action_dim != spec.action_dim:
         raise ConfigError(f"policy {policy.name!r} outputs {policy.action_dim}-d actions; "
                           f"task {task!r} takes {spec.action_dim}")
@@ -244,10 +275,13 @@ def rollout(task: str, server: str, request: Request, episodes: int, seed: int, 
         if resume:
             raise ConfigError("--grow-kb changes the policy's fingerprint as it runs: such a "
                               "run cannot be resumed; start a new one")
+    index = observation_index(policy, task)
+    if grow_kb:
         grow = GrowKB(server, key, policy.name, task, tuple(policy.observation_keys),
-                      tuple(int(policy.observation_dims[k]) for k in policy.observation_keys))
+                      tuple(int(policy.observation_dims[k]) for k in policy.observation_keys),
+                      index)
     factory = functools.partial(_make_remote, server, api_key, timeout_s, budget_s, request,
-                                grow)
+                                grow, index)
     seeds = list(range(seed, seed + episodes))
     jsonl = out.with_suffix(".jsonl") if out else None
     header = {"task": task, "server": server, "policy": policy.name,

@@ -28,6 +28,7 @@ from .runner import (
     run_summary,
     write_json_atomic,
 )
+from .tasks import get_task
 
 
 class InProcessPolicy:
@@ -36,7 +37,8 @@ class InProcessPolicy:
     def __init__(self, bundle: str, policy: str | None, sampler: str | None,
                  num_steps: int | None, leap_ratio: float | None, base: str | None,
                  start_sigma: float | None = None, retrieval_k: int | None = None,
-                 backend: str = "auto", threads: int = 1):
+                 backend: str = "auto", threads: int = 1,
+                 index: tuple[int, ...] | None = None):
         import tempfile
         from pathlib import Path
 
@@ -54,12 +56,16 @@ class InProcessPolicy:
             self.policy.use_backend(backend, cache_dir=Path(tempfile.gettempdir()) / "ragdp-cache",
                                     buckets=(1,))
         self.episode_seed, self.calls, self.previous = 0, 0, None
+        # the policy's flat observation in the task's (describe's "observation_index")
+        self.index = None if index is None else list(index)
 
     def begin_episode(self, seed: int) -> None:
         """A new episode: new per-call seeds, and no warm start from the last one."""
         self.episode_seed, self.calls, self.previous = seed, 0, None
 
     def __call__(self, obs):
+        if self.index is not None:
+            obs = obs[..., self.index]
         r = self.policy.act(obs[None], self.plan, [call_seed(self.episode_seed, self.calls)],
                             previous=[self.previous] if self.plan.warm else None)
         self.calls += 1
@@ -71,13 +77,16 @@ class InProcessPolicy:
                                     "retrieve_ms": r.retrieve_ms, "denoise_ms": r.denoise_ms})
 
 
-def _make_policy(*args) -> InProcessPolicy:
-    return InProcessPolicy(*args)
+def _make_policy(*args, **kwargs) -> InProcessPolicy:
+    return InProcessPolicy(*args, **kwargs)
 
 
-def describe(bundle: str, policy: str | None) -> dict:
+def describe(bundle: str, policy: str | None, task: str | None = None) -> dict:
     """The policy's layout and fingerprint from the bundle's checked manifest, without torch
-    (the workers load the bundle itself)."""
+    (the workers load the bundle itself). With `task`, also where the policy's observation is
+    in the task's ("observation_index", None when in the task's order: the task's own keys, or
+    its LeRobot features, TaskSpec.lerobot_features); a ConfigError when the policy observes
+    or does something else than the task provides."""
     from ragdp.digest import fingerprint, read_raw_manifest
     m = read_raw_manifest(bundle)
     specs = {p["name"]: p for p in m.get("policies", [])}
@@ -86,9 +95,21 @@ def describe(bundle: str, policy: str | None) -> dict:
     if policy not in specs:
         raise ConfigError(f"{bundle}: choose --policy from {list(specs)}")
     h = m["horizons"]
-    return {"policy": policy, "n_obs_steps": h["n_obs_steps"],
+    info = {"policy": policy, "n_obs_steps": h["n_obs_steps"],
             "n_action_steps": h["n_action_steps"], "task": m["task"],
-            "fingerprint": fingerprint(m, specs[policy])}
+            "fingerprint": fingerprint(m, specs[policy]), "observation_index": None}
+    if task is not None:
+        spec = get_task(task)
+        obs = m["observation"]
+        try:
+            index = spec.observation_index(obs["keys"], obs["dims"])
+        except ValueError as e:
+            raise ConfigError(f"{bundle}: policy {policy!r} {e}") from None
+        if int(m["action_dim"]) != spec.action_dim:
+            raise ConfigError(f"{bundle}: policy {policy!r} outputs {m['action_dim']}-d actions; "
+                              f"task {task!r} takes {spec.action_dim}")
+        info["observation_index"] = None if index is None else tuple(int(i) for i in index)
+    return info
 
 
 def evaluate(task: str, bundle: str, info: dict, factory, seeds: list[int], config: dict, *,
@@ -142,10 +163,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--resume", action="store_true")
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
-    info = describe(args.bundle, args.policy)
+    try:
+        get_task(args.task)
+    except KeyError as e:
+        raise ConfigError(str(e.args[0])) from None
+    info = describe(args.bundle, args.policy, args.task)
     factory = functools.partial(_make_policy, args.bundle, info["policy"], args.sampler,
                                 args.num_steps, args.leap_ratio, args.base, args.start_sigma,
-                                args.retrieval_k, args.backend)
+                                args.retrieval_k, args.backend,
+                                index=info["observation_index"])
     summary = evaluate(args.task, args.bundle, info, factory,
                        list(range(args.seed, args.seed + args.episodes)),
                        {"sampler": args.sampler, "num_steps": args.num_steps,

@@ -216,7 +216,7 @@ def write(task: str, data: str | os.PathLike, out: str | os.PathLike, fps: float
         pq.write_table(table, stage / DATA_FILE)
         pq.write_table(pa.table(ep_cols), stage / EPISODES_FILE)
         tasks = pa.table({"task_index": pa.array([0], pa.int64()),
-                          "__index_level_0__": pa.array([text], pa.string())})
+                          "__index_level_0__": pa.array([text], pa.large_string())})
         tasks = tasks.replace_schema_metadata({"pandas": json.dumps(_TASKS_PANDAS)})
         pq.write_table(tasks, stage / "meta" / "tasks.parquet")
         (stage / "meta" / "info.json").write_text(json.dumps(info, indent=4))
