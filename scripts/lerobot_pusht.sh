@@ -1,0 +1,104 @@
+#!/usr/bin/env bash
+# The LeRobot user's path on Push-T, end to end (docs/byo-policy.md, "Walk-through"):
+#
+#   bash scripts/lerobot_pusht.sh            # every stage below, in order (each resumes)
+#   bash scripts/lerobot_pusht.sh STAGE      # one of: venv data train dev convert compare
+#
+#   venv     .venv-lerobot: LeRobot 0.4.4, its torch, gym-pusht (scripts/lerobot_venv.sh)
+#   data     the scripted expert's 200 Push-T demonstrations (robomimic HDF5), then the same as
+#            a LeRobotDataset v3 (python -m envs.to_lerobot)
+#   train    a LeRobot DiffusionPolicy, LeRobot's own class and loss, in LeRobot's venv, in the
+#            background-friendly way: progress lines, checkpoints written by save_pretrained
+#            with the processors, rerun to resume (scripts/lerobot_pusht.py train)
+#   dev      the checkpoint under LeRobot's own DDPM-100 select_action loop on development
+#            seeds (300000..), never the evaluation seeds: is it good enough (>= 80 %)?
+#   convert  python -m ragdp.convert lerobot --data (the knowledge base; default request
+#            ragdp-warm)
+#   compare  the server on the bundle and `python -m client.rollout --task pusht` against it,
+#            beside the same checkpoint in LeRobot's select_action loop at DDPM-100 and DDIM-10,
+#            50 episodes each from seed 100000, interleaved in blocks of 25 on this machine;
+#            one table (bench/results/lerobot-pusht.json)
+#
+# Settings: RUN (runs/lerobot-pusht), STEPS (12000), DEV_EPISODES (20), EPISODES (50),
+# HTTP_PORT / GRPC_PORT (19600 / 19651). One torch thread everywhere.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+export MUJOCO_GL=disable PYTHONPATH=.
+PY=.venv/bin/python
+LR=.venv-lerobot/bin/python
+RUN=${RUN:-runs/lerobot-pusht}
+STEPS=${STEPS:-12000}
+DEV_EPISODES=${DEV_EPISODES:-20}
+EPISODES=${EPISODES:-50}
+HTTP_PORT=${HTTP_PORT:-19600}
+GRPC_PORT=${GRPC_PORT:-19651}
+CKPT=$RUN/pretrained_model
+BUNDLE=$RUN/bundle
+RESULTS=$RUN/compare
+
+venv() { [ -x "$LR" ] || bash scripts/lerobot_venv.sh; }
+
+data() {
+    [ -f data/pusht.hdf5 ] || $PY -m envs.generate --task pusht --out data/pusht.hdf5 \
+        --workers 2 --seed 0
+    [ -d data/pusht-lerobot ] || $PY -m envs.to_lerobot --task pusht --data data/pusht.hdf5 \
+        --out data/pusht-lerobot
+}
+
+train() {
+    $LR scripts/lerobot_pusht.py train --data data/pusht-lerobot --out "$RUN" --steps "$STEPS"
+}
+
+dev() {
+    $LR scripts/lerobot_pusht.py rollout --checkpoint "$CKPT" --seed 300000 \
+        --episodes "$DEV_EPISODES" --out "$RUN/dev-ddpm100.json"
+}
+
+convert() {
+    rm -rf "$BUNDLE"
+    $PY -m ragdp.convert lerobot --checkpoint "$CKPT" --out "$BUNDLE" --data data/pusht-lerobot \
+        --filter train
+}
+
+compare() {
+    mkdir -p "$RESULTS" logs
+    $PY -m service --bundle "$BUNDLE" --http-port "$HTTP_PORT" --grpc-port "$GRPC_PORT" \
+        > logs/lerobot-pusht-server.log 2>&1 &
+    local server=$!
+    trap 'kill $server 2>/dev/null || true' EXIT
+    $PY - "$HTTP_PORT" <<'EOF'
+import sys, time, httpx
+for _ in range(240):
+    try:
+        if httpx.get(f"http://127.0.0.1:{sys.argv[1]}/readyz", timeout=1).status_code == 200:
+            sys.exit(0)
+    except httpx.TransportError:
+        pass
+    time.sleep(0.5)
+sys.exit("the server did not become ready (logs/lerobot-pusht-server.log)")
+EOF
+    local n
+    for n in $(seq 25 25 "$EPISODES"); do       # interleaved: each runs seeds 100000..+n
+        $PY -m client.rollout --task pusht --server "http://127.0.0.1:$HTTP_PORT" \
+            --episodes "$n" --seed 100000 --num-envs 1 --no-progress --resume \
+            --out "$RESULTS/ragdp.json"
+        $LR scripts/lerobot_pusht.py rollout --checkpoint "$CKPT" --seed 100000 \
+            --episodes "$n" --resume --out "$RESULTS/lerobot-ddpm100.json"
+        $LR scripts/lerobot_pusht.py rollout --checkpoint "$CKPT" --seed 100000 \
+            --episodes "$n" --scheduler DDIM --num-inference-steps 10 --resume \
+            --out "$RESULTS/lerobot-ddim10.json"
+    done
+    $LR scripts/lerobot_pusht.py table --results "$RESULTS" --out bench/results/lerobot-pusht.json \
+        --note "load average $(cut -d' ' -f1-3 /proc/loadavg) at the end"
+}
+
+if [ $# -eq 0 ]; then
+    venv; data; train; dev; convert; compare
+else
+    for stage in "$@"; do
+        case $stage in
+            venv|data|train|dev|convert|compare) "$stage" ;;
+            *) echo "unknown stage $stage (venv data train dev convert compare)" >&2; exit 2 ;;
+        esac
+    done
+fi
