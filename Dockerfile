@@ -58,7 +58,8 @@ ENV PATH=/opt/venv/bin:$PATH PYTHONUNBUFFERED=1 PYTHONDONTWRITEBYTECODE=1 \
 USER ragdp
 EXPOSE 8000 50051
 HEALTHCHECK --interval=10s --timeout=3s --start-period=60s --retries=3 \
-    CMD curl -fsS "http://127.0.0.1:${RAGDP_HTTP_PORT}/readyz" >/dev/null || exit 1
+    CMD curl -fsS "http://127.0.0.1:${RAGDP_HTTP_PORT}/readyz" >/dev/null \
+     || curl -fsSk "https://127.0.0.1:${RAGDP_HTTP_PORT}/readyz" >/dev/null || exit 1
 CMD ["python", "-m", "service"]
 
 # -- the rollout client (docker compose --profile rollout): simulators, no torch -------------

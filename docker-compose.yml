@@ -15,11 +15,21 @@ services:
       RAGDP_QUEUE_SIZE: "64"
       RAGDP_TORCH_THREADS: "1"
       RAGDP_API_KEY: ${RAGDP_API_KEY:-}
+      # TLS on both ports (docs/serving.md#tls): put server.crt / server.key (and, for mutual
+      # TLS, the robots' CA as client-ca.crt) in ./certs, uncomment the volume below and run
+      #   RAGDP_TLS_CERT_FILE=/certs/server.crt RAGDP_TLS_KEY_FILE=/certs/server.key \
+      #     docker compose up
+      RAGDP_TLS_CERT_FILE: ${RAGDP_TLS_CERT_FILE:-}
+      RAGDP_TLS_KEY_FILE: ${RAGDP_TLS_KEY_FILE:-}
+      RAGDP_TLS_CLIENT_CA_FILE: ${RAGDP_TLS_CLIENT_CA_FILE:-}
+    # volumes:
+    #   - ./certs:/certs:ro
     ports:
       - "127.0.0.1:8000:8000"
       - "127.0.0.1:50051:50051"
     healthcheck:
-      test: ["CMD", "curl", "-fsS", "http://127.0.0.1:8000/readyz"]
+      # plain HTTP, or HTTPS once TLS is on (the probe skips the certificate check: loopback)
+      test: ["CMD-SHELL", "curl -fsS http://127.0.0.1:8000/readyz || curl -fsSk https://127.0.0.1:8000/readyz"]
       interval: 10s
       timeout: 3s
       start_period: 60s
@@ -36,7 +46,8 @@ services:
     command: ["python", "-m", "client.rollout", "--task", "square_ph", "--episodes", "10",
               "--num-envs", "2", "--out", "/app/results/rollout.json", "--no-progress"]
     environment:
-      RAGDP_SERVER: http://server:8000
+      RAGDP_SERVER: ${RAGDP_SERVER:-http://server:8000}   # https://server:8000 with TLS on,
+      RAGDP_CA_FILE: ${RAGDP_CA_FILE:-}                    # and the CA that signed it
       RAGDP_API_KEY: ${RAGDP_API_KEY:-}
       MUJOCO_GL: disable
     # root only so that it can write into ./results, which Docker creates root-owned on the

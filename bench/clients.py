@@ -20,9 +20,10 @@ def serving(http_url: str, grpc_target: str) -> bool:
     """Whether a server answers /readyz with 200 and gRPC health with SERVING."""
     from grpc_health.v1 import health_pb2, health_pb2_grpc
     try:
-        if httpx.get(f"{http_url}/readyz", timeout=2).status_code != 200:
+        r = httpx.get(f"{http_url}/readyz", timeout=2)
+        if r.status_code != 200 or r.json().get("engines") == "building":
             return False
-    except httpx.TransportError:
+    except (httpx.TransportError, ValueError):
         return False
     with grpc.insecure_channel(grpc_target) as ch:
         try:

@@ -102,6 +102,13 @@ def save_success_plot(fig, ax, path: Path, xlabel: str, title: str,
     plt.close(fig)
 
 
+def _building(r) -> bool:
+    try:
+        return r.json().get("engines") == "building"
+    except ValueError:
+        return False
+
+
 def wait_http(url: str, proc, what: str, timeout_s: float = 300.0) -> None:
     """Until GET `url` answers 200; raises ConfigError when `proc` (a Popen) exits first or
     the time runs out."""
@@ -111,7 +118,10 @@ def wait_http(url: str, proc, what: str, timeout_s: float = 300.0) -> None:
     end = time.monotonic() + timeout_s
     while time.monotonic() < end:
         try:
-            if httpx.get(url, timeout=1).status_code == 200:
+            r = httpx.get(url, timeout=1)
+            # a server's /readyz says "engines": "building" while it serves on the eager
+            # network after a fast start: wait for the engines it will be measured on
+            if r.status_code == 200 and not (url.endswith("/readyz") and _building(r)):
                 return
         except httpx.HTTPError:
             pass

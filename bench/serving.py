@@ -61,6 +61,17 @@ def _stats(ms: list[float]) -> dict:
             "mean_ms": float(a.mean()), "runs": len(a)}
 
 
+def settled(r) -> bool:
+    """A /readyz answer of a server that is ready and no longer building its engines (fast
+    start serves on the eager network meanwhile: not what a bench measures)."""
+    if r.status_code != 200:
+        return False
+    try:
+        return r.json().get("engines") != "building"
+    except ValueError:
+        return True
+
+
 class Process:
     """A server (python -m service) or an echo (python -m bench.echo) on free ports."""
 
@@ -76,7 +87,7 @@ class Process:
         deadline = time.monotonic() + 300
         while time.monotonic() < deadline:
             try:
-                if httpx.get(f"{self.url}/readyz", timeout=1).status_code == 200:
+                if settled(httpx.get(f"{self.url}/readyz", timeout=1)):
                     return
             except httpx.TransportError:
                 pass

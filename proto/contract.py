@@ -264,7 +264,7 @@ class Code(enum.Enum):
 CODE_WHEN = {
     Code.MALFORMED_JSON: "the body is not JSON (bad syntax or UTF-8, nesting too deep)",
     Code.BAD_REQUEST: "HTTP only: the request itself is malformed (framing, a bad or repeated "
-                      "Content-Length, a protocol upgrade); the connection is closed",
+                      "Content-Length); the connection is closed",
     Code.UNAUTHENTICATED: "API key missing or wrong (`Authorization: Bearer <key>` or "
                           "`x-api-key`; gRPC metadata the same)",
     Code.PERMISSION_DENIED: "admin calls: the admin key is missing or wrong, or the server "

@@ -20,10 +20,11 @@ from .transport import (
     RequestRejected,
     RetryPolicy,
     ServerUnavailable,
+    Tls,
     Transport,
     connect,
 )
 
 __all__ = ["ActRequest", "ActResponse", "Code", "GrpcTransport", "HttpTransport",
            "PolicyChoiceError", "PolicyInfo", "RemoteError", "RemotePolicy", "RequestRejected",
-           "RetryPolicy", "ServerUnavailable", "Transport", "connect", "select_policy"]
+           "RetryPolicy", "ServerUnavailable", "Tls", "Transport", "connect", "select_policy"]

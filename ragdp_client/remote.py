@@ -18,7 +18,7 @@ import numpy as np
 
 from proto.contract import ActRequest, ActResponse, PolicyInfo
 
-from .transport import RetryPolicy, Transport, connect
+from .transport import RetryPolicy, Tls, Transport, connect
 
 
 class PolicyChoiceError(ValueError):
@@ -71,8 +71,11 @@ class RemotePolicy:
                  base: str | None = None, start_sigma: float | None = None,
                  retrieval_k: int | None = None, api_key: str | None = None,
                  timeout_s: float = 30.0, retry: RetryPolicy = RetryPolicy(),
-                 transport: Transport | None = None):
-        self.transport = transport or connect(server, api_key, timeout_s, retry)
+                 transport: Transport | None = None, tls: Tls = Tls()):
+        """`server`: http(s)://HOST:PORT or grpc(s)://HOST:PORT; `tls`: the CA file to trust
+        and the client certificate to present over https / grpcs (default: RAGDP_CA_FILE,
+        RAGDP_CLIENT_CERT, RAGDP_CLIENT_KEY)."""
+        self.transport = transport or connect(server, api_key, timeout_s, retry, tls)
         self.info = select_policy(self.transport.policies(), task, policy, sampler)
         self.settings = {"sampler": sampler, "num_steps": num_steps, "leap_ratio": leap_ratio,
                          "base": base, "start_sigma": start_sigma, "retrieval_k": retrieval_k}

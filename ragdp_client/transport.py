@@ -1,6 +1,11 @@
 """The two ways to reach a ragdp server, behind one interface: `HttpTransport` (httpx) and
 `GrpcTransport` (grpcio), each with `act(ActRequest) -> ActResponse` and `policies()`.
 
+`https://` and `grpcs://` use TLS: the server's certificate is checked against `ca_file` (default
+RAGDP_CA_FILE, else the system's trusted CAs), and `client_cert` / `client_key` (default
+RAGDP_CLIENT_CERT / RAGDP_CLIENT_KEY) are presented when the server asks for one (mutual TLS). A
+certificate that does not verify is refused at once (`RequestRejected`), never retried.
+
 Every call has a timeout. Failures are sorted by the server's error code (proto/contract.py
 `Code`): a retryable one (queue full, not ready, shutting down, deadline passed in the queue)
 and a connection failure or timeout are retried with jittered exponential back-off until the
@@ -11,7 +16,9 @@ answer, INTERNAL included, raises `RequestRejected` at once: sending it again ca
 from __future__ import annotations
 
 import json
+import os
 import random
+import ssl
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -49,6 +56,9 @@ class ServerUnavailable(RemoteError):
     """The server could not be reached, or kept failing transiently for the whole budget."""
 
 
+_TLS_WORDS = "CERTIFICATE_VERIFY_FAILED"    # in a gRPC status whose handshake was refused
+
+
 class _Transient(RemoteError):
     """Internal: a failure worth retrying."""
 
@@ -82,13 +92,60 @@ def _classify(message: str, code: Code | None, request_id: str | None,
     return (_Transient if retry else RequestRejected)(message, code, request_id)
 
 
+@dataclass(frozen=True)
+class Tls:
+    """What a TLS client trusts and presents (PEM files). Unset fields take RAGDP_CA_FILE,
+    RAGDP_CLIENT_CERT and RAGDP_CLIENT_KEY; no CA file: the system's trusted CAs."""
+    ca_file: str | None = None
+    client_cert: str | None = None
+    client_key: str | None = None
+
+    def resolved(self) -> Tls:
+        env = os.environ.get
+        return Tls(self.ca_file or env("RAGDP_CA_FILE") or None,
+                   self.client_cert or env("RAGDP_CLIENT_CERT") or None,
+                   self.client_key or env("RAGDP_CLIENT_KEY") or None)
+
+    def context(self) -> ssl.SSLContext:
+        t = self.resolved()
+        ctx = ssl.create_default_context(cafile=t.ca_file)
+        if t.client_cert:
+            ctx.load_cert_chain(t.client_cert, t.client_key)
+        return ctx
+
+    def grpc_credentials(self):
+        import grpc
+        t = self.resolved()
+
+        def read(path: str | None) -> bytes | None:
+            if path is None:
+                return None
+            with open(path, "rb") as f:
+                return f.read()
+        return grpc.ssl_channel_credentials(read(t.ca_file), read(t.client_key),
+                                            read(t.client_cert))
+
+
+def _tls_failure(e: BaseException) -> ssl.SSLError | None:
+    """The TLS error under a connection failure, if that is what it was."""
+    seen = set()
+    while e is not None and id(e) not in seen:
+        if isinstance(e, ssl.SSLError):
+            return e
+        seen.add(id(e))
+        e = e.__cause__ or e.__context__
+    return None
+
+
 class HttpTransport:
     def __init__(self, url: str, api_key: str | None = None, timeout_s: float = 30.0,
-                 retry: RetryPolicy = RetryPolicy()):
+                 retry: RetryPolicy = RetryPolicy(), tls: Tls = Tls()):
         import httpx
         self._httpx = httpx
         headers = {"Authorization": f"Bearer {api_key}"} if api_key else {}
-        self.client = httpx.Client(base_url=url.rstrip("/"), timeout=timeout_s, headers=headers)
+        verify = tls.context() if url.startswith("https://") else True
+        self.client = httpx.Client(base_url=url.rstrip("/"), timeout=timeout_s, headers=headers,
+                                   verify=verify)
         self.url, self.retry = url, retry
 
     def _call(self, method: str, path: str, **kw) -> dict:
@@ -98,6 +155,9 @@ class HttpTransport:
             try:
                 r = self.client.request(method, path, **kw)
             except (httpx.TransportError, httpx.TimeoutException) as e:
+                bad = _tls_failure(e)
+                if bad is not None:          # a wrong certificate does not fix itself
+                    raise RequestRejected(f"TLS: {bad}") from None
                 raise _Transient(f"{type(e).__name__}: {e}") from None
             if r.status_code < 400:
                 return r.json()
@@ -127,15 +187,18 @@ class HttpTransport:
 
 class GrpcTransport:
     def __init__(self, target: str, api_key: str | None = None, timeout_s: float = 30.0,
-                 retry: RetryPolicy = RetryPolicy()):
+                 retry: RetryPolicy = RetryPolicy(), tls: Tls | None = None):
+        """`tls`: a TLS channel (grpcs://) trusting and presenting what it says; None: plain."""
         import grpc
 
         from proto.ragdp.v1 import policy_pb2, policy_pb2_grpc
         self._grpc, self._pb = grpc, policy_pb2
-        self.channel = grpc.insecure_channel(target)
+        self.channel = grpc.insecure_channel(target) if tls is None else \
+            grpc.secure_channel(target, tls.grpc_credentials())
         self.stub = policy_pb2_grpc.PolicyServiceStub(self.channel)
         self.metadata = (("authorization", f"Bearer {api_key}"),) if api_key else ()
-        self.url, self.timeout_s, self.retry = f"grpc://{target}", timeout_s, retry
+        scheme = "grpc" if tls is None else "grpcs"
+        self.url, self.timeout_s, self.retry = f"{scheme}://{target}", timeout_s, retry
 
     def _call(self, method, request):
         grpc = self._grpc
@@ -147,6 +210,9 @@ class GrpcTransport:
                 md = dict(e.trailing_metadata() or ())
                 code = Code.from_label(md.get(ERROR_CODE_KEY))
                 status = e.code()
+                details = e.details() or ""
+                if code is None and _TLS_WORDS in details:   # a certificate that does not verify
+                    raise RequestRejected(f"gRPC {status.name}: TLS: {details}") from None
                 # without the server's code: a connection failure or this call's own timeout
                 transient = status in (grpc.StatusCode.UNAVAILABLE,
                                        grpc.StatusCode.DEADLINE_EXCEEDED)
@@ -169,11 +235,14 @@ Transport = HttpTransport | GrpcTransport
 
 
 def connect(server: str, api_key: str | None = None, timeout_s: float = 30.0,
-            retry: RetryPolicy = RetryPolicy()) -> Transport:
-    """`http://HOST:PORT` (or https) or `grpc://HOST:PORT`."""
+            retry: RetryPolicy = RetryPolicy(), tls: Tls = Tls()) -> Transport:
+    """`http://HOST:PORT`, `https://HOST:PORT`, `grpc://HOST:PORT` or `grpcs://HOST:PORT`
+    (TLS as `tls` says, by default from RAGDP_CA_FILE, RAGDP_CLIENT_CERT, RAGDP_CLIENT_KEY)."""
     u = urlparse(server)
     if u.scheme in ("http", "https"):
-        return HttpTransport(server, api_key, timeout_s, retry)
-    if u.scheme == "grpc":
-        return GrpcTransport(u.netloc, api_key, timeout_s, retry)
-    raise ValueError(f"server must be http://HOST:PORT or grpc://HOST:PORT, got {server!r}")
+        return HttpTransport(server, api_key, timeout_s, retry, tls)
+    if u.scheme in ("grpc", "grpcs"):
+        return GrpcTransport(u.netloc, api_key, timeout_s, retry,
+                             tls if u.scheme == "grpcs" else None)
+    raise ValueError(f"server must be http(s)://HOST:PORT or grpc(s)://HOST:PORT, got "
+                     f"{server!r}")

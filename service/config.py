@@ -66,7 +66,7 @@ class Settings(BaseModel):
     admin_body_timeout_s: float = Field(120.0, gt=0)
     keep_alive_s: float = Field(5.0, gt=0)
     max_header_bytes: int = Field(16384, ge=1024)
-    max_connections: int = Field(1024, ge=1)
+    max_connections: int = Field(8192, ge=1)
     max_connections_per_client: int = Field(128, ge=1)
     # TLS (both transports): certificate chain and key files (PEM); with a client CA file,
     # clients must present a certificate it signed (mutual TLS)
@@ -79,6 +79,9 @@ class Settings(BaseModel):
     backend: str = "auto"
     precision: str = "f32"
     cache_dir: Path | None = None
+    # ready on the eager network at once, the engines built and swapped in while serving
+    # (service/engines.py): a restart is back in seconds instead of ~15 s
+    fast_start: bool = True
     log_level: str = "info"
     shutdown_grace_s: float = Field(5.0, ge=0)
 

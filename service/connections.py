@@ -1,7 +1,8 @@
 """HTTP connection protection that uvicorn lacks, in its own HTTP/1.1 protocol (httptools):
 
 - a header deadline: a connection must send a request's complete headers within
-  `header_timeout_s` of opening or of its last response, else it is closed (idle sockets,
+  `header_timeout_s` (less up to 20 %, drawn per connection: `jittered`) of opening or of its
+  last response, else it is closed (idle sockets,
   half-sent headers: slowloris); the body's total deadline is the guard middleware's
   (`service.http.GuardMiddleware`), an idle kept-alive connection is closed by uvicorn's
   keep-alive timeout;
@@ -16,26 +17,34 @@
   go first and /act, /healthz and /readyz keep answering however many sockets it opens. Only
   when every open connection has a complete request in the server is the new one answered
   `503 resource_exhausted` (JSON, like every refusal here);
+- bodies are buffered here until complete (or 64 KiB, when the application starts reading,
+  under its own deadline: `service.http.GuardMiddleware`): a request's task starts only then,
+  so a body sent a byte at a time costs the parser's callbacks and never a task; its deadline
+  (`body_timeout_s`, `admin_body_timeout_s` on admin paths) is kept here, and a declared
+  Content-Length over the limit is `413` before any body is read;
 - malformed HTTP is `400 bad_request` in the contract's JSON, not uvicorn's text/plain.
 """
 
 from __future__ import annotations
 
 import asyncio
+import random
 import secrets
 from collections import Counter
 from collections.abc import Callable
 
 import httptools
 import orjson
+from uvicorn.protocols.http.flow_control import HIGH_WATER_LIMIT
 from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
 
 from proto.contract import Code
 
 # an answer written by the protocol itself (no request cycle): status line, headers, JSON
-_REASONS = {400: "Bad Request", 431: "Request Header Fields Too Large",
-            503: "Service Unavailable"}
+_REASONS = {400: "Bad Request", 408: "Request Timeout", 413: "Content Too Large",
+            431: "Request Header Fields Too Large", 503: "Service Unavailable"}
 MAX_LIMBO = 64          # refused connections kept until their headers come (to answer 503)
+ADMIN_PREFIX = b"/v1/admin/"
 
 
 def raw_error(code: Code, detail: str) -> bytes:
@@ -53,11 +62,15 @@ class ConnectionGuard:
     """The open connections of one HTTP server, shared by its protocol instances (used on the
     event loop only). `waiting` is ordered by when each connection started waiting."""
 
-    def __init__(self, max_connections: int = 1024, max_per_client: int = 128,
+    def __init__(self, max_connections: int = 8192, max_per_client: int = 128,
                  header_timeout_s: float = 10.0, max_header_bytes: int = 16384,
+                 body_timeout_s: float = 10.0, max_body_bytes: int = 1 << 20,
+                 admin_body_timeout_s: float = 120.0, max_admin_body_bytes: int = 64 << 20,
                  on_event: Callable[[str], None] | None = None):
         self.max_connections, self.max_per_client = max_connections, max_per_client
         self.header_timeout_s, self.max_header_bytes = header_timeout_s, max_header_bytes
+        self.body_limits = {False: (body_timeout_s, max_body_bytes),
+                            True: (admin_body_timeout_s, max_admin_body_bytes)}
         self.on_event = on_event or (lambda event: None)
         self.open: set[GuardedProtocol] = set()
         self.waiting: dict[GuardedProtocol, None] = {}
@@ -123,8 +136,8 @@ class GuardedProtocol(HttpToolsProtocol):
     def connection_made(self, transport: asyncio.Transport) -> None:
         super().connection_made(transport)
         self.host = self.client[0] if self.client else ""
-        self._header_bytes, self._in_headers, self._refused = 0, True, False
-        self._header_timer = None
+        self._header_bytes, self._in_headers, self._refused, self._tail = 0, True, False, b""
+        self._header_timer = self._deferred = self._body_timer = None
         if not self.guard.admit(self):
             self._refused = True
             self.guard.event("refused")
@@ -137,6 +150,9 @@ class GuardedProtocol(HttpToolsProtocol):
     def connection_lost(self, exc: Exception | None) -> None:
         if self._header_timer is not None:
             self._header_timer.cancel()
+        if self._body_timer is not None:
+            self._body_timer.cancel()
+        self._deferred = None
         if self._refused:
             self._refused = False
             self.guard.limbo -= 1
@@ -148,7 +164,7 @@ class GuardedProtocol(HttpToolsProtocol):
         if self._header_timer is not None:
             self._header_timer.cancel()
         self._header_timer = self.loop.call_later(
-            self.guard.header_timeout_s, self._header_deadline_passed, self.cycle)
+            jittered(self.guard.header_timeout_s), self._header_deadline_passed, self.cycle)
 
     def _header_deadline_passed(self, armed_for) -> None:
         if self.cycle is armed_for and not self.transport.is_closing():
@@ -160,12 +176,16 @@ class GuardedProtocol(HttpToolsProtocol):
     def data_received(self, data: bytes) -> None:
         self._unset_keepalive_if_required()
         if self._in_headers:
+            room = self.guard.max_header_bytes - self._header_bytes
+            if len(data) > room and b"\r\n\r\n" not in self._tail + data[:max(room, 0) + 4]:
+                self._headers_too_large()    # no end of headers within the cap: not parsed
+                return
             self._header_bytes += len(data)
+            self._tail = data[-3:]
         try:
             self.parser.feed_data(data)
         except httptools.HttpParserUpgrade:
-            self._refuse(Code.BAD_REQUEST, "protocol upgrades are not supported")
-            return
+            pass        # as uvicorn without websockets: served as plain HTTP (no log line)
         except httptools.HttpParserError as e:
             if isinstance(e.__context__, _HeadersTooLarge):
                 self._headers_too_large()
@@ -191,7 +211,7 @@ class GuardedProtocol(HttpToolsProtocol):
     def on_message_begin(self) -> None:
         super().on_message_begin()
         if not self._in_headers:            # pipelined: a new message right after the last
-            self._in_headers, self._header_bytes = True, 0
+            self._in_headers, self._header_bytes, self._tail = True, 0, b""
 
     def on_headers_complete(self) -> None:
         size = len(self.url) + sum(len(k) + len(v) + 4 for k, v in self.headers)
@@ -202,22 +222,65 @@ class GuardedProtocol(HttpToolsProtocol):
             self._refuse(Code.RESOURCE_EXHAUSTED, "the server's HTTP connections are all busy "
                          "with requests; retry shortly")
             raise _Refused()
+        admin = self.url.startswith(ADMIN_PREFIX)
+        self._body_deadline, limit = self.guard.body_limits[admin]
+        length = next((v for k, v in self.headers if k == b"content-length"), b"")
+        if length.isdigit() and int(length) > limit:
+            self._refuse(Code.PAYLOAD_TOO_LARGE, f"request body over the {limit}-byte limit")
+            raise _Refused()
         super().on_headers_complete()
+
+    # -- the body, buffered until complete -----------------------------------------------------
+    def _start_asgi_task(self, cycle, app) -> None:
+        if cycle.more_body and len(cycle.body) < HIGH_WATER_LIMIT:
+            self._deferred = (cycle, app)          # started by on_message_complete / on_body
+            self._body_timer = self.loop.call_later(
+                jittered(self._body_deadline), self._body_deadline_passed, cycle)
+            return
+        super()._start_asgi_task(cycle, app)
+
+    def _start_deferred(self) -> None:
+        if self._body_timer is not None:
+            self._body_timer.cancel()
+            self._body_timer = None
+        cycle, app = self._deferred
+        self._deferred = None
+        super()._start_asgi_task(cycle, app)
+
+    def _body_deadline_passed(self, cycle) -> None:
+        if self._deferred is not None and self._deferred[0] is cycle:
+            self._deferred = None
+            self._refuse(Code.REQUEST_TIMEOUT, f"request body not received within "
+                         f"{self._body_deadline:g} s")
+
+    def on_body(self, body: bytes) -> None:
+        super().on_body(body)
+        if self._deferred is not None and len(self.cycle.body) >= HIGH_WATER_LIMIT:
+            self._start_deferred()         # a large body: the application reads the rest
 
     def on_message_complete(self) -> None:
         self.guard.busy(self)
         super().on_message_complete()
+        if self._deferred is not None:
+            self._start_deferred()
 
     def on_response_complete(self) -> None:
         super().on_response_complete()
         if not self.transport.is_closing():
-            self._in_headers, self._header_bytes = True, 0
+            self._in_headers, self._header_bytes, self._tail = True, 0, b""
             self.guard.wait(self)
             self._arm_header_deadline()
 
 
 class _Refused(Exception):
     """Stops the parser after a refusal was written (its error is then ignored)."""
+
+
+def jittered(deadline_s: float) -> float:
+    """A deadline between 80 % and 100 % of `deadline_s`: sockets an attacker opened together
+    are not all cut, answered and reopened in the same event-loop turn (that burst cost the
+    well-behaved client's p99 more than the attack itself)."""
+    return deadline_s * random.uniform(0.8, 1.0)
 
 
 def _reason(e: Exception) -> str:

@@ -27,6 +27,7 @@ from proto import contract as c
 from ragdp import __version__
 
 from .admin import busy
+from .connections import jittered
 from .errors import Code, ServiceError, bounded
 from .schemas import (
     ActRequestModel,
@@ -128,7 +129,7 @@ class GuardMiddleware:
         # the whole body within the deadline (a trickle of one byte every few seconds is cut)
         timeout = self.admin_body_timeout if admin else self.body_timeout
         loop = asyncio.get_running_loop()
-        end = loop.time() + timeout
+        end = loop.time() + jittered(timeout)
         chunks: list[bytes] = []
         size, more = 0, True
         while more:
@@ -334,7 +335,8 @@ def create_app(service: PolicyService) -> FastAPI:
                                 "(HEAD too)", responses={503: {"model": ErrorModel}})
     async def readyz(request: Request) -> Response:
         if service.ready:
-            return JSONResponse({"status": "ready", "policies": service.registry.names()})
+            return JSONResponse({"status": "ready", "policies": service.registry.names(),
+                                 "engines": service.engines})
         detail = f"not ready: {service.state}" + (f" ({service.error})" if service.error else "")
         return _error(Code.UNAVAILABLE, detail, _request_id(request.scope))
 

@@ -14,6 +14,7 @@ from proto.contract import PolicyInfo, SamplerDefaults
 from ragdp.bundle import BundleError, load_bundle, read_manifest
 from ragdp.digest import MANIFEST
 from ragdp.policy import Policy
+from ragdp.sampling import SamplingError
 
 from .config import DEFAULT_BUNDLE, BundleRef
 
@@ -77,14 +78,21 @@ def bundle_loader(refs: list[BundleRef], device: str = "cpu") -> Loader:
 
 
 def warm_up(entry: Entry) -> float:
-    """One act with the policy's default plan (first-call allocations, FAISS, torch kernels).
-    Returns its time in ms."""
+    """One act with the policy's default sampler at 2 steps (first-call allocations, FAISS,
+    torch kernels: the default plan's own length adds nothing but time, 1.3 s for DDPM's 100
+    steps at every start). Returns its time in ms."""
     p = entry.policy
     obs = np.zeros((1, p.horizons.n_obs_steps, p.observation.dim), np.float32)
     images = {k: np.zeros((1, p.horizons.n_obs_steps, *s.shape), np.uint8)
               for k, s in p.images.items()} or None
+    plan = p.plan()
+    if plan.num_steps > 2:
+        try:
+            plan = p.plan(plan.sampler, 2)
+        except SamplingError:
+            pass
     t = time.perf_counter()
-    p.act(obs, p.plan(), [0], images=images)
+    p.act(obs, plan, [0], images=images)
     return (time.perf_counter() - t) * 1e3
 
 

@@ -49,14 +49,26 @@ def _bind(host: str, port: int) -> socket.socket:
     return sock
 
 
-def raise_open_files(needed: int) -> None:
-    """Raise the soft limit on open files towards the hard one when `needed` is more (each
-    HTTP connection is a file; the usual soft limit of 1024 is the connection limit)."""
+FILES_SPARE = 256            # open files kept for everything but HTTP connections
+
+
+def connection_limit(wanted: int) -> int:
+    """`wanted` HTTP connections, or as many as the open-file limit allows (raised towards its
+    hard limit first: each connection is a file, and the usual soft limit of 1024 would make
+    accept() fail before the guard could make room)."""
     soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    needed = wanted + FILES_SPARE
     if soft != resource.RLIM_INFINITY and soft < needed:
         target = needed if hard == resource.RLIM_INFINITY else min(hard, needed)
         with contextlib.suppress(ValueError, OSError):
             resource.setrlimit(resource.RLIMIT_NOFILE, (target, hard))
+        soft = resource.getrlimit(resource.RLIMIT_NOFILE)[0]
+    if soft != resource.RLIM_INFINITY and soft < needed:
+        limit = max(16, soft - FILES_SPARE)
+        log.warning("open-file limit %d: at most %d HTTP connections (RAGDP_MAX_CONNECTIONS "
+                    "is %d)", soft, limit, wanted)
+        return limit
+    return wanted
 
 
 def tls_options(s: Settings) -> dict:
@@ -84,15 +96,16 @@ class Server:
         self._grpc, self.grpc_port = await start_grpc(self.service, s.host, s.grpc_port)
         sock = _bind(s.host, s.http_port)
         self.http_port = sock.getsockname()[1]
-        raise_open_files(s.max_connections + 256)
         metrics = self.service.metrics
         self.guard = ConnectionGuard(
-            s.max_connections, s.max_connections_per_client, s.header_timeout_s,
-            s.max_header_bytes, on_event=lambda e: metrics.connection_events.labels(e).inc())
+            connection_limit(s.max_connections), s.max_connections_per_client,
+            s.header_timeout_s, s.max_header_bytes, s.body_timeout_s, s.max_body_bytes,
+            s.admin_body_timeout_s, s.max_admin_body_bytes,
+            on_event=lambda e: metrics.connection_events.labels(e).inc())
         metrics.connections.set_function(lambda: len(self.guard.open))
         config = uvicorn.Config(
             create_app(self.service), log_level=s.log_level.lower(), access_log=False,
-            lifespan="off", http=protocol_class(self.guard),
+            lifespan="off", http=protocol_class(self.guard), ws="none",
             timeout_keep_alive=max(1, round(s.keep_alive_s)),
             limit_concurrency=None,             # the guard's limits (service/connections.py)
             # every request is answered before the ports close (service.close), so this only
@@ -177,10 +190,17 @@ class BackgroundServer:
             raise self._error
         return self
 
-    def wait_ready(self, timeout: float = 120) -> None:
+    def wait_ready(self, timeout: float = 120, engines: bool = True) -> None:
+        """Wait until the server is ready and (with `engines`) its engines are built, so that
+        what is measured or tested is what a settled server runs."""
         state = asyncio.run_coroutine_threadsafe(self.server.loaded(), self._loop).result(timeout)
         if state != "ready":
             raise RuntimeError(f"server did not become ready: {self.service.error}")
+        built = self.service.engines_built
+        if engines and built is not None:
+            async def wait():
+                return await built
+            asyncio.run_coroutine_threadsafe(wait(), self._loop).result(timeout)
 
     def stop(self) -> None:
         if self._thread.is_alive():

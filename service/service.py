@@ -23,6 +23,7 @@ from ragdp.threads import set_threads
 
 from .admin import KnowledgeBaseAdmin
 from .config import Settings
+from .engines import EngineBuilder, build
 from .errors import Code, ServiceError
 from .images import ImageLimits
 from .metrics import Metrics
@@ -36,6 +37,11 @@ log = logging.getLogger("service")
 
 def new_request_id() -> str:
     return secrets.token_hex(8)
+
+
+def _resolve(fut: asyncio.Future, value: str) -> None:
+    if not fut.done():
+        fut.set_result(value)
 
 
 def writable_cache(path: Path) -> Path:
@@ -71,6 +77,9 @@ class PolicyService:
         self.state = "loading"           # loading -> ready | failed; -> stopping
         self.error: str | None = None
         self.failure: BaseException | None = None     # what made loading fail
+        self._engines = "eager"
+        self._builder: EngineBuilder | None = None
+        self.engines_built: asyncio.Future | None = None   # resolved when the engines are in
         self._ready_listeners: list[Callable[[bool], object]] = []
 
     # -- life cycle ---------------------------------------------------------------------------
@@ -101,7 +110,23 @@ class PolicyService:
             return
         self.runtime.start()
         await self._set_state("ready")
-        log.info("ready: %s", ", ".join(self.registry.names()))
+        log.info("ready: %s%s", ", ".join(self.registry.names()),
+                 " (on the eager network while the engines build)"
+                 if self.engines == "building" else "")
+        if self.engines == "building":
+            loop = asyncio.get_running_loop()
+            done = loop.create_future()
+            self._builder = EngineBuilder(
+                self.registry.entries(), self.settings, writable_cache(self.settings.cache_path),
+                on_done=lambda st: loop.call_soon_threadsafe(_resolve, done, st))
+            self.engines_built = done
+
+    @property
+    def engines(self) -> str:
+        """"eager" (the reference: no engines to build), "building", "ready" or "failed"."""
+        if self._builder is not None:
+            return self._builder.state
+        return self._engines
 
     def _load_sync(self) -> None:
         set_threads(self.settings.torch_threads)
@@ -109,16 +134,14 @@ class PolicyService:
         if not entries:
             raise RuntimeError("no policies to serve")
         s = self.settings
-        # static-shape engines (OpenVINO) compile one model per bucket, ~50-70 MB each here:
-        # every 4x, so that two bundles' four policies stay within 1 GiB
-        buckets = tuple(b for b in (1, 4, 16, 64, 256) if b < s.max_batch) + (s.max_batch,)
-        cache = writable_cache(s.cache_path) if s.backend != "eager" else None
+        later = s.backend != "eager" and s.fast_start
+        cache = writable_cache(s.cache_path) if s.backend != "eager" and not later else None
         for e in entries:
-            if s.backend != "eager":
-                d = e.policy.use_backend(s.backend, cache_dir=cache, precision=s.precision,
-                                         threads=s.torch_threads, buckets=buckets)
-                log.info("backend %s: %s", e.name, d.get("table") or d["kind"])
-            log.info("warm-up %s: %.1f ms", e.name, warm_up(e))
+            if s.backend != "eager" and not later:
+                build(e, s, cache)
+            else:
+                log.info("warm-up %s: %.1f ms", e.name, warm_up(e))
+        self._engines = "building" if later else ("eager" if s.backend == "eager" else "ready")
         self.registry.add(entries)
         self.admin.remember(entries)
         self.metrics.policies.set(len(self.registry))

@@ -101,8 +101,9 @@ def add_remote(server: str, data: str, policy: str | None = None, filter: str | 
     """Send a file's demonstrations to a running server's admin call; returns its answer."""
     import httpx
     base = server.rstrip("/")
+    verify = _verify()
     try:
-        listing = httpx.get(f"{base}/v1/policies", timeout=30,
+        listing = httpx.get(f"{base}/v1/policies", timeout=30, verify=verify,
                             headers=_auth(os.environ.get("RAGDP_API_KEY"))).raise_for_status()
     except httpx.HTTPError as e:
         raise ConfigError(f"{base}/v1/policies: {e}") from None
@@ -130,7 +131,7 @@ def add_remote(server: str, data: str, policy: str | None = None, filter: str | 
                 "actions": demos.actions[i].tolist()} for i in chosen]}
     key = admin_key if admin_key is not None else os.environ.get("RAGDP_ADMIN_KEY")
     r = httpx.post(f"{base}/v1/admin/knowledge-base", json=body, timeout=timeout_s,
-                   headers={"x-admin-key": key} if key else {})
+                   headers={"x-admin-key": key} if key else {}, verify=verify)
     if r.status_code != 200:
         try:
             detail = r.json().get("detail", r.text)
@@ -138,6 +139,19 @@ def add_remote(server: str, data: str, policy: str | None = None, filter: str | 
             detail = r.text
         raise ConfigError(f"{base}: HTTP {r.status_code}: {detail}")
     return r.json()
+
+
+def _verify():
+    """What an https:// server's certificate is checked against: RAGDP_CA_FILE (and the client
+    certificate RAGDP_CLIENT_CERT / RAGDP_CLIENT_KEY for mutual TLS), else the system's CAs."""
+    import ssl
+    env = os.environ.get
+    if not (env("RAGDP_CA_FILE") or env("RAGDP_CLIENT_CERT")):
+        return True
+    ctx = ssl.create_default_context(cafile=env("RAGDP_CA_FILE") or None)
+    if env("RAGDP_CLIENT_CERT"):
+        ctx.load_cert_chain(env("RAGDP_CLIENT_CERT"), env("RAGDP_CLIENT_KEY") or None)
+    return ctx
 
 
 def _auth(key: str | None) -> dict[str, str]:
