@@ -1,6 +1,7 @@
-"""Success against mean network evaluations per call: issue 18's frontier, from client.sweep
-folders (bench/grids/frontier.yaml) and, beside each retrieving row, its ablations
-(bench.ablate_retrieval outputs named <task>-<config>-<zeros|scrambled>.json).
+"""Success against mean network evaluations per call: the frontier of the EDM policies (issue
+18, bench/grids/frontier.yaml) or of the DDPM ones (issue 25, bench/grids/frontier-ddpm.yaml),
+from client.sweep folders and, beside each retrieving row, its ablations (bench.ablate_retrieval
+outputs named <task>-<config>-<zeros|scrambled>.json).
 
     python -m bench.frontier docs/sweeps/square_ph-frontier docs/sweeps/pusht-frontier \
         [--ablations docs/sweeps/frontier-ablation] \
@@ -21,8 +22,11 @@ from pathlib import Path
 from bench.common import write_json
 
 FAMILIES = {"edm-dpmpp": "DPM-Solver++", "edm-ragdp-ve": "RAGDP-VE (paper)",
+            "ddpm-dpmpp": "DPM-Solver++", "ddim": "DDIM", "vp": "RAGDP-VP (paper)",
             "sde": "ragdp-sde", "warm": "ragdp-warm", "auto": "ragdp-auto",
             "ctm": "CTM (distilled)"}
+"""Config-name prefixes and their family in the plot: the EDM frontier
+(bench/grids/frontier.yaml) and the DDPM one (bench/grids/frontier-ddpm.yaml)."""
 STUDENTS = ("ctm-1", "ctm-2", "ctm-4")      # the paper sweep's Consistency Policy rows
 
 

@@ -46,5 +46,5 @@ def test_shipped_bundle_serves_its_task(path):
             assert r1.nfe == plan.expected_nfe, name
         plain = policy.plan(policy.noise_model.cfg.default_sampler)   # DDPM-100 / DPM++-40
         assert r1.retrieval is not None and ragdp.expected_nfe < plain.expected_nfe, name
-        if name == b.manifest.default:      # the declared default request is a cheap one
-            assert default.expected_nfe <= ragdp.expected_nfe, name
+        # every policy's default request (DDPM and EDM) is the measured <= 2 NFE start
+        assert default.sampler == "ragdp-warm" and default.expected_nfe <= 2, name
