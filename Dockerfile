@@ -51,10 +51,12 @@ WORKDIR /app
 # the shipped bundle(s); the server refuses to start with a clear message if models/square_ph
 # is missing and no other bundle is named (RAGDP_BUNDLES)
 COPY --chown=ragdp:ragdp models/ /app/models/
+# the engines' exports and measured table (docker-compose keeps them on a volume)
+RUN mkdir -p /app/cache && chown ragdp:ragdp /app/cache
 ENV PATH=/opt/venv/bin:$PATH PYTHONUNBUFFERED=1 PYTHONDONTWRITEBYTECODE=1 \
     RAGDP_HOST=0.0.0.0 RAGDP_HTTP_PORT=8000 RAGDP_GRPC_PORT=50051 \
     RAGDP_BUNDLES=/app/models/square_ph RAGDP_TORCH_THREADS=1 MUJOCO_GL=disable \
-    RAGDP_CACHE_DIR=/tmp/ragdp-cache
+    RAGDP_CACHE_DIR=/app/cache
 USER ragdp
 EXPOSE 8000 50051
 HEALTHCHECK --interval=10s --timeout=3s --start-period=60s --retries=3 \

@@ -16,14 +16,16 @@ services:
       RAGDP_TORCH_THREADS: "1"
       RAGDP_API_KEY: ${RAGDP_API_KEY:-}
       # TLS on both ports (docs/serving.md#tls): put server.crt / server.key (and, for mutual
-      # TLS, the robots' CA as client-ca.crt) in ./certs, uncomment the volume below and run
+      # TLS, the robots' CA as client-ca.crt) in ./certs, uncomment its volume below and run
       #   RAGDP_TLS_CERT_FILE=/certs/server.crt RAGDP_TLS_KEY_FILE=/certs/server.key \
       #     docker compose up
       RAGDP_TLS_CERT_FILE: ${RAGDP_TLS_CERT_FILE:-}
       RAGDP_TLS_KEY_FILE: ${RAGDP_TLS_KEY_FILE:-}
       RAGDP_TLS_CLIENT_CA_FILE: ${RAGDP_TLS_CLIENT_CA_FILE:-}
-    # volumes:
-    #   - ./certs:/certs:ro
+    volumes:
+      # the engines' exports and measured table: a new container does not measure them again
+      - ragdp-cache:/app/cache
+      # - ./certs:/certs:ro
     ports:
       - "127.0.0.1:8000:8000"
       - "127.0.0.1:50051:50051"
@@ -58,3 +60,6 @@ services:
     depends_on:
       server:
         condition: service_healthy
+
+volumes:
+  ragdp-cache:

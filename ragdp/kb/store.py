@@ -30,9 +30,10 @@ from ..normalize import Normalizer
 FORMAT = "ragdp.kb/1"
 FLAT = "Flat"
 # An exact search reads every key: at 2**22 key floats (91k entries of a 46-dim key) one query
-# costs ~1.5 ms on a 2-core VM (`python -m bench.kb_index`), as much as the HTTP or gRPC round
-# trip around it and more than half a network evaluation. From there a knowledge base that
-# grows gets an inverted-file index (`auto_index`), whose measured recall@1 is >= 0.999.
+# costs 0.85-1.7 ms on a 2-core VM and a batch of 16 15 ms (`python -m bench.kb_index`), as
+# much as the HTTP or gRPC round trip around it, and half of what the network costs for that
+# batch. From there a knowledge base that grows gets an inverted-file index (`auto_index`):
+# recall@1 1.0 on the shipped keys grown 7x, 0.04-0.08 ms per query, built in 2.5-3.6 s.
 APPROX_MIN_FLOATS = 1 << 22
 APPROX_NPROBE = 16
 _CHUNK = 4 << 20                 # bytes per read when loading arrays (the GIL is free meanwhile)
