@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import os
 import signal
 import sys
 
@@ -39,6 +40,12 @@ async def serve(settings: Settings) -> int:
         log.info("stopping")
     stopped.cancel()
     await server.stop()
+    if server.service.building:
+        # an engine still compiling in native code would abort the interpreter's exit
+        # ("terminate called without an active exception"): leave without it
+        log.info("exiting with an engine still being built")
+        logging.shutdown()
+        os._exit(code)
     return code
 
 

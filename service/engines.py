@@ -44,11 +44,13 @@ def build(entry: Entry, s: Settings, cache) -> None:
 
 class EngineBuilder:
     """Builds the engines of `entries` in a daemon thread (a stop does not wait for it);
-    `state` is "building", then "ready" (or "failed": the policies keep the eager network)."""
+    `state` is "building", then "ready" (or "failed": the policies keep the eager network; or
+"stopped" by a stop)."""
 
     def __init__(self, entries: list[Entry], s: Settings, cache,
                  on_done: Callable[[str], object] | None = None):
         self.state = "building"
+        self.stopping = threading.Event()       # set by a stop: no further engine is built
         self._args = (entries, s, cache)
         self._on_done = on_done
         self._thread = threading.Thread(target=self._run, name="ragdp-engines", daemon=True)
@@ -60,6 +62,9 @@ class EngineBuilder:
         set_threads(s.torch_threads)
         try:
             for e in entries:
+                if self.stopping.is_set():
+                    self.state = "stopped"
+                    return
                 build(e, s, cache)
             self.state = "ready"
             log.info("engines built in %.1f s: serving on them", time.perf_counter() - t)
@@ -69,5 +74,13 @@ class EngineBuilder:
         if self._on_done is not None:
             self._on_done(self.state)
 
-    def join(self, timeout: float | None = None) -> None:
+    @property
+    def alive(self) -> bool:
+        return self._thread.is_alive()
+
+    def stop(self, timeout: float | None = None) -> bool:
+        """Build no further engine and wait up to `timeout` for the one being built; whether
+        the thread has ended (native engine code still running at exit would abort it)."""
+        self.stopping.set()
         self._thread.join(timeout)
+        return not self._thread.is_alive()

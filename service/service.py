@@ -152,6 +152,13 @@ class PolicyService:
         if self.state != "failed":
             await self._set_state("stopping")
         await asyncio.to_thread(self.runtime.close, self.settings.shutdown_grace_s)
+        if self._builder is not None and self._builder.alive:
+            await asyncio.to_thread(self._builder.stop, self.settings.shutdown_grace_s)
+
+    @property
+    def building(self) -> bool:
+        """An engine is still being built (in native code: see service.__main__)."""
+        return self._builder is not None and self._builder.alive
 
     def policies(self) -> list[PolicyInfo]:
         return [e.describe(self.settings.max_nfe) for e in self.registry.entries()]

@@ -26,3 +26,22 @@ def test_auto_backend_serves_the_eager_answers(tiny_bundle, square_demos, tmp_pa
     for a, b in zip(answers["eager"], answers["auto"]):
         assert (a.sampler, a.nfe, a.retrieval) == (b.sampler, b.nfe, b.retrieval)
         np.testing.assert_allclose(a.actions, b.actions, atol=1e-4)
+
+
+def test_fast_start_serves_at_once_and_swaps_the_engines_in(tiny_bundle, square_demos, tmp_path):
+    import httpx
+    obs = flat(windows(square_demos, 1)[0])
+    req = c.ActRequest(observation=obs, policy="square_ph-edm", sampler="dpmpp", seed=5)
+    with running(tiny_bundle, backend="auto", cache_dir=tmp_path / "cache", ready=False) as srv:
+        srv.wait_ready(engines=False)               # ready on the eager network
+        first = httpx.get(f"{srv.http_url}/readyz").json()
+        assert first["status"] == "ready" and first["engines"] in ("building", "ready")
+        client = HttpTransport(srv.http_url)
+        early = client.act(req)
+        srv.wait_ready()                            # and now on the built engines
+        assert httpx.get(f"{srv.http_url}/readyz").json()["engines"] == "ready"
+        late = client.act(req)
+        client.close()
+        kinds = {e.policy.backend.describe()["kind"] for e in srv.service.registry.entries()}
+    assert kinds != {"eager"}
+    np.testing.assert_allclose(early.actions, late.actions, atol=1e-4)
