@@ -193,8 +193,55 @@ def test_openvino_bf16_is_an_explicit_option(policies, cache):
         ref, out = policy.net(sample, step, cond), backend(sample, step, cond)
     assert torch.isfinite(out).all()
     assert float((out - ref).abs().max()) <= 0.25 * max(1.0, float(ref.abs().max()))
-    with pytest.raises(BackendError, match="f32 only"):
+    with pytest.raises(BackendError, match="not bf16"):
         make_backend(policy.net, "onnxruntime", precision="bf16", strict=True)
+
+
+@pytest.mark.parametrize("preset,kernel", [("cpu", 5), ("tiny", 3)])
+def test_the_matmul_form_computes_the_network(preset, kernel):
+    """Every Conv1d (kernel 5 and 3, stride 1 and the stride-2 downsampling, 1x1 skips) and the
+    ConvTranspose1d upsampling as matrix products: the same outputs; the original untouched."""
+    from ragdp.runtime.matmul import MatMulConv1d, MatMulConvTranspose1d, matmul_form
+    torch.manual_seed(0)
+    net = ConditionalUnet1D(dataclasses.replace(preset_config(preset, 4, 12),
+                                                kernel_size=kernel)).eval()
+    before = {k: v.clone() for k, v in net.state_dict().items()}
+    twin = matmul_form(net)
+    kinds = {type(m) for m in twin.modules()}
+    assert MatMulConv1d in kinds and MatMulConvTranspose1d in kinds
+    assert not any(isinstance(m, (torch.nn.Conv1d, torch.nn.ConvTranspose1d))
+                   for m in twin.modules())
+    for batch in (1, 5):
+        x, cond, step = torch.randn(batch, 16, 4), torch.randn(batch, 12), torch.rand(batch)
+        with torch.inference_mode():
+            ref, out = net(x, step, cond), twin(x, step, cond)
+        assert float((out - ref).abs().max()) <= 1e-5 * max(1.0, float(ref.abs().max()))
+    assert all(torch.equal(before[k], v) for k, v in net.state_dict().items())
+
+
+@pytest.mark.parametrize("kind", ["openvino", "onnxruntime"])
+def test_int8_weights_are_an_explicit_option(policies, cache, kind):
+    """int8 weight-only compression (opt-in): within its build-time check of eager (0.25) and,
+    measured here, within 5 % of the output's scale on the shipped policy; f32 stays exact."""
+    _needs(kind)
+    from ragdp.runtime.compress import weight_bytes
+    policy = policies[("square_ph", "edm")]
+    backend = make_backend(policy.net, kind, horizon=16, cache_dir=cache,
+                           fingerprint=policy.fingerprint, precision="int8", strict=True,
+                           buckets=(1, 4))
+    assert backend.precision == "int8" and backend.describe()["form"] == "matmul"
+    for batch in (1, 4):
+        sample, step, cond = _inputs(policy, batch)
+        with torch.inference_mode():
+            ref, out = policy.net(sample, step, cond), backend(sample, step, cond)
+        err = float((out - ref).abs().max()) / max(1.0, float(ref.abs().max()))
+        assert 0 < err <= 0.05, err                # compressed: not exact, but close
+    f32 = weight_bytes(policy.net, "f32")
+    assert 0.25 < weight_bytes(policy.net, "int8", kind) / f32 < 0.3
+    assert weight_bytes(policy.net, "bf16") / f32 == pytest.approx(0.5, abs=0.01)
+    for other in ("torch", "eager"):
+        with pytest.raises(BackendError, match="not int8"):
+            make_backend(policy.net, other, precision="int8", strict=True)
 
 
 def test_the_export_is_cached_by_key_and_checked_by_hash(policies, tmp_path, caplog):

@@ -18,7 +18,9 @@ import torch
 
 from ..unet import ConditionalUnet1D
 
-PRECISIONS = ("f32", "bf16", "f16")     # bf16: OpenVINO on the CPU; f16: cudagraph on a GPU
+# bf16: OpenVINO on the CPU; int8 (weight-only): OpenVINO and ONNX Runtime on the CPU;
+# f16: cudagraph on a GPU. All but f32 are opt-in.
+PRECISIONS = ("f32", "bf16", "int8", "f16")
 DEFAULT_BUCKETS = (1, 2, 4, 8, 16)
 
 

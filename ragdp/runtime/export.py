@@ -5,6 +5,11 @@ The trunk is exported once per (policy, network config, torch version, graph ver
 sha256; a cached file is used only when both match. Files are written to a temporary name and
 renamed, so a concurrent or interrupted build never leaves a partial file under the final name.
 Without a cache directory the export goes to a temporary directory owned by the caller.
+
+Two forms of the same graph: `conv` (the network's own convolutions, what the f32 and bf16
+engines run) and `matmul` (every convolution as a matrix product, ragdp/runtime/matmul.py: what
+int8 weight compression needs). Derived files of a form (an engine's compressed copy) live in
+the same folder, each with its own sha256 in `meta.json`.
 """
 
 from __future__ import annotations
@@ -49,15 +54,28 @@ def sha256_file(path: Path) -> str:
     return h.hexdigest()
 
 
-def cache_key(net: ConditionalUnet1D, horizon: int, fingerprint: str | None) -> dict:
-    return {"fingerprint": fingerprint or weights_digest(net), "network": net.cfg.to_dict(),
-            "horizon": horizon, "graph_version": GRAPH_VERSION, "opset": OPSET,
-            "torch": torch.__version__}
+FORMS = ("conv", "matmul")
 
 
-def export_onnx(net: ConditionalUnet1D, split: FilmSplit, horizon: int, path: Path) -> None:
+def cache_key(net: ConditionalUnet1D, horizon: int, fingerprint: str | None,
+              form: str = "conv") -> dict:
+    key = {"fingerprint": fingerprint or weights_digest(net), "network": net.cfg.to_dict(),
+           "horizon": horizon, "graph_version": GRAPH_VERSION, "opset": OPSET,
+           "torch": torch.__version__}
+    if form != "conv":              # (conv keys as before the matmul form existed)
+        key["form"] = form
+    return key
+
+
+def export_onnx(net: ConditionalUnet1D, split: FilmSplit, horizon: int, path: Path,
+                form: str = "conv") -> None:
     """torch.onnx.export of the trunk for chunks of `horizon` steps, with a dynamic batch axis
     (the TorchScript exporter, else the dynamo exporter where the former is gone)."""
+    if form not in FORMS:
+        raise BackendError(f"unknown export form {form!r}; choose one of {FORMS}")
+    if form == "matmul":
+        from .matmul import matmul_form
+        net = matmul_form(net)
     trunk = Trunk(net, split.widths).eval()
     example = (torch.zeros(2, horizon, net.cfg.input_dim), torch.zeros(2, split.dim))
     dyn = {n: {0: "batch"} for n in (*INPUTS, OUTPUT)}
@@ -82,17 +100,47 @@ class TrunkFile:
     def __init__(self, path: Path, cached: bool, tmp: tempfile.TemporaryDirectory | None = None):
         self.path, self.cached, self._tmp = path, cached, tmp
 
+    def derived(self, name: str, make) -> Path:
+        """A file derived from the trunk (e.g. a compressed copy) beside it, made once by
+        `make(src, dst)` and reused while its recorded sha256 matches (meta.json)."""
+        path = self.path.with_name(name)
+        meta_path = self.path.with_name("meta.json")
+        meta = {}
+        if meta_path.is_file():
+            try:
+                meta = json.loads(meta_path.read_text())
+            except (OSError, ValueError):
+                meta = {}
+        want = meta.get("derived", {}).get(name)
+        if want and path.is_file() and sha256_file(path) == want:
+            return path
+        fd, tmp_name = tempfile.mkstemp(prefix=f".{name}.", dir=path.parent)
+        os.close(fd)
+        try:
+            make(self.path, Path(tmp_name))
+            os.replace(tmp_name, path)
+        finally:
+            if os.path.exists(tmp_name):
+                os.unlink(tmp_name)
+        if meta_path.is_file():          # a cached trunk: record the derived file's hash
+            meta.setdefault("derived", {})[name] = sha256_file(path)
+            tmp_meta = meta_path.with_name(f".meta.{os.getpid()}.json")
+            tmp_meta.write_text(json.dumps(meta, indent=1))
+            os.replace(tmp_meta, meta_path)
+        return path
+
 
 def trunk_onnx(net: ConditionalUnet1D, split: FilmSplit, horizon: int,
                cache_dir: str | Path | None, fingerprint: str | None = None,
-               rebuild: bool = False) -> TrunkFile:
-    """The trunk's ONNX file: from the cache when its key and hash match, else exported."""
+               rebuild: bool = False, form: str = "conv") -> TrunkFile:
+    """The trunk's ONNX file in `form`: from the cache when its key and hash match, else
+    exported."""
     if cache_dir is None:
         tmp = tempfile.TemporaryDirectory(prefix="ragdp-runtime-")
         path = Path(tmp.name) / "trunk.onnx"
-        export_onnx(net, split, horizon, path)
+        export_onnx(net, split, horizon, path, form)
         return TrunkFile(path, False, tmp)
-    key = cache_key(net, horizon, fingerprint)
+    key = cache_key(net, horizon, fingerprint, form)
     digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:20]
     folder = Path(cache_dir) / f"trunk-{digest}"
     path, meta_path = folder / "trunk.onnx", folder / "meta.json"
@@ -111,7 +159,7 @@ def trunk_onnx(net: ConditionalUnet1D, split: FilmSplit, horizon: int,
     except OSError as e:
         raise BackendError(f"runtime cache directory {folder} is not writable: {e}") from None
     try:
-        export_onnx(net, split, horizon, Path(tmp_name))
+        export_onnx(net, split, horizon, Path(tmp_name), form)
         os.replace(tmp_name, path)
     finally:
         if os.path.exists(tmp_name):

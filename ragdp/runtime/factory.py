@@ -17,7 +17,7 @@ KINDS = ("auto", "eager", "torch", "compile", "onnxruntime", "openvino", "cudagr
 AUTO_CANDIDATES = ("openvino", "onnxruntime", "torch", "eager")
 CUDA_CANDIDATES = ("cudagraph", "torch", "eager")     # auto's, for a network on a GPU
 # the largest |backend - eager| accepted by the build-time check, relative to max(1, |eager|)
-CHECK_TOLERANCE = {"f32": 1e-4, "bf16": 0.25, "f16": 0.05}
+CHECK_TOLERANCE = {"f32": 1e-4, "bf16": 0.25, "int8": 0.25, "f16": 0.05}
 
 
 def _build(kind: str, net: ConditionalUnet1D, horizon: int, cache_dir, fingerprint, precision,

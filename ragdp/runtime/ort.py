@@ -1,4 +1,10 @@
-"""ONNX Runtime (CPU) over the exported FiLM-split trunk."""
+"""ONNX Runtime (CPU) over the exported FiLM-split trunk.
+
+Runs the trunk's matmul form (ragdp/runtime/matmul.py): ONNX Runtime's MatMul kernels beat its
+Conv kernels on these shapes (measured on the shipped cpu-preset network: equal at batch 1, half
+the time at batch 4 and 16; on LeRobot's default-size U-Net 0.6x the time at batch 1).
+Precisions: `f32` (the default) and `int8` (opt-in: MatMulNBits 8-bit weights,
+ragdp/runtime/compress.py)."""
 
 from __future__ import annotations
 
@@ -27,9 +33,14 @@ class OnnxRuntimeBackend(FilmBackend):
                                      "pip install 'ragdp[fast]'") from None
         require_cpu(net, self.kind)
         super().__init__(net)
-        self.precision = check_precision(precision, ("f32",), self.kind)
+        self.precision = check_precision(precision, ("f32", "int8"), self.kind)
         self.horizon = horizon
-        self.file = trunk_onnx(net, self.split, horizon, cache_dir, fingerprint)
+        self.form = "matmul"
+        self.file = trunk_onnx(net, self.split, horizon, cache_dir, fingerprint, form=self.form)
+        path = self.file.path
+        if self.precision == "int8":
+            from .compress import ort_int8
+            path = self.file.derived("trunk-int8.onnx", ort_int8)
         opts = ort.SessionOptions()
         opts.intra_op_num_threads = threads or torch.get_num_threads()
         opts.inter_op_num_threads = 1
@@ -37,7 +48,7 @@ class OnnxRuntimeBackend(FilmBackend):
         opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         opts.log_severity_level = 3
         try:
-            self.session = ort.InferenceSession(str(self.file.path), opts,
+            self.session = ort.InferenceSession(str(path), opts,
                                                 providers=["CPUExecutionProvider"])
         except Exception as e:  # noqa: BLE001 - any session failure means: not this backend
             raise BackendError(f"onnxruntime could not load the exported network: {e}") from None
@@ -55,4 +66,4 @@ class OnnxRuntimeBackend(FilmBackend):
 
     def describe(self) -> dict:
         return {**super().describe(), "onnxruntime": self.version, "onnx": str(self.file.path),
-                "from_cache": self.file.cached}
+                "from_cache": self.file.cached, "form": self.form}

@@ -5,6 +5,11 @@ convolutions' neighbours, which a dynamic batch axis does not: a batch is padded
 bucket (rows are independent, so padding never changes a real row) and batches above the
 largest bucket run in chunks. The precision is always set explicitly: without the hint,
 CPUs with AMX / AVX-512 bf16 would run bf16 and drift from eager by ~1e-2.
+
+Precisions: `f32` (the default); `bf16` (opt-in: the inference precision hint, so weights and
+arithmetic are bf16 where the CPU has bf16 instructions, AVX512_BF16 or AMX; elsewhere OpenVINO
+runs f32); `int8` (opt-in: int8 weights, f32 activations, on the trunk's matmul form:
+ragdp/runtime/compress.py).
 """
 
 from __future__ import annotations
@@ -60,19 +65,25 @@ class OpenVINOBackend(FilmBackend):
                                      "pip install 'ragdp[fast]'") from None
         require_cpu(net, self.kind)
         super().__init__(net)
-        self.precision = check_precision(precision, ("f32", "bf16"), self.kind)
+        self.precision = check_precision(precision, ("f32", "bf16", "int8"), self.kind)
         self.horizon, self.buckets = horizon, tuple(sorted(set(buckets)))
-        self.file = trunk_onnx(net, self.split, horizon, cache_dir, fingerprint)
+        self.form = "matmul" if self.precision == "int8" else "conv"
+        self.file = trunk_onnx(net, self.split, horizon, cache_dir, fingerprint, form=self.form)
         self.version = ov.__version__
         self.config = {"INFERENCE_NUM_THREADS": threads or torch.get_num_threads(),
                        "NUM_STREAMS": 1, "PERFORMANCE_HINT": "LATENCY",
-                       "INFERENCE_PRECISION_HINT": self.precision}
+                       "INFERENCE_PRECISION_HINT": "bf16" if self.precision == "bf16"
+                       else "f32"}
         core = ov.Core()
         try:
             # one model read, cloned per bucket: the clones share its constants, so each extra
             # bucket costs its compiled kernels, not another copy of the weights (measured:
             # 100 MiB instead of 159 MiB for buckets 1, 4, 16 of the cpu preset)
             self._model = core.read_model(str(self.file.path))
+            if self.precision == "int8":
+                from .compress import ov_int8
+                if not ov_int8(self._model):
+                    raise BackendError("no matrix product to compress in the export")
             self._buckets = {b: _Bucket(self._compile(core, b), b) for b in self.buckets}
         except Exception as e:  # noqa: BLE001 - any compile failure means: not this backend
             raise BackendError(f"openvino could not compile the exported network: "
@@ -104,4 +115,4 @@ class OpenVINOBackend(FilmBackend):
 
     def describe(self) -> dict:
         return {**super().describe(), "openvino": self.version, "onnx": str(self.file.path),
-                "from_cache": self.file.cached, "buckets": list(self.buckets)}
+                "from_cache": self.file.cached, "buckets": list(self.buckets), "form": self.form}
