@@ -38,6 +38,7 @@ from .sampling import (
     samplers_for,
 )
 from .unet import ConditionalUnet1D
+from .vision import FrameFeatures, ImagePrevious
 from .warm import Previous, agreement, cross_demo_limits, guess, jump_limit
 
 
@@ -114,7 +115,16 @@ class Policy:
         self.backend = make_backend(self.net, kind, horizon=self.horizons.horizon,
                                     cache_dir=cache_dir, fingerprint=self.fingerprint or None,
                                     **options)
-        return self.backend.describe()
+        described = self.backend.describe()
+        if self.encoder is not None:        # the camera encoders' engines (ragdp.vision)
+            engine = kind if kind in ("auto", "openvino", "onnxruntime") \
+                and self.device.type == "cpu" else "torch"
+            T = self.horizons.n_obs_steps
+            frames = sorted({1, T, *(b * T for b in options.get("buckets", (1, 4, 16)))})
+            described = {**described, "encoder": self.encoder.use_engines(
+                engine, cache_dir=cache_dir, fingerprint=self.fingerprint or None,
+                threads=options.get("threads"), buckets=tuple(frames))}
+        return described
 
     def swap_knowledge_base(self, kb: KnowledgeBase, fingerprint: str) -> None:
         """Serve from `kb` from the next call on (a call running now finishes on the old one:
@@ -261,7 +271,8 @@ class Policy:
         pixels = self.check_images(images, len(obs))
         return self._condition(self.quat.apply(obs) if self.quat is not None else obs, pixels)
 
-    def _condition(self, obs: np.ndarray, pixels: torch.Tensor | None) -> torch.Tensor:
+    def _condition(self, obs: np.ndarray, pixels: torch.Tensor | None,
+                   frames: FrameFeatures | None = None) -> torch.Tensor:
         B = len(obs)
         with np.errstate(over="ignore", invalid="ignore"):
             normed = np.clip(self.obs_norm.normalize(obs), -OBS_CLIP, OBS_CLIP)
@@ -271,7 +282,7 @@ class Policy:
         normed = torch.as_tensor(normed, device=self.device)
         k = self._before
         rest = normed[..., k:] if k < normed.shape[-1] else None
-        return self.encoder(normed[..., :k], pixels, rest)
+        return self.encoder(normed[..., :k], pixels, rest, frames)
 
     # -- inference ----------------------------------------------------------------------------
     @torch.inference_mode()
@@ -323,7 +334,10 @@ class Policy:
                         found[i], starts[i] = True, "warm"
             retrieved = torch.as_tensor(start, device=self.device)
         t1 = time.perf_counter()
-        cond = self._condition(obs, pixels)
+        # image policies: each frame encoded once (those of the session's previous call reused)
+        frames = FrameFeatures.of(images, list(self.images), previous) \
+            if pixels is not None else None
+        cond = self._condition(obs, pixels, frames)
         found_t = None if found is None else torch.as_tensor(found)
         if plan.tiers:                  # ragdp-auto: each row on its tier's plan
             x = np.empty((B, self.horizons.horizon, self.action_dim), np.float32)
@@ -342,7 +356,11 @@ class Policy:
         t2 = time.perf_counter()
         if keys is None:
             keys = embed_windows(kb.embed, obs) if kb is not None else None
-        nexts = None if keys is None else [Previous(x[i], keys[i]) for i in range(B)]
+        if frames is not None:          # (without a knowledge base: the frames alone)
+            nexts = [ImagePrevious(x[i], keys[i] if keys is not None else np.zeros(0, np.float32),
+                                   frames.row(i)) for i in range(B)]
+        else:
+            nexts = None if keys is None else [Previous(x[i], keys[i]) for i in range(B)]
         return ActResult(actions=chunks[:, self.horizons.window.action_slice], chunks=chunks,
                          nfe=max(nfes), retrieve_ms=(t1 - t0) * 1e3, denoise_ms=(t2 - t1) * 1e3,
                          retrieval=retrieval, starts=starts, errors=errors, previous=nexts,

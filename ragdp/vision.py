@@ -15,11 +15,21 @@ Module and parameter names follow LeRobot's state dict (`rgb_encoder.backbone.4.
 beside the project's CPU torch). In a bundle the encoder is a policy's `encoder`
 (ragdp.config.EncoderSpec, built by `conditioning`), its weights under `encoder.` in the policy's
 safetensors; `Policy.act` runs it on the request's image windows.
+
+Two things make it fast (ragdp/runtime/encoder.py, `Policy.use_backend`): each camera encoder's
+trunk runs on an engine (OpenVINO, ONNX Runtime or torch, picked per number of frames), and
+each frame is encoded once: `FrameFeatures` keys every frame of a call by a digest of its
+bytes, encodes only the frames it has not seen (in the session's previous call, kept in its
+`ImagePrevious`, or earlier in the same window: the first call of an episode repeats its first
+frame T_o times) and reuses the features of the others, which are what encoding them again
+would give.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import hashlib
+from collections.abc import Mapping
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -27,6 +37,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from .config import EncoderSpec
+from .warm import Previous
 
 STAGES = ((64, 1), (128, 2), (256, 2), (512, 2))   # ResNet-18: channels, first stride; 2 blocks
 
@@ -121,14 +132,28 @@ class RgbEncoder(nn.Module):
             h, w = (h + 1) // 2, (w + 1) // 2
         self.pool = SpatialSoftmax(512, h, w, cfg.num_keypoints)
         self.out = nn.Linear(cfg.feature_dim, cfg.feature_dim)
+        # what runs `head` (ragdp.runtime.encoder, set by ImageConditioning.use_engines); None:
+        # the module itself
+        self.engine = None
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def preprocess(self, x: torch.Tensor) -> torch.Tensor:
+        """The resize and centre crop: (B, C, H, W) -> (B, C, h, w)."""
         if self.cfg.resize_shape is not None:
             x = F.interpolate(x, size=list(self.cfg.resize_shape), mode="bilinear",
                               align_corners=False, antialias=True)
         if self.cfg.crop_shape is not None:
             x = center_crop(x, self.cfg.crop_shape)
+        return x
+
+    def head(self, x: torch.Tensor) -> torch.Tensor:
+        """Trunk, spatial softmax and output layer of preprocessed frames (what engines run)."""
         return F.relu(self.out(torch.flatten(self.pool(self.backbone(x)), start_dim=1)))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = self.preprocess(x)
+        if self.engine is not None and len(x):
+            return self.engine(x.contiguous())
+        return self.head(x)
 
 
 class ImageConditioning(nn.Module):
@@ -142,10 +167,27 @@ class ImageConditioning(nn.Module):
         self.rgb_encoder = nn.ModuleList([RgbEncoder(cfg) for _ in range(num_cameras)]) \
             if separate_encoders else RgbEncoder(cfg)
 
-    def encode(self, images: torch.Tensor) -> torch.Tensor:
+    @property
+    def encoders(self) -> list[RgbEncoder]:
+        return list(self.rgb_encoder) if self.separate else [self.rgb_encoder]
+
+    def use_engines(self, kind: str = "auto", **options) -> list[dict]:
+        """Run each camera encoder's trunk on `kind` (ragdp.runtime.encoder: auto, openvino,
+        onnxruntime, torch), built now and checked against torch; returns their descriptions."""
+        from .runtime.encoder import make_encoder_engine
+        out = []
+        for i, enc in enumerate(self.encoders):
+            engine = make_encoder_engine(enc, kind, camera=i, **options)
+            enc.engine = None if engine.kind == "torch" else engine
+            out.append(engine.describe())
+        return out
+
+    def encode(self, images: torch.Tensor, frames: FrameFeatures | None = None) -> torch.Tensor:
         B, T, N = images.shape[:3]
         if N != self.num_cameras:
             raise ValueError(f"expected {self.num_cameras} camera images per step, got {N}")
+        if frames is not None:
+            return frames.encode(self, images)
         if self.separate:
             feats = [enc(images[:, :, i].reshape(B * T, *images.shape[3:]))
                      for i, enc in enumerate(self.rgb_encoder)]
@@ -153,11 +195,96 @@ class ImageConditioning(nn.Module):
         return self.rgb_encoder(images.reshape(B * T * N, *images.shape[3:])).reshape(B, T, -1)
 
     def forward(self, state: torch.Tensor, images: torch.Tensor,
-                env_state: torch.Tensor | None = None) -> torch.Tensor:
-        parts = [state, self.encode(images)]
+                env_state: torch.Tensor | None = None,
+                frames: FrameFeatures | None = None) -> torch.Tensor:
+        parts = [state, self.encode(images, frames)]
         if env_state is not None:
             parts.append(env_state)
         return torch.cat(parts, dim=-1).flatten(start_dim=1)
+
+
+@dataclass(frozen=True)
+class ImagePrevious(Previous):
+    """A session's previous call (ragdp.warm.Previous) with the features of its frames: frame
+    digest -> (2K,) features, at most T_o per camera."""
+
+    frames: Mapping[bytes, torch.Tensor] = field(default_factory=dict)
+
+
+def frame_digests(images: Mapping[str, np.ndarray], cameras: list[str]) -> list:
+    """Per row, step and camera (B x T x N) a 16-byte digest of the frame's bytes (with its
+    camera, dtype and shape): equal digests, equal frames."""
+    arrays = [np.ascontiguousarray(images[k]) for k in cameras]
+    B, T = arrays[0].shape[:2]
+    out = []
+    for b in range(B):
+        row = []
+        for t in range(T):
+            step = []
+            for i, a in enumerate(arrays):
+                f = a[b, t]
+                h = hashlib.blake2b(digest_size=16)
+                h.update(f"{cameras[i]}|{f.dtype.str}|{f.shape}|".encode())
+                h.update(f.tobytes())
+                step.append(h.digest())
+            row.append(step)
+        out.append(row)
+    return out
+
+
+class FrameFeatures:
+    """One call's frames by digest, the features already known per row (its session's previous
+    call), and after `encode` the features of every frame of each row (`row(b)`)."""
+
+    def __init__(self, digests: list, known: list[Mapping[bytes, torch.Tensor] | None]):
+        self.digests, self.known = digests, known
+        self.features: dict[bytes, torch.Tensor] = {}
+        self.encoded = 0            # frames run through an encoder by the last `encode`
+        self.reused = 0             # frames whose features came from a previous call
+
+    @classmethod
+    def of(cls, images: Mapping[str, np.ndarray], cameras: list[str],
+           previous: list | None) -> FrameFeatures:
+        digests = frame_digests(images, cameras)
+        known = [getattr(p, "frames", None) for p in previous] if previous is not None \
+            else [None] * len(digests)
+        return cls(digests, known)
+
+    def encode(self, cond: ImageConditioning, images: torch.Tensor) -> torch.Tensor:
+        """(B, T, N, C, H, W) normalised frames -> (B, T, N * 2K): each camera's unseen frames
+        through its encoder in one batch (a digest seen twice, once), the rest reused."""
+        B, T, N = images.shape[:3]
+        encoders = cond.encoders
+        todo: list[list[tuple[int, int]]] = [[] for _ in encoders]
+        first: dict[bytes, tuple[int, int, int]] = {}
+        self.reused = 0
+        for b in range(B):
+            known = self.known[b] or {}
+            for t in range(T):
+                for i in range(N):
+                    d = self.digests[b][t][i]
+                    if d in self.features or d in first:
+                        continue
+                    if d in known:
+                        self.features[d] = known[d]
+                        self.reused += 1
+                        continue
+                    first[d] = (b, t, i)
+                    todo[i if cond.separate else 0].append((b, t, i))
+        self.encoded = 0
+        for e, rows in enumerate(todo):
+            if not rows:
+                continue
+            x = torch.stack([images[b, t, i] for b, t, i in rows])
+            feats = encoders[e](x)
+            self.encoded += len(rows)
+            for (b, t, i), f in zip(rows, feats):
+                self.features[self.digests[b][t][i]] = f
+        return torch.stack([torch.cat([self.features[self.digests[b][t][i]] for i in range(N)])
+                            for b in range(B) for t in range(T)]).reshape(B, T, -1)
+
+    def row(self, b: int) -> dict[bytes, torch.Tensor]:
+        return {d: self.features[d] for step in self.digests[b] for d in step}
 
 
 def conditioning(spec: EncoderSpec, image_shape: tuple[int, int, int]) -> ImageConditioning:

@@ -135,15 +135,22 @@ def trunk_onnx(net: ConditionalUnet1D, split: FilmSplit, horizon: int,
                rebuild: bool = False, form: str = "conv") -> TrunkFile:
     """The trunk's ONNX file in `form`: from the cache when its key and hash match, else
     exported."""
+    return cached_onnx(cache_dir, "trunk", cache_key(net, horizon, fingerprint, form),
+                       lambda path: export_onnx(net, split, horizon, path, form), rebuild)
+
+
+def cached_onnx(cache_dir: str | Path | None, name: str, key: dict, export, rebuild: bool = False
+                ) -> TrunkFile:
+    """`<cache_dir>/<name>-<hash of key>/<name>.onnx`, written by `export(path)` unless a
+    cached file's recorded key and sha256 match; without a cache directory, a temporary one."""
     if cache_dir is None:
         tmp = tempfile.TemporaryDirectory(prefix="ragdp-runtime-")
-        path = Path(tmp.name) / "trunk.onnx"
-        export_onnx(net, split, horizon, path, form)
+        path = Path(tmp.name) / f"{name}.onnx"
+        export(path)
         return TrunkFile(path, False, tmp)
-    key = cache_key(net, horizon, fingerprint, form)
     digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:20]
-    folder = Path(cache_dir) / f"trunk-{digest}"
-    path, meta_path = folder / "trunk.onnx", folder / "meta.json"
+    folder = Path(cache_dir) / f"{name}-{digest}"
+    path, meta_path = folder / f"{name}.onnx", folder / "meta.json"
     if not rebuild and meta_path.is_file() and path.is_file():
         try:
             meta = json.loads(meta_path.read_text())
@@ -154,12 +161,12 @@ def trunk_onnx(net: ConditionalUnet1D, split: FilmSplit, horizon: int,
             log.warning("runtime cache %s unreadable (%s): rebuilding", folder, e)
     try:
         folder.mkdir(parents=True, exist_ok=True)
-        fd, tmp_name = tempfile.mkstemp(prefix=".trunk.", suffix=".onnx", dir=folder)
+        fd, tmp_name = tempfile.mkstemp(prefix=f".{name}.", suffix=".onnx", dir=folder)
         os.close(fd)
     except OSError as e:
         raise BackendError(f"runtime cache directory {folder} is not writable: {e}") from None
     try:
-        export_onnx(net, split, horizon, Path(tmp_name), form)
+        export(Path(tmp_name))
         os.replace(tmp_name, path)
     finally:
         if os.path.exists(tmp_name):
