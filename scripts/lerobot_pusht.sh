@@ -17,7 +17,8 @@
 #   compare  the server on the bundle and `python -m client.rollout --task pusht` against it,
 #            beside the same checkpoint in LeRobot's select_action loop at DDPM-100 and DDIM-10,
 #            50 episodes each from seed 100000, interleaved in blocks of 25 on this machine;
-#            one table (bench/results/lerobot-pusht.json)
+#            one table (bench/results/lerobot-pusht.json; the runs' summaries beside it in
+#            bench/results/lerobot-pusht/)
 #
 # Settings: RUN (runs/lerobot-pusht), STEPS (12000), DEV_EPISODES (20), EPISODES (50),
 # HTTP_PORT / GRPC_PORT (19600 / 19651). One torch thread everywhere.
@@ -52,6 +53,8 @@ train() {
 dev() {
     $LR scripts/lerobot_pusht.py rollout --checkpoint "$CKPT" --seed 300000 \
         --episodes "$DEV_EPISODES" --out "$RUN/dev-ddpm100.json"
+    mkdir -p bench/results/lerobot-pusht
+    cp "$RUN/dev-ddpm100.json" bench/results/lerobot-pusht/dev-lerobot-ddpm100.json
 }
 
 convert() {
@@ -64,8 +67,8 @@ compare() {
     mkdir -p "$RESULTS" logs
     $PY -m service --bundle "$BUNDLE" --http-port "$HTTP_PORT" --grpc-port "$GRPC_PORT" \
         > logs/lerobot-pusht-server.log 2>&1 &
-    local server=$!
-    trap 'kill $server 2>/dev/null || true' EXIT
+    SERVER_PID=$!
+    trap 'kill "$SERVER_PID" 2>/dev/null || true' EXIT
     $PY - "$HTTP_PORT" <<'EOF'
 import sys, time, httpx
 for _ in range(240):
@@ -90,6 +93,9 @@ EOF
     done
     $LR scripts/lerobot_pusht.py table --results "$RESULTS" --out bench/results/lerobot-pusht.json \
         --note "load average $(cut -d' ' -f1-3 /proc/loadavg) at the end"
+    mkdir -p bench/results/lerobot-pusht      # the runs' summaries (no per-episode records)
+    cp "$RESULTS"/ragdp.json "$RESULTS"/lerobot-ddpm100.json "$RESULTS"/lerobot-ddim10.json \
+        bench/results/lerobot-pusht/
 }
 
 if [ $# -eq 0 ]; then
