@@ -8,12 +8,14 @@
 #   bash scripts/demo.sh [client.demo flags]   e.g. --episodes 4, or --sampler ragdp-ve --leap-ratio 0.75
 set -euo pipefail
 cd "$(dirname "$0")/.."
-bash scripts/setup.sh "serve,client"
+bash scripts/setup.sh "serve,client"     # serve includes the fast runtime (OpenVINO, ONNX Runtime)
 export MUJOCO_GL=disable
 port_http="${RAGDP_HTTP_PORT:-8000}"
 port_grpc="${RAGDP_GRPC_PORT:-50051}"
-.venv/bin/python -m service --bundle models/square_ph --http-port "$port_http" \
-  --grpc-port "$port_grpc" &
+# RAGDP_FAST_START=0: ready once the fast engines are built (a few seconds), so the demo's
+# latency column is the fast backend's, not the eager network's it serves on meanwhile
+RAGDP_FAST_START=0 .venv/bin/python -m service --bundle models/square_ph \
+  --http-port "$port_http" --grpc-port "$port_grpc" &
 server=$!
 trap 'kill $server 2>/dev/null; wait $server 2>/dev/null || true' EXIT
 for _ in $(seq 1 120); do

@@ -2,14 +2,15 @@
 
 Runs in the LeRobot venv (bash scripts/lerobot_venv.sh), never in CI (the checkpoint is 1 GB):
 
-    .venv-lerobot/bin/python scripts/lerobot_image_policy.py /dev/shm/img
+    .venv-lerobot/bin/python scripts/lerobot_image_policy.py /dev/shm/img [--checkpoint-only]
 
 writes OUT/ckpt (Push-T image features: observation.state 2 + observation.image 3x96x96, crop
 84x84, ResNet-18 with GroupNorm, U-Net 512/1024/2048; randomly initialised by LeRobot, the
 dataset's state / action statistics, image mean 0.5 / std 0.25) and OUT/lerobot_ref.safetensors:
 the 8 actions `select_action` executes for one (state, image) frame after torch.manual_seed(7),
 at 100 and 10 DDPM steps, with the time it took (1 torch thread). scripts/image_policy_latency.py
-compares ragdp's converted policy with them and measures it.
+compares ragdp's converted policy with them and measures it. With --checkpoint-only it writes the
+checkpoint alone (what bench.runtime_large needs; no 100-step reference run).
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ SEED = 7
 
 def main() -> None:
     out = Path(sys.argv[1])
+    only = "--checkpoint-only" in sys.argv[2:]
     torch.set_num_threads(1)
     raw = json.loads((ROOT / "tests/fixtures/lerobot/pusht_v3/meta/stats.json").read_text())
     stats = {k: {s: torch.tensor(v) for s, v in raw[k].items() if s in ("min", "max", "mean",
@@ -50,6 +52,8 @@ def main() -> None:
     print(f"{sum(p.numel() for p in policy.parameters()) / 1e6:.1f}M parameters")
     for part in (policy, pre, post):
         part.save_pretrained(out / "ckpt")
+    if only:
+        return
     rng = np.random.default_rng(0)
     image = rng.integers(0, 256, (3, 96, 96), dtype=np.uint8)
     state = np.array([250.0, 300.0], np.float32)

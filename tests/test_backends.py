@@ -181,6 +181,22 @@ def test_openvino_pads_to_its_buckets_and_chunks_large_batches(policies, cache):
         assert float((out - ref).abs().max()) <= TOL, batch
 
 
+def test_openvino_keeps_only_the_buckets_auto_gives_it(policies, cache):
+    """After `auto` gave the larger batches to another engine, OpenVINO frees those buckets'
+    compiled models (a copy of the weights each) and pads what it still gets to what it kept."""
+    _needs("openvino")
+    policy = policies[("square_ph", "edm")]
+    backend = make_backend(policy.net, "openvino", horizon=16, cache_dir=cache,
+                           fingerprint=policy.fingerprint, strict=True, buckets=(1, 4, 16))
+    backend.keep_buckets((4,))
+    assert backend.buckets == (4,) and list(backend.describe()["buckets"]) == [4]
+    for batch in (1, 3, 9):
+        sample, step, cond = _inputs(policy, batch)
+        with torch.inference_mode():
+            ref, out = policy.net(sample, step, cond), backend(sample, step, cond)
+        assert float((out - ref).abs().max()) <= TOL, batch
+
+
 def test_openvino_bf16_is_an_explicit_option(policies, cache):
     _needs("openvino")
     policy = policies[("square_ph", "edm")]

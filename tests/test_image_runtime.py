@@ -184,3 +184,25 @@ def test_a_served_session_keeps_its_frames_features(bundles):
                    images={"observation.image": stream[None, 1:T + 1]})
     assert answers[1].start == second.starts[0]
     np.testing.assert_allclose(answers[1].actions, second.actions[0], rtol=1e-6, atol=1e-5)
+
+
+def test_bench_runtime_large_runs_on_a_small_image_policy(bundles, tmp_path):
+    """bench.runtime_large's sections on the fixture image policy (the real run takes LeRobot's
+    default size): it writes its table and targets."""
+    import json
+    import shutil
+
+    from bench import runtime_large
+    shutil.copytree(bundles["image_crop"], tmp_path / "img" / "bundle")
+    out = tmp_path / "large.json"
+    assert runtime_large.main(["--dir", str(tmp_path / "img"), "--rounds", "1", "--batches", "1",
+                               "4", "--skip", "errors", "lerobot", "--out", str(out),
+                               "--cache-dir", str(tmp_path / "cache")]) == 0
+    r = json.loads(out.read_text())
+    backends = {(x["backend"], x["batch"]) for x in r["forward"]}
+    assert {("openvino", 1), ("onnxruntime", 4), ("auto", 1), ("openvino-int8", 1)} <= backends
+    assert all(x["floor_ms"] > 0 and x["weight_bytes"] > 0 for x in r["forward"])
+    assert {"default, auto (f32), frames new", "default, auto (f32), older frame cached",
+            "ddim-10, eager"} <= set(r["calls"])
+    assert {x["engine"] for x in r["encoder"]} == {"torch", "openvino", "onnxruntime"}
+    assert r["probe"]["bandwidth_gbs"] > 0 and "f32_batch1_best" in r["targets"]

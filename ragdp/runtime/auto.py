@@ -32,6 +32,9 @@ class AutoBackend(Backend):
         super().__init__(first.net)
         # only the engines the table uses stay (each holds its own compiled weights)
         engines = {k: e for k, e in engines.items() if k in set(table.values())}
+        for k, e in engines.items():         # static-shape engines: only the buckets they serve
+            if hasattr(e, "keep_buckets"):
+                e.keep_buckets(tuple(b for b, kk in table.items() if kk == k))
         self.engines, self.table, self.timings = engines, table, timings or {}
         self.buckets = tuple(sorted(table))
         self.from_cache = from_cache
@@ -58,11 +61,17 @@ class AutoBackend(Backend):
 
 
 def measure(engines: dict[str, Backend], buckets: tuple[int, ...], horizon: int,
-            rounds: int = 12, warmup: int = 2, seed: int = 0, calls: int = 3
-            ) -> dict[int, dict[str, float]]:
+            rounds: int = 12, warmup: int = 2, seed: int = 0, calls: int = 3,
+            budget_s: float = 4.0) -> dict[int, dict[str, float]]:
     """ms of one forward per bucket and engine: the fastest of interleaved rounds of `calls`
     forwards each. A shared machine only ever adds time, so the best round is what the engine
-    can do; a median let a busy spell at start-up pick (and cache) the slower engine."""
+    can do; a median let a busy spell at start-up pick (and cache) the slower engine.
+
+    Bounded for large networks (LeRobot's default-size U-Net: ~0.1 s per batch-1 forward on
+    OpenVINO, ~0.5 s on eager torch, seconds at batch 16): an engine more than PRUNE_FACTOR
+    slower than the fastest after a round cannot win and is timed no further (its best so far
+    is kept); rounds stop once a bucket has taken `budget_s` (after at least two); a round's
+    forward that took over 50 ms is run once per round and warmed up once, not `calls` times."""
     net = next(iter(engines.values())).net
     device = next(net.parameters()).device
     sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
@@ -74,19 +83,36 @@ def measure(engines: dict[str, Backend], buckets: tuple[int, ...], horizon: int,
         step = torch.tensor(0.5, device=device).expand(rows)
         ctxs = {k: e.prepare(cond) for k, e in engines.items()}
         times: dict[str, list[float]] = {k: [] for k in engines}
+        active = dict(engines)
+        slow: set[str] = set()
+        start = time.perf_counter()
         for i in range(warmup + rounds):
-            for k, e in engines.items():
+            if i < warmup and slow >= set(active):
+                continue                  # slow engines: one warm-up call is enough
+            for k, e in active.items():
+                if i < warmup and k in slow:
+                    continue
+                n = 1 if k in slow else calls
                 sync()
                 t = time.perf_counter()
-                for _ in range(calls):
+                for _ in range(n):
                     e.forward(sample, step, ctxs[k])
                 sync()
+                ms = (time.perf_counter() - t) * 1e3 / n
+                if ms > 50:
+                    slow.add(k)
                 if i >= warmup:
-                    times[k].append((time.perf_counter() - t) * 1e3 / calls)
-        out[rows] = {k: min(v) for k, v in times.items()}
+                    times[k].append(ms)
+            if i >= warmup:
+                best = min(min(v) for v in times.values() if v)
+                active = {k: e for k, e in active.items() if min(times[k]) <= PRUNE_FACTOR * best}
+                if i - warmup >= 1 and time.perf_counter() - start > budget_s:
+                    break
+        out[rows] = {k: min(v) for k, v in times.items() if v}
     return out
 
 
+PRUNE_FACTOR = 2.0
 PREFER_MARGIN = 1.10
 
 
@@ -121,7 +147,7 @@ def build_auto(engines: dict[str, Backend], buckets: tuple[int, ...], horizon: i
     the machine and the engines' versions), else measured now (and stored)."""
     if not engines:
         raise BackendError("auto: no backend could be built")
-    key = {**key, "method": "best-of-rounds/1", "machine": machine_key(),
+    key = {**key, "method": "best-of-rounds/2", "machine": machine_key(),
            "buckets": list(buckets), "horizon": horizon,
            "engines": {k: {kk: vv for kk, vv in e.describe().items()
                            if kk not in ("onnx", "from_cache")} for k, e in engines.items()}}

@@ -85,10 +85,21 @@ class OpenVINOBackend(FilmBackend):
                 if not ov_int8(self._model):
                     raise BackendError("no matrix product to compress in the export")
             self._buckets = {b: _Bucket(self._compile(core, b), b) for b in self.buckets}
+            self._model = None                  # (the compiled models keep what they need)
         except Exception as e:  # noqa: BLE001 - any compile failure means: not this backend
             raise BackendError(f"openvino could not compile the exported network: "
                                f"{str(e).strip().splitlines()[-1] if str(e) else e!r}") from None
         self._lock = threading.Lock()
+
+    def keep_buckets(self, buckets: tuple[int, ...]) -> None:
+        """Drop the compiled models of the other buckets (each holds its own copy of the
+        weights in OpenVINO's layout: ~0.9 GiB apiece for LeRobot's default-size U-Net), once
+        `auto` has given those batch sizes to another engine."""
+        keep = tuple(sorted(b for b in set(buckets) if b in self._buckets))
+        if keep and keep != self.buckets:
+            with self._lock:
+                self._buckets = {b: self._buckets[b] for b in keep}
+                self.buckets = keep
 
     def _compile(self, core, rows: int):
         model = self._model.clone()
