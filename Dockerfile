@@ -29,14 +29,36 @@ RUN if ls /tmp/wheels/torch-*.whl >/dev/null 2>&1; then idx=""; \
  && pip install --find-links /tmp/wheels $idx "torch==2.13.0" \
  && python -c "import torch; assert not torch.version.cuda, 'got a CUDA build of torch'"
 
+# what the server does not use, from torch (its C++ headers, CMake files, test binaries and
+# test suite: 0.2 GB) and OpenVINO (the GPU and NPU plugins and the TensorFlow, PaddlePaddle,
+# PyTorch, JAX, TF Lite and GGUF model readers: the server compiles ONNX on the CPU)
+RUN sp=/opt/venv/lib/python3.11/site-packages \
+ && rm -rf $sp/torch/include $sp/torch/share $sp/torch/bin $sp/torch/test \
+      $sp/torch/lib/libtorchbind_test.so $sp/torch/lib/libaoti_custom_ops.so
+
 WORKDIR /src
+# the dependencies before the code, so that a code change re-installs only the code
 COPY pyproject.toml README.md ./
+COPY docker/requirements.py docker/requirements.py
+RUN pip install --find-links /tmp/wheels $(python3 docker/requirements.py serve) \
+ && sp=/opt/venv/lib/python3.11/site-packages/openvino/libs \
+ && rm -f $sp/libopenvino_intel_gpu_plugin.so $sp/libopenvino_intel_npu_plugin.so \
+      $sp/libopenvino_tensorflow_frontend.so* $sp/libopenvino_tensorflow_lite_frontend.so* \
+      $sp/libopenvino_paddle_frontend.so* $sp/libopenvino_pytorch_frontend.so* \
+      $sp/libopenvino_jax_frontend.so* $sp/libopenvino_gguf_frontend.so*
 COPY ragdp/ ragdp/
 COPY service/ service/
 COPY proto/ proto/
-RUN pip install --find-links /tmp/wheels ".[serve,fast]"
+# (only /opt/venv goes on to the server image: pip and the byte-code caches stay behind)
+RUN pip install --no-deps . \
+ && python -c "import service.__main__, ragdp.runtime.ov, ragdp.runtime.ort" \
+ && pip uninstall -y pip setuptools >/dev/null 2>&1; \
+    find /opt/venv -name __pycache__ -prune -exec rm -rf {} +
 
 # -- the server (target `server`)  ---------------------------------------------------------
+# Holds: Debian's Python 3.11, torch 2.13 CPU (its libtorch_cpu is 0.4 GB of the image), OpenVINO
+# (CPU plugin and ONNX reader), ONNX Runtime and ONNX (the fast backends, int8 compression),
+# faiss, the web and gRPC stack, and the shipped bundles (models/, 64 MiB at most).
 FROM debian:bookworm-slim AS server
 ENV DEBIAN_FRONTEND=noninteractive
 # (`chmod 755 /` is belt and braces: a base image imported from a 0700 temp dir has a / that
@@ -44,7 +66,7 @@ ENV DEBIAN_FRONTEND=noninteractive
 RUN chmod 755 / \
  && apt-get update \
  && apt-get install -y --no-install-recommends python3 libgomp1 curl ca-certificates \
- && rm -rf /var/lib/apt/lists/* \
+ && rm -rf /var/lib/apt/lists/* /usr/share/doc/* /usr/share/man/* \
  && useradd --system --uid 10001 --home-dir /app --shell /usr/sbin/nologin ragdp
 COPY --from=build /opt/venv /opt/venv
 WORKDIR /app
@@ -53,10 +75,12 @@ WORKDIR /app
 COPY --chown=ragdp:ragdp models/ /app/models/
 # the engines' exports and measured table (docker-compose keeps them on a volume)
 RUN mkdir -p /app/cache && chown ragdp:ragdp /app/cache
+# OPENVINO_TELEMETRY_OPTOUT: OpenVINO's usage telemetry off (it also tried to write its
+# consent file under $HOME, /app, which the server's user cannot write: a warning per start)
 ENV PATH=/opt/venv/bin:$PATH PYTHONUNBUFFERED=1 PYTHONDONTWRITEBYTECODE=1 \
     RAGDP_HOST=0.0.0.0 RAGDP_HTTP_PORT=8000 RAGDP_GRPC_PORT=50051 \
     RAGDP_BUNDLES=/app/models/square_ph RAGDP_TORCH_THREADS=1 MUJOCO_GL=disable \
-    RAGDP_CACHE_DIR=/app/cache
+    RAGDP_CACHE_DIR=/app/cache OPENVINO_TELEMETRY_OPTOUT=1
 USER ragdp
 EXPOSE 8000 50051
 HEALTHCHECK --interval=10s --timeout=3s --start-period=60s --retries=3 \

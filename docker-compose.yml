@@ -1,6 +1,16 @@
-# docker compose up                      -> the policy server: HTTP on localhost:8000, gRPC 50051
-# docker compose --profile rollout up    -> also a rollout client against it
-# (docker-compose v1 reads this file too.)
+# docker compose --profile rollout build             -> both images (a plain `build` builds
+#                                                        only the server's: the rollout
+#                                                        client is in a profile)
+# docker compose up -d                                -> the policy server (the fast runtime:
+#                                                        OpenVINO / ONNX Runtime, picked per
+#                                                        batch size): HTTP localhost:8000,
+#                                                        gRPC 50051
+# docker compose --profile rollout run --rm rollout   -> a rollout client against it, 10
+#                                                        episodes into ./results; returns
+# docker compose down                                 -> stops the server
+# (docker-compose v1 reads this file too; with v1, export DOCKER_BUILDKIT=1
+# COMPOSE_DOCKER_CLI_BUILD=1 so that builds leave no untagged 2 GB build stage behind, as
+# `docker compose` v2 does by default.)
 services:
   server:
     build:
