@@ -7,69 +7,65 @@
 # whatever proxy the build has: *.crt files in docker/ca-certificates/ are trusted first.
 # torch: the CPU build, from a wheel in docker/wheels/ if there is one, else from
 # TORCH_INDEX_URL (PyPI's own Linux torch is the multi-GB CUDA build).
-FROM debian:bookworm-slim AS build
+# One stage (a multi-stage build left its 2 GB build stage behind as an untagged image after
+# every build with the classic builder, which docker-compose v1 uses). What the server image
+# holds: Debian's Python 3.11 (and its venv module), torch 2.13 CPU (libtorch_cpu alone is
+# 0.4 GB), OpenVINO (CPU plugin, ONNX reader), ONNX Runtime and ONNX (the fast backends and their
+# int8 compression), faiss, the web and gRPC stack, and the shipped bundles (models/, 64 MiB at
+# most). Left out of it: torch's C++ headers, CMake files, test binaries and test suite,
+# OpenVINO's GPU / NPU plugins and its TensorFlow, PaddlePaddle, PyTorch, JAX, TF Lite and GGUF
+# model readers, pip, byte-code caches (the server compiles ONNX on the CPU, nothing else).
+FROM debian:bookworm-slim AS server
 
 ARG TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu
 ENV DEBIAN_FRONTEND=noninteractive PIP_DISABLE_PIP_VERSION_CHECK=1 PIP_NO_CACHE_DIR=1 \
     PIP_DEFAULT_TIMEOUT=120 PIP_CERT=/etc/ssl/certs/ca-certificates.crt
 
-RUN apt-get update \
- && apt-get install -y --no-install-recommends python3 python3-venv ca-certificates \
- && rm -rf /var/lib/apt/lists/*
-COPY docker/ca-certificates/ /tmp/ca/
-RUN (cp /tmp/ca/*.crt /usr/local/share/ca-certificates/ 2>/dev/null || true) \
- && update-ca-certificates && rm -rf /tmp/ca
-
-RUN python3 -m venv /opt/venv
-ENV PATH=/opt/venv/bin:$PATH
-COPY docker/wheels/ /tmp/wheels/
-# torch first, on its own layer: it is the big one and changes least
-RUN if ls /tmp/wheels/torch-*.whl >/dev/null 2>&1; then idx=""; \
-    else idx="--extra-index-url $TORCH_INDEX_URL"; fi \
- && pip install --find-links /tmp/wheels $idx "torch==2.13.0" \
- && python -c "import torch; assert not torch.version.cuda, 'got a CUDA build of torch'"
-
-# what the server does not use, from torch (its C++ headers, CMake files, test binaries and
-# test suite: 0.2 GB) and OpenVINO (the GPU and NPU plugins and the TensorFlow, PaddlePaddle,
-# PyTorch, JAX, TF Lite and GGUF model readers: the server compiles ONNX on the CPU)
-RUN sp=/opt/venv/lib/python3.11/site-packages \
- && rm -rf $sp/torch/include $sp/torch/share $sp/torch/bin $sp/torch/test \
-      $sp/torch/lib/libtorchbind_test.so $sp/torch/lib/libaoti_custom_ops.so
-
-WORKDIR /src
-# the dependencies before the code, so that a code change re-installs only the code
-COPY pyproject.toml README.md ./
-COPY docker/requirements.py docker/requirements.py
-RUN pip install --find-links /tmp/wheels $(python3 docker/requirements.py serve) \
- && sp=/opt/venv/lib/python3.11/site-packages/openvino/libs \
- && rm -f $sp/libopenvino_intel_gpu_plugin.so $sp/libopenvino_intel_npu_plugin.so \
-      $sp/libopenvino_tensorflow_frontend.so* $sp/libopenvino_tensorflow_lite_frontend.so* \
-      $sp/libopenvino_paddle_frontend.so* $sp/libopenvino_pytorch_frontend.so* \
-      $sp/libopenvino_jax_frontend.so* $sp/libopenvino_gguf_frontend.so*
-COPY ragdp/ ragdp/
-COPY service/ service/
-COPY proto/ proto/
-# (only /opt/venv goes on to the server image: pip and the byte-code caches stay behind)
-RUN pip install --no-deps . \
- && python -c "import service.__main__, ragdp.runtime.ov, ragdp.runtime.ort" \
- && pip uninstall -y pip setuptools >/dev/null 2>&1; \
-    find /opt/venv -name __pycache__ -prune -exec rm -rf {} +
-
-# -- the server (target `server`)  ---------------------------------------------------------
-# Holds: Debian's Python 3.11, torch 2.13 CPU (its libtorch_cpu is 0.4 GB of the image), OpenVINO
-# (CPU plugin and ONNX reader), ONNX Runtime and ONNX (the fast backends, int8 compression),
-# faiss, the web and gRPC stack, and the shipped bundles (models/, 64 MiB at most).
-FROM debian:bookworm-slim AS server
-ENV DEBIAN_FRONTEND=noninteractive
 # (`chmod 755 /` is belt and braces: a base image imported from a 0700 temp dir has a / that
 # the non-root user cannot traverse; a plain RUN cannot always fix that, see docs/serving.md)
 RUN chmod 755 / \
  && apt-get update \
- && apt-get install -y --no-install-recommends python3 libgomp1 curl ca-certificates \
+ && apt-get install -y --no-install-recommends python3 python3-venv libgomp1 curl \
+      ca-certificates \
  && rm -rf /var/lib/apt/lists/* /usr/share/doc/* /usr/share/man/* \
  && useradd --system --uid 10001 --home-dir /app --shell /usr/sbin/nologin ragdp
-COPY --from=build /opt/venv /opt/venv
+COPY docker/ca-certificates/ /tmp/ca/
+RUN (cp /tmp/ca/*.crt /usr/local/share/ca-certificates/ 2>/dev/null || true) \
+ && update-ca-certificates && rm -rf /tmp/ca \
+ && python3 -m venv /opt/venv
+ENV PATH=/opt/venv/bin:$PATH
+# torch first, on its own layer: it is the big one and changes least (a local wheel in
+# docker/wheels/ stays in the image's COPY layer, +0.2 GB; from TORCH_INDEX_URL nothing does)
+COPY docker/wheels/ /tmp/wheels/
+RUN if ls /tmp/wheels/torch-*.whl >/dev/null 2>&1; then idx=""; \
+    else idx="--extra-index-url $TORCH_INDEX_URL"; fi \
+ && pip install --find-links /tmp/wheels $idx "torch==2.13.0" \
+ && python -c "import torch; assert not torch.version.cuda, 'got a CUDA build of torch'" \
+ && sp=/opt/venv/lib/python3.11/site-packages/torch \
+ && rm -rf $sp/include $sp/share $sp/bin $sp/test $sp/lib/libtorchbind_test.so \
+      $sp/lib/libaoti_custom_ops.so \
+ && find /opt/venv -name __pycache__ -prune -exec rm -rf {} +
+
 WORKDIR /app
+# the dependencies before the code, so that a code change re-installs only the code
+COPY pyproject.toml README.md ./
+COPY docker/requirements.py docker/requirements.py
+RUN pip install --find-links /tmp/wheels $(python3 docker/requirements.py serve) \
+ && lib=/opt/venv/lib/python3.11/site-packages/openvino/libs \
+ && rm -f $lib/libopenvino_intel_gpu_plugin.so $lib/libopenvino_intel_npu_plugin.so \
+      $lib/libopenvino_tensorflow_frontend.so* $lib/libopenvino_tensorflow_lite_frontend.so* \
+      $lib/libopenvino_paddle_frontend.so* $lib/libopenvino_pytorch_frontend.so* \
+      $lib/libopenvino_jax_frontend.so* $lib/libopenvino_gguf_frontend.so* \
+ && find /opt/venv -name __pycache__ -prune -exec rm -rf {} +
+COPY ragdp/ /src/ragdp/
+COPY service/ /src/service/
+COPY proto/ /src/proto/
+RUN cp pyproject.toml README.md /src/ \
+ && pip install --no-deps /src \
+ && python -c "import service.__main__, ragdp.runtime.ov, ragdp.runtime.ort" \
+ && pip uninstall -y pip setuptools >/dev/null 2>&1; \
+    rm -rf /src /tmp/wheels docker pyproject.toml README.md \
+ && find /opt/venv -name __pycache__ -prune -exec rm -rf {} +
 # the shipped bundle(s); the server refuses to start with a clear message if models/square_ph
 # is missing and no other bundle is named (RAGDP_BUNDLES)
 COPY --chown=ragdp:ragdp models/ /app/models/
@@ -77,7 +73,7 @@ COPY --chown=ragdp:ragdp models/ /app/models/
 RUN mkdir -p /app/cache && chown ragdp:ragdp /app/cache
 # OPENVINO_TELEMETRY_OPTOUT: OpenVINO's usage telemetry off (it also tried to write its
 # consent file under $HOME, /app, which the server's user cannot write: a warning per start)
-ENV PATH=/opt/venv/bin:$PATH PYTHONUNBUFFERED=1 PYTHONDONTWRITEBYTECODE=1 \
+ENV PYTHONUNBUFFERED=1 PYTHONDONTWRITEBYTECODE=1 \
     RAGDP_HOST=0.0.0.0 RAGDP_HTTP_PORT=8000 RAGDP_GRPC_PORT=50051 \
     RAGDP_BUNDLES=/app/models/square_ph RAGDP_TORCH_THREADS=1 MUJOCO_GL=disable \
     RAGDP_CACHE_DIR=/app/cache OPENVINO_TELEMETRY_OPTOUT=1

@@ -8,9 +8,7 @@
 # docker compose --profile rollout run --rm rollout   -> a rollout client against it, 10
 #                                                        episodes into ./results; returns
 # docker compose down                                 -> stops the server
-# (docker-compose v1 reads this file too; with v1, export DOCKER_BUILDKIT=1
-# COMPOSE_DOCKER_CLI_BUILD=1 so that builds leave no untagged 2 GB build stage behind, as
-# `docker compose` v2 does by default.)
+# (docker-compose v1 reads this file too.)
 services:
   server:
     build:
