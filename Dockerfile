@@ -42,8 +42,9 @@ RUN if ls /tmp/wheels/torch-*.whl >/dev/null 2>&1; then idx=""; \
  && pip install --find-links /tmp/wheels $idx "torch==2.13.0" \
  && python -c "import torch; assert not torch.version.cuda, 'got a CUDA build of torch'" \
  && sp=/opt/venv/lib/python3.11/site-packages/torch \
- && rm -rf $sp/include $sp/share $sp/bin $sp/test $sp/lib/libtorchbind_test.so \
+ && rm -rf $sp/include $sp/share $sp/test $sp/lib/libtorchbind_test.so \
       $sp/lib/libaoti_custom_ops.so \
+ && find $sp/bin -type f ! -name torch_shm_manager -delete \
  && find /opt/venv -name __pycache__ -prune -exec rm -rf {} +
 
 WORKDIR /app
@@ -63,8 +64,8 @@ COPY proto/ /src/proto/
 RUN cp pyproject.toml README.md /src/ \
  && pip install --no-deps /src \
  && python -c "import service.__main__, ragdp.runtime.ov, ragdp.runtime.ort" \
- && pip uninstall -y pip setuptools >/dev/null 2>&1; \
-    rm -rf /src /tmp/wheels docker pyproject.toml README.md \
+ && (pip uninstall -y pip setuptools >/dev/null 2>&1 || true) \
+ && rm -rf /src /tmp/wheels docker pyproject.toml README.md \
  && find /opt/venv -name __pycache__ -prune -exec rm -rf {} +
 # the shipped bundle(s); the server refuses to start with a clear message if models/square_ph
 # is missing and no other bundle is named (RAGDP_BUNDLES)
