@@ -1,20 +1,32 @@
 """kill -9 -> ready under load: how long a robot's server is gone after a crash, against the
 robot client's retry budget (`ragdp_client.RetryPolicy`, issue 26).
 
-    python -m bench.restart [--bundle models/square_ph] [--rounds 3] [--clients 8] \
+    python -m bench.restart [--bundle models/square_ph] [--modes child,parent,single] \
+        [--rounds 3] [--clients 8] [--http-port 0 --grpc-port 0] \
         [--out bench/results/restart.json]
 
 A server (`python -m service`, the bundle's default backend choice, its cache warm from a first
-start) serves `--clients` closed-loop HTTP clients; each round kills it with SIGKILL, starts it
-again at once on the same ports, and measures from the kill to the first /readyz 200 and to the
-first /act 200 of the clients (which keep sending, getting refused connections and 503s
-meanwhile), and the server's own log of its start-up (loading, backend, warm-up). The budget
-check: the client's default budget over the worst kill -> first answer.
+start) serves `--clients` closed-loop HTTP clients; each round kills a process with SIGKILL and
+measures from the kill to the first /readyz 200 and to the first /act 200 of the clients (which
+keep sending, getting refused or waiting connections and 503s meanwhile), and the server's own
+log of its start-up (loading, backend, warm-up). Modes (one server each, in the order given):
+
+- `child`: the supervised server (service/supervisor.py); the serving process is killed and its
+  supervisor forks another (what the supervisor restores);
+- `parent`: the supervised server; the supervisor is killed (its serving process dies with it)
+  and `python -m service` is started again at once on the same ports (what an orchestrator
+  restores: a cold start);
+- `single`: `RAGDP_SUPERVISE=0`, one process, killed and started again (before the supervisor).
+
+Each mode also times `import service.__main__` in a fresh interpreter under the same load, its
+engines built (the floor of a cold start). The budget check: the client's default budget over
+the worst kill -> first answer of the supervised modes.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import re
 import signal
@@ -36,12 +48,58 @@ from ragdp_client import RetryPolicy
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def start(bundle: str, http: int, grpc: int, log: Path, backend: str) -> subprocess.Popen:
+MODES = ("child", "parent", "single")
+
+
+def start(bundle: str, http: int, grpc: int, log: Path, backend: str,
+          supervise: bool) -> subprocess.Popen:
     env = {**os.environ, "PYTHONPATH": str(ROOT), "RAGDP_HTTP_PORT": str(http),
            "RAGDP_GRPC_PORT": str(grpc), "RAGDP_LOG_LEVEL": "info", "RAGDP_BACKEND": backend,
-           "RAGDP_TORCH_THREADS": "1"}
+           "RAGDP_TORCH_THREADS": "1", "RAGDP_SUPERVISE": "1" if supervise else "0"}
     return subprocess.Popen([sys.executable, "-m", "service", "--bundle", bundle], cwd=ROOT,
-                            env=env, stdout=log.open("w"), stderr=subprocess.STDOUT)
+                            env=env, stdout=log.open("a"), stderr=subprocess.STDOUT)
+
+
+def serving_process(supervisor: int, timeout_s: float = 60) -> int:
+    """The pid of the supervisor's serving process."""
+    end = time.perf_counter() + timeout_s
+    while time.perf_counter() < end:
+        kids = Path(f"/proc/{supervisor}/task/{supervisor}/children").read_text().split()
+        if kids:
+            return int(kids[0])
+        time.sleep(0.01)
+    raise RuntimeError("the supervisor has no serving process")
+
+
+def wait_dead(pid: int) -> None:
+    """Until `pid` is gone or a zombie (its answers have ended)."""
+    while True:
+        try:
+            if Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] in "ZX":
+                return
+        except (FileNotFoundError, IndexError):
+            return
+        time.sleep(0.002)
+
+
+def wait_engines(url: str, timeout_s: float = 300) -> None:
+    """Until /readyz says the engines are no longer building (fast start builds them behind)."""
+    end = time.perf_counter() + timeout_s
+    while time.perf_counter() < end:
+        with contextlib.suppress(httpx.HTTPError, ValueError):
+            r = httpx.get(f"{url}/readyz", timeout=2)
+            if r.status_code == 200 and r.json().get("engines") != "building":
+                return
+        time.sleep(0.2)
+    raise RuntimeError("the engines were not built")
+
+
+def import_time() -> float:
+    """Seconds a fresh interpreter takes to import service.__main__ (and start and exit)."""
+    t = time.perf_counter()
+    subprocess.run([sys.executable, "-c", "import service.__main__"], cwd=ROOT, check=True,
+                   env={**os.environ, "PYTHONPATH": str(ROOT)})
+    return time.perf_counter() - t
 
 
 def wait_ready(url: str, timeout_s: float = 300) -> float:
@@ -97,52 +155,86 @@ class Load:
 STAGES = re.compile(r"(loaded .* in [\d.]+ s|warm-up .*|backend .*|ready: .*)")
 
 
+def run_mode(mode: str, args, bundle: str, body: bytes, http: int, grpc: int,
+             logs: Path) -> dict:
+    url = f"http://127.0.0.1:{http}"
+    log = logs / f"{mode}.log"
+    t0 = time.perf_counter()
+    proc = start(bundle, http, grpc, log, args.backend, mode != "single")
+    first = wait_ready(url) - t0
+    print(f"{mode}: first start (cache warm or filled now): ready in {first:.1f} s", flush=True)
+    load = Load(url, body, args.clients)
+    rounds = []
+    try:
+        wait_engines(url)           # their build is no part of the steady load
+        time.sleep(3.0)
+        imported = import_time()
+        print(f"{mode}: import service.__main__ under this load {imported:.2f} s", flush=True)
+        for i in range(args.rounds):
+            time.sleep(3.0)                    # serving under load
+            seen = log.stat().st_size
+            load_avg = os.getloadavg()[0]
+            if mode == "child":
+                pid = serving_process(proc.pid)
+                killed = time.perf_counter()
+                os.kill(pid, signal.SIGKILL)
+                wait_dead(pid)
+            else:
+                killed = time.perf_counter()
+                proc.send_signal(signal.SIGKILL)
+                proc.wait()
+                proc = start(bundle, http, grpc, log, args.backend, mode != "single")
+            spawned = time.perf_counter()          # answers of the killed process end before
+            ready = wait_ready(url) - killed
+            answered = load.first_ok_after(spawned) - killed
+            time.sleep(0.2)
+            with log.open() as f:
+                f.seek(seen)
+                stages = STAGES.findall(f.read())
+            rounds.append({"kill_to_ready_s": ready, "kill_to_first_act_s": answered,
+                           "load_avg_1m": load_avg, "log": stages})
+            print(f"{mode} round {i}: kill -> ready {ready:.2f} s, -> first /act 200 "
+                  f"{answered:.2f} s (load average {load_avg:.1f})", flush=True)
+    finally:
+        load.stop()
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(60)
+    return {"first_start_s": first, "import_s": imported, "rounds": rounds,
+            "worst_kill_to_first_act_s": max(r["kill_to_first_act_s"] for r in rounds)}
+
+
 @cli("python -m bench.restart")
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(prog="python -m bench.restart", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--bundle", default="models/square_ph")
+    ap.add_argument("--modes", default=",".join(MODES),
+                    help=f"comma-separated, of {', '.join(MODES)} (default: all, in that order)")
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--clients", type=int, default=8)
     ap.add_argument("--backend", default="auto")
+    ap.add_argument("--http-port", type=int, default=0, help="default: a free port")
+    ap.add_argument("--grpc-port", type=int, default=0, help="default: a free port")
     ap.add_argument("--out", type=Path, default=Path("bench/results/restart.json"))
     args = ap.parse_args(argv)
+    modes = [m.strip() for m in args.modes.split(",") if m.strip()]
+    if not modes or set(modes) - set(MODES):
+        ap.error(f"--modes: choose among {', '.join(MODES)}")
     _, served, _, body, _ = default_request(args.bundle)
     bundle = str(Path(args.bundle).resolve())
-    http, grpc = free_port(), free_port()
-    url = f"http://127.0.0.1:{http}"
+    http, grpc = args.http_port or free_port(), args.grpc_port or free_port()
     logs = Path(tempfile.mkdtemp(prefix="ragdp-restart-"))
-    t0 = time.perf_counter()
-    proc = start(bundle, http, grpc, logs / "first.log", args.backend)
-    first = wait_ready(url) - t0
-    print(f"first start (cache warm or filled now): ready in {first:.1f} s", flush=True)
-    load = Load(url, body, args.clients)
-    rounds = []
-    try:
-        for i in range(args.rounds):
-            time.sleep(3.0)                    # serving under load
-            killed = time.perf_counter()
-            proc.send_signal(signal.SIGKILL)
-            proc.wait()
-            proc = start(bundle, http, grpc, logs / f"round{i}.log", args.backend)
-            spawned = time.perf_counter()          # answers of the killed process end before
-            ready = wait_ready(url) - killed
-            answered = load.first_ok_after(spawned) - killed
-            stages = STAGES.findall((logs / f"round{i}.log").read_text())
-            rounds.append({"kill_to_ready_s": ready, "kill_to_first_act_s": answered,
-                           "log": stages})
-            print(f"round {i}: kill -> ready {ready:.2f} s, -> first /act 200 {answered:.2f} s",
-                  flush=True)
-    finally:
-        load.stop()
-        proc.send_signal(signal.SIGTERM)
-        proc.wait(60)
-    worst = max(r["kill_to_first_act_s"] for r in rounds)
+    results = {m: run_mode(m, args, bundle, body, http, grpc, logs) for m in modes}
     budget = RetryPolicy().budget_s
+    supervised = [results[m]["worst_kill_to_first_act_s"] for m in modes if m != "single"]
+    worst = max(supervised or [results["single"]["worst_kill_to_first_act_s"]])
     result = {"machine": machine(), "bundle": args.bundle, "policy": served,
-              "clients": args.clients, "backend": args.backend, "first_start_s": first,
-              "rounds": rounds, "worst_kill_to_first_act_s": worst,
-              "client_budget_s": budget, "budget_over_worst": budget / worst}
+              "clients": args.clients, "backend": args.backend, "modes": results,
+              "worst_kill_to_first_act_s": worst, "client_budget_s": budget,
+              "budget_over_worst": budget / worst}
+    for m, r in results.items():
+        ready = ", ".join(f"{x['kill_to_ready_s']:.2f}" for x in r["rounds"])
+        print(f"{m}: kill -> ready {ready} s; import {r['import_s']:.2f} s")
     print(f"worst kill -> first answer {worst:.2f} s; the client's default budget {budget:.0f} s"
           f" ({budget / worst:.1f}x)")
     write_json(args.out, result)

@@ -82,6 +82,10 @@ class Settings(BaseModel):
     # ready on the eager network at once, the engines built and swapped in while serving
     # (service/engines.py): a restart is back in seconds instead of ~15 s
     fast_start: bool = True
+    # python -m service as a supervisor (service/supervisor.py): a parent that has imported
+    # everything and loaded the bundles forks the serving process and forks another at once
+    # when it dies (kill -9 -> ready in ~1 s instead of the imports' 3-5 s)
+    supervise: bool = True
     log_level: str = "info"
     shutdown_grace_s: float = Field(5.0, ge=0)
 

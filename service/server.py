@@ -36,7 +36,7 @@ class _Uvicorn(uvicorn.Server):
         yield
 
 
-def _bind(host: str, port: int) -> socket.socket:
+def bind(host: str, port: int) -> socket.socket:
     family = socket.AF_INET6 if ":" in host else socket.AF_INET
     # proto=IPPROTO_TCP matters: asyncio sets TCP_NODELAY on accepted connections only for
     # sockets that say they are TCP; without it keep-alive responses stall ~40 ms (Nagle +
@@ -82,8 +82,13 @@ def tls_options(s: Settings) -> dict:
 
 
 class Server:
-    def __init__(self, settings: Settings, loader: Loader | None = None):
+    """`http_socket`: a listening socket to serve HTTP on (a supervisor's, bound once for every
+    serving process it forks) instead of binding `settings.http_port`."""
+
+    def __init__(self, settings: Settings, loader: Loader | None = None,
+                 http_socket: socket.socket | None = None):
         self.settings = settings
+        self._http_socket = http_socket
         self.service = PolicyService(settings, loader)
         self.http_port: int | None = None
         self.grpc_port: int | None = None
@@ -94,7 +99,7 @@ class Server:
     async def start(self) -> None:
         s = self.settings
         self._grpc, self.grpc_port = await start_grpc(self.service, s.host, s.grpc_port)
-        sock = _bind(s.host, s.http_port)
+        sock = self._http_socket or bind(s.host, s.http_port)
         self.http_port = sock.getsockname()[1]
         metrics = self.service.metrics
         self.guard = ConnectionGuard(
