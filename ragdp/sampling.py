@@ -74,8 +74,10 @@ RAGDP_SAMPLERS: dict[str, frozenset[str]] = {
 PARTIAL_SAMPLERS = ("ragdp-sde", "ragdp-warm", "ragdp-auto")
 # (num_steps, start_sigma) of ragdp-sde / ragdp-warm per noise-model kind, measured on
 # development seeds, never on the evaluation seeds (docs/results.md): on EDM models 2 steps
-# from sigma 2 hold the base's success on square_ph and pusht
-PARTIAL_DEFAULTS: dict[str, tuple[int, float]] = {"ve": (2, 2.0), "vp": (2, 2.0)}
+# from sigma 2 hold the base's success on square_ph and pusht; on DDPM models 2 steps from
+# sigma 0.5 (ragdp-warm: 23/30 and 50/60 where sigma 2 gives 21/30 and 44/60, the DDPM-100
+# base 21/30 and 52/60)
+PARTIAL_DEFAULTS: dict[str, tuple[int, float]] = {"ve": (2, 2.0), "vp": (2, 0.5)}
 DEFAULT_PARTIAL_STEPS, DEFAULT_START_SIGMA = PARTIAL_DEFAULTS["ve"]
 PARTIAL_BASE = "dpmpp"   # the default solver of a partial run (at <= 2 steps it is DDIM)
 AUTO_EASY_SIGMA = 0.5

@@ -1,0 +1,3 @@
+- {name: ddpm-100, policy: ddpm, sampler: ddpm, num_steps: 100}
+- {name: ddpm-warm-2-s0.5, policy: ddpm, sampler: ragdp-warm, num_steps: 2, start_sigma: 0.5, reference: ddpm-100}
+- {name: ddpm-sde-2-s0.5, policy: ddpm, sampler: ragdp-sde, num_steps: 2, start_sigma: 0.5, reference: ddpm-100}
