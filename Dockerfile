@@ -70,11 +70,12 @@ RUN cp pyproject.toml README.md /src/ \
 # the shipped bundle(s); the server refuses to start with a clear message if models/square_ph
 # is missing and no other bundle is named (RAGDP_BUNDLES)
 COPY --chown=ragdp:ragdp models/ /app/models/
-# the engines' exports and measured table (docker-compose keeps them on a volume)
-RUN mkdir -p /app/cache && chown ragdp:ragdp /app/cache
-# OPENVINO_TELEMETRY_OPTOUT: OpenVINO's usage telemetry off (it also tried to write its
-# consent file under $HOME, /app, which the server's user cannot write: a warning per start)
-ENV PYTHONUNBUFFERED=1 PYTHONDONTWRITEBYTECODE=1 \
+# the engines' exports and measured table (docker-compose keeps them on a volume); a home the
+# server's user can write (ONNX Runtime keeps a telemetry device id there, OpenVINO its consent
+# file: with HOME=/app, read-only to it, each warned at every start)
+RUN mkdir -p /app/cache /home/ragdp && chown ragdp:ragdp /app/cache /home/ragdp
+# OPENVINO_TELEMETRY_OPTOUT: OpenVINO's usage telemetry off
+ENV HOME=/home/ragdp PYTHONUNBUFFERED=1 PYTHONDONTWRITEBYTECODE=1 \
     RAGDP_HOST=0.0.0.0 RAGDP_HTTP_PORT=8000 RAGDP_GRPC_PORT=50051 \
     RAGDP_BUNDLES=/app/models/square_ph RAGDP_TORCH_THREADS=1 MUJOCO_GL=disable \
     RAGDP_CACHE_DIR=/app/cache OPENVINO_TELEMETRY_OPTOUT=1
