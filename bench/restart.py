@@ -2,14 +2,15 @@
 robot client's retry budget (`ragdp_client.RetryPolicy`, issue 26).
 
     python -m bench.restart [--bundle models/square_ph] [--modes child,parent,single] \
-        [--rounds 3] [--clients 8] [--http-port 0 --grpc-port 0] \
+        [--rounds 3] [--clients 8] [--imports 3] [--http-port 0 --grpc-port 0] \
         [--out bench/results/restart.json]
 
 A server (`python -m service`, the bundle's default backend choice, its cache warm from a first
 start) serves `--clients` closed-loop HTTP clients; each round kills a process with SIGKILL and
-measures from the kill to the first /readyz 200 and to the first /act 200 of the clients (which
-keep sending, getting refused or waiting connections and 503s meanwhile), and the server's own
-log of its start-up (loading, backend, warm-up). Modes (one server each, in the order given):
+measures from the kill to the first /readyz 200 and to the first /act 200 that the clients
+(which keep sending, getting refused or waiting connections and 503s meanwhile) get to a request
+sent once the killed process is dead, and the server's own log of its start-up (loading,
+backend, warm-up). Modes (one server each, in the order given):
 
 - `child`: the supervised server (service/supervisor.py); the serving process is killed and its
   supervisor forks another (what the supervisor restores);
@@ -18,9 +19,9 @@ log of its start-up (loading, backend, warm-up). Modes (one server each, in the 
   restores: a cold start);
 - `single`: `RAGDP_SUPERVISE=0`, one process, killed and started again (before the supervisor).
 
-Each mode also times `import service.__main__` in a fresh interpreter under the same load, its
-engines built (the floor of a cold start). The budget check: the client's default budget over
-the worst kill -> first answer of the supervised modes.
+Each mode also times `import torch` and `import service.__main__` in fresh interpreters under
+the same load, its engines built (the floor of a cold start). The budget check: the client's
+default budget over the worst kill -> first answer, per mode and over the supervised modes.
 """
 
 from __future__ import annotations
@@ -94,12 +95,19 @@ def wait_engines(url: str, timeout_s: float = 300) -> None:
     raise RuntimeError("the engines were not built")
 
 
-def import_time() -> float:
-    """Seconds a fresh interpreter takes to import service.__main__ (and start and exit)."""
-    t = time.perf_counter()
-    subprocess.run([sys.executable, "-c", "import service.__main__"], cwd=ROOT, check=True,
-                   env={**os.environ, "PYTHONPATH": str(ROOT)})
-    return time.perf_counter() - t
+IMPORTS = {"python": "pass", "torch": "import torch", "service": "import service.__main__"}
+
+
+def import_time() -> dict[str, float]:
+    """Seconds a fresh interpreter takes to start and exit, to import torch, and to import
+    service.__main__ (all that a cold start imports), one after the other."""
+    out = {}
+    for name, code in IMPORTS.items():
+        t = time.perf_counter()
+        subprocess.run([sys.executable, "-c", code], cwd=ROOT, check=True,
+                       env={**os.environ, "PYTHONPATH": str(ROOT)})
+        out[name] = time.perf_counter() - t
+    return out
 
 
 def wait_ready(url: str, timeout_s: float = 300) -> float:
@@ -115,7 +123,8 @@ def wait_ready(url: str, timeout_s: float = 300) -> float:
 
 
 class Load:
-    """Closed-loop clients in threads; `first_ok_after(t)`: the first 200 that ended after t."""
+    """Closed-loop clients in threads; `first_ok_after(t)`: the end of the first 200 to a
+    request sent after t (an answer of the killed process can still be read after the kill)."""
 
     def __init__(self, url: str, body: bytes, clients: int):
         self.url, self.body, self.oks = url, body, []
@@ -128,10 +137,11 @@ class Load:
         with httpx.Client(base_url=self.url, timeout=10) as cl:
             while not self._stop.is_set():
                 try:
+                    sent = time.perf_counter()
                     r = cl.post("/act", content=self.body,
                                 headers={"content-type": "application/json"})
                     if r.status_code == 200:
-                        self.oks.append(time.perf_counter())
+                        self.oks.append((sent, time.perf_counter()))
                     else:
                         time.sleep(0.05)
                 except httpx.HTTPError:
@@ -140,7 +150,7 @@ class Load:
     def first_ok_after(self, t: float, timeout_s: float = 120) -> float:
         end = time.perf_counter() + timeout_s
         while time.perf_counter() < end:
-            later = [x for x in self.oks[-64:] if x > t]
+            later = [end for sent, end in self.oks[-64:] if sent > t]
             if later:
                 return min(later)
             time.sleep(0.01)
@@ -168,25 +178,30 @@ def run_mode(mode: str, args, bundle: str, body: bytes, http: int, grpc: int,
     try:
         wait_engines(url)           # their build is no part of the steady load
         time.sleep(3.0)
-        imported = import_time()
-        print(f"{mode}: import service.__main__ under this load {imported:.2f} s", flush=True)
+        imported = [import_time() for _ in range(args.imports)]
+        def times(key: str) -> str:
+            return ", ".join(f"{x[key]:.2f}" for x in imported)
+        print(f"{mode}: under this load, import torch {times('torch')} s, service.__main__ "
+              f"{times('service')} s", flush=True)
         for i in range(args.rounds):
             time.sleep(3.0)                    # serving under load
             seen = log.stat().st_size
             load_avg = os.getloadavg()[0]
+            # the process that answers: the serving process of a supervisor, which dies with
+            # it (a moment later: the answers it gives until then do not count)
+            pid = proc.pid if mode == "single" else serving_process(proc.pid)
+            killed = time.perf_counter()
             if mode == "child":
-                pid = serving_process(proc.pid)
-                killed = time.perf_counter()
                 os.kill(pid, signal.SIGKILL)
-                wait_dead(pid)
             else:
-                killed = time.perf_counter()
                 proc.send_signal(signal.SIGKILL)
                 proc.wait()
+            wait_dead(pid)
+            dead = time.perf_counter()
+            if mode != "child":
                 proc = start(bundle, http, grpc, log, args.backend, mode != "single")
-            spawned = time.perf_counter()          # answers of the killed process end before
             ready = wait_ready(url) - killed
-            answered = load.first_ok_after(spawned) - killed
+            answered = load.first_ok_after(dead) - killed      # to a request sent after
             time.sleep(0.2)
             with log.open() as f:
                 f.seek(seen)
@@ -199,8 +214,10 @@ def run_mode(mode: str, args, bundle: str, body: bytes, http: int, grpc: int,
         load.stop()
         proc.send_signal(signal.SIGTERM)
         proc.wait(60)
+    worst = max(r["kill_to_first_act_s"] for r in rounds)
     return {"first_start_s": first, "import_s": imported, "rounds": rounds,
-            "worst_kill_to_first_act_s": max(r["kill_to_first_act_s"] for r in rounds)}
+            "worst_kill_to_first_act_s": worst,
+            "client_budget_over_worst": RetryPolicy().budget_s / worst}
 
 
 @cli("python -m bench.restart")
@@ -212,6 +229,8 @@ def main(argv: list[str] | None = None) -> None:
                     help=f"comma-separated, of {', '.join(MODES)} (default: all, in that order)")
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--clients", type=int, default=8)
+    ap.add_argument("--imports", type=int, default=3,
+                    help="timed imports of service.__main__ per mode (default 3)")
     ap.add_argument("--backend", default="auto")
     ap.add_argument("--http-port", type=int, default=0, help="default: a free port")
     ap.add_argument("--grpc-port", type=int, default=0, help="default: a free port")
@@ -234,7 +253,10 @@ def main(argv: list[str] | None = None) -> None:
               "budget_over_worst": budget / worst}
     for m, r in results.items():
         ready = ", ".join(f"{x['kill_to_ready_s']:.2f}" for x in r["rounds"])
-        print(f"{m}: kill -> ready {ready} s; import {r['import_s']:.2f} s")
+        imports = ", ".join(f"{x['service']:.2f}" for x in r["import_s"])
+        print(f"{m}: kill -> ready {ready} s; worst -> first answer "
+              f"{r['worst_kill_to_first_act_s']:.2f} s (budget {r['client_budget_over_worst']:.1f}x"
+              f"); import {imports} s")
     print(f"worst kill -> first answer {worst:.2f} s; the client's default budget {budget:.0f} s"
           f" ({budget / worst:.1f}x)")
     write_json(args.out, result)

@@ -7,7 +7,8 @@ fork and a warm-up instead of a cold start (the zygote of gunicorn's --preload).
   that arrive between two of them wait in its backlog instead of being refused. gRPC binds its
   port in each serving process (grpc.aio has no way to adopt a socket; a port 0 is chosen here
   once and kept for all of them).
-- Once the first serving process is ready, the parent loads the bundles too (`load_entries`),
+- Before the first fork the parent builds FastAPI's routes once (their pydantic models); once
+  the first serving process is ready, the parent loads the bundles too (`load_entries`),
   and the next serving processes start from that copy (copy-on-write) unless a bundle's
   manifest has changed since (a knowledge-base add rewrites it): then they load from disk.
 - Fork safety: the parent computes nothing and starts no thread of its own: its torch and FAISS
@@ -27,6 +28,7 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import gc
 import hashlib
 import logging
 import os
@@ -120,6 +122,15 @@ class Preload:
         return load
 
 
+def prime(settings: Settings) -> None:
+    """Build once, here, what every serving process would build the first time it starts:
+    FastAPI's routes and their pydantic models and validators (0.35 s of a serving process's
+    start on this VM, 0.05 s once built here). Pure Python: no thread, socket or event loop."""
+    from .http import create_app
+    from .service import PolicyService
+    create_app(PolicyService(settings, loader=list))
+
+
 @dataclass
 class Child:
     pid: int
@@ -182,6 +193,7 @@ def supervise(settings: Settings, serve: Serve) -> int:
         "http_port": http.getsockname()[1],
         "grpc_port": grpc_hold.getsockname()[1] if grpc_hold else settings.grpc_port})
     set_threads(1)              # whatever the parent runs stays on its one thread (no pool)
+    prime(child_settings)
     preload = Preload(settings.bundle_refs, settings.device)
     mask = signal.pthread_sigmask(signal.SIG_BLOCK, SIGNALS)
     try:
@@ -197,6 +209,9 @@ def _run(serve: Serve, child_settings: Settings, http: socket.socket,
          grpc_hold: socket.socket | None, preload: Preload) -> int:
     def spawn() -> Child:
         parent = os.getpid()
+        # the parent's objects out of the collector's sight: the child's collections do not
+        # write to their pages (copy-on-write faults; measured here: ~0.1 s of its start)
+        gc.freeze()
         pid = os.fork()
         if pid == 0:
             if grpc_hold is not None:
