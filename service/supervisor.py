@@ -10,7 +10,8 @@ fork and a warm-up instead of a cold start (the zygote of gunicorn's --preload).
 - Before the first fork the parent builds FastAPI's routes once (their pydantic models); once
   the first serving process is ready, the parent loads the bundles too (`load_entries`),
   and the next serving processes start from that copy (copy-on-write) unless a bundle's
-  manifest has changed since (a knowledge-base add rewrites it): then they load from disk.
+  manifest has changed since (a knowledge-base add rewrites it): then they load from disk,
+  and the parent loads them again once that one is ready.
 - Fork safety: the parent computes nothing and starts no thread of its own: its torch and FAISS
   threads are set to 1 before it loads (no OpenMP pool exists to be inherited; it checks that
   loading started no thread, else it keeps no copy), gRPC's core is never started here
@@ -87,13 +88,17 @@ class Preload:
     """The bundles loaded in the parent, for the serving processes forked after the first."""
     refs: list[BundleRef]
     device: str
-    fingerprint: str | None = None
+    fingerprint: str | None = None      # of the bundles when last loaded (or tried) here
     entries: list[Entry] | None = None
-    tried: bool = False
+    unsafe: bool = False                # loading started a thread here: never again
+
+    def wanted(self) -> bool:
+        """Not loaded yet, or a bundle has changed on disk since (a knowledge-base add)."""
+        return not self.unsafe and self.fingerprint != bundles_fingerprint(self.refs)
 
     def load(self) -> None:
-        self.tried = True
         before, fp, t = _threads(), bundles_fingerprint(self.refs), time.perf_counter()
+        self.fingerprint, self.entries = fp, None
         try:
             entries = load_entries(self.refs, self.device)
         except Exception as e:  # noqa: BLE001 - the serving processes load from disk instead
@@ -101,12 +106,14 @@ class Preload:
                         "will load them from disk", e)
             return
         if _threads() > before:
+            self.unsafe = True
             log.warning("loading the bundles started threads in the supervisor: not kept "
                         "(a fork would inherit them)")
             return
         if bundles_fingerprint(self.refs) != fp:
-            return                       # changed while loading: the next process reads disk
-        self.fingerprint, self.entries = fp, entries
+            self.fingerprint = None      # changed while loading: again at the next ready
+            return
+        self.entries = entries
         log.info("supervisor: bundles loaded in %.2f s for the next serving processes",
                  time.perf_counter() - t)
 
@@ -246,7 +253,7 @@ def _run(serve: Serve, child_settings: Settings, http: socket.socket,
         elif info.si_signo == READY_SIGNAL:
             if child is not None and info.si_pid == child.pid and not child.ready:
                 child.ready, early_deaths = True, 0
-                if not preload.tried and not stopping:
+                if not stopping and preload.wanted():
                     preload.load()
         elif info.si_signo == signal.SIGCHLD:
             while True:          # reap every child (in a container this is PID 1: orphans too)

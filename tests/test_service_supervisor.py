@@ -197,10 +197,19 @@ def test_a_knowledge_base_grown_on_disk_is_what_the_next_serving_process_serves(
         os.kill(srv.serving_process(), signal.SIGKILL)
         srv.ports(2)
         wait_ready(url)
-        listing = httpx.get(f"{url}/v1/policies").json()["policies"]
-        assert {p["name"]: p["fingerprint"] for p in listing} == grown
-        assert act(url, {**BODY, "observation": window})["retrieval"]["demo"] == demo["name"]
-        assert "policies loaded before the fork" not in srv.text()
+        for restart in (2, 3):
+            listing = httpx.get(f"{url}/v1/policies").json()["policies"]
+            assert {p["name"]: p["fingerprint"] for p in listing} == grown
+            assert act(url, {**BODY, "observation": window})["retrieval"]["demo"] == \
+                demo["name"]
+            # the first restart read the grown bundle from disk; the supervisor loaded it again
+            # once that serving process was ready, and the next one started from its copy
+            assert srv.text().count("policies loaded before the fork") == restart - 2
+            if restart == 2:
+                srv.wait_for("bundles loaded in .* for the next serving processes", 2)
+                os.kill(srv.serving_process(), signal.SIGKILL)
+                srv.ports(3)
+                wait_ready(url)
         assert srv.stop() == 0
     finally:
         srv.stop()
