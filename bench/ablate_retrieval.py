@@ -26,6 +26,7 @@ from pathlib import Path
 from envs.base import EVAL_SEED_START
 from envs.evaluate import InProcessPolicy, describe, evaluate
 from envs.runner import WorkerSetupError
+from proto.contract import add_sampling_arguments, sampling_from_args
 
 
 class ZeroChunks:
@@ -78,9 +79,7 @@ def _make(chunk: str, start_noise: float | None, *args) -> InProcessPolicy:
     elif chunk == "scrambled":
         p.policy.kb = ScrambledChunks(p.policy.kb)
     if start_noise is not None:
-        q = p.plan
-        p.plan = make_plan(p.policy.noise_model, q.sampler, q.num_steps, q.leap_ratio, q.base,
-                           start_noise=start_noise)
+        p.plan = make_plan(p.policy.noise_model, p.plan.request, start_noise=start_noise)
     return p
 
 
@@ -90,13 +89,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--bundle", required=True)
     ap.add_argument("--task", required=True)
     ap.add_argument("--policy", default=None)
-    ap.add_argument("--sampler", default="ragdp-ve",
-                    choices=["ragdp-ve", "ragdp-vp", "ragdp-sde", "ragdp-warm", "ragdp-auto"])
-    ap.add_argument("--num-steps", type=int, default=None)
-    ap.add_argument("--leap-ratio", type=float, default=None)
-    ap.add_argument("--start-sigma", type=float, default=None)
-    ap.add_argument("--retrieval-k", type=int, default=None)
-    ap.add_argument("--base", default=None)
+    add_sampling_arguments(ap)
     ap.add_argument("--episodes", type=int, default=50)
     ap.add_argument("--seed", type=int, default=EVAL_SEED_START)
     ap.add_argument("--workers", type=int, default=2)
@@ -105,22 +98,24 @@ def main(argv: list[str] | None = None) -> None:
                     help="RAGDP-VE's start noise scale (default sigma_max)")
     ap.add_argument("--out", type=Path, required=True)
     args = ap.parse_args(argv)
+    request = sampling_from_args(args)
+    request = dataclasses.replace(request, sampler=request.sampler or "ragdp-ve")
+    if not request.sampler.startswith("ragdp"):
+        raise SystemExit("python -m bench.ablate_retrieval: --sampler must be a retrieving "
+                         "(ragdp-*) sampler")
     info = describe(args.bundle, args.policy)
     factory = functools.partial(_make, args.chunk, args.start_noise, args.bundle,
-                                info["policy"], args.sampler, args.num_steps, args.leap_ratio,
-                                args.base, args.start_sigma, args.retrieval_k)
+                                info["policy"], request)
     try:
         summary = evaluate(args.task, args.bundle, info, factory,
                            list(range(args.seed, args.seed + args.episodes)),
-                           {"sampler": args.sampler, "num_steps": args.num_steps,
-                            "leap_ratio": args.leap_ratio, "start_sigma": args.start_sigma,
-                            "retrieval_k": args.retrieval_k, "chunk": args.chunk,
+                           {**request.as_dict(), "chunk": args.chunk,
                             "start_noise": args.start_noise},
                            workers=args.workers, out=args.out, resume=True, progress=False)
     except WorkerSetupError as e:
         raise SystemExit(f"python -m bench.ablate_retrieval: {e}") from None
-    print(f"{args.sampler} steps={args.num_steps} r={args.leap_ratio} start_sigma="
-          f"{args.start_sigma} chunk {args.chunk} start noise "
+    print(f"{request.sampler} steps={request.num_steps} r={request.leap_ratio} start_sigma="
+          f"{request.start_sigma} chunk {args.chunk} start noise "
           f"{args.start_noise or 'sigma_max'}: {summary['successes']}/"
           f"{summary['episodes']} {summary['ci95']}", file=sys.stderr)
     print(json.dumps({k: v for k, v in summary.items() if k != "seeds"}))

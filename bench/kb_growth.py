@@ -26,6 +26,7 @@ atomically at the end.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import secrets
@@ -38,6 +39,7 @@ from pathlib import Path
 from bench.common import wait_http
 from envs.episode import wilson_interval
 from envs.runner import write_json_atomic
+from proto.contract import add_sampling_arguments, sampling_argv, sampling_from_args
 from ragdp.errors import ConfigError, cli
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -51,13 +53,9 @@ def run(cmd: list[str], **kw) -> None:
 def rollout(args, server: str, phase: str, seed: int) -> dict:
     out = Path(args.work) / f"{phase}.json"
     cmd = [sys.executable, "-m", "client.rollout", "--task", args.task, "--server", server,
-           "--policy", args.policy, "--sampler", args.sampler, "--episodes", str(args.episodes),
-           "--seed", str(seed), "--num-envs", str(args.num_envs), "--out", str(out),
-           "--no-progress"]
-    for flag, v in (("--num-steps", args.num_steps), ("--start-sigma", args.start_sigma),
-                    ("--leap-ratio", args.leap_ratio)):
-        if v is not None:
-            cmd += [flag, str(v)]
+           "--policy", args.policy, *sampling_argv(args.request),
+           "--episodes", str(args.episodes), "--seed", str(seed),
+           "--num-envs", str(args.num_envs), "--out", str(out), "--no-progress"]
     if out.with_suffix(".jsonl").exists():
         cmd.append("--resume")
     run(cmd)
@@ -118,10 +116,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--task", required=True)
     ap.add_argument("--bundle", required=True)
     ap.add_argument("--policy", default="edm", help="policy inside the bundle")
-    ap.add_argument("--sampler", default="ragdp-sde")
-    ap.add_argument("--num-steps", type=int, default=1)
-    ap.add_argument("--start-sigma", type=float, default=0.5)
-    ap.add_argument("--leap-ratio", type=float, default=None)
+    add_sampling_arguments(ap)      # default: ragdp-sde, 1 step from sigma 0.5
     ap.add_argument("--episodes", type=int, default=50)
     ap.add_argument("--seed", type=int, default=500_000, help="set A: failures are shown")
     ap.add_argument("--fresh-seed", type=int, default=600_000, help="set B: never shown")
@@ -130,6 +125,13 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--work", required=True)
     ap.add_argument("--out", required=True)
     args = ap.parse_args(argv)
+    try:
+        asked = sampling_from_args(args)
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
+    args.request = asked if asked.sampler else dataclasses.replace(
+        asked, sampler="ragdp-sde", num_steps=asked.num_steps or 1,
+        start_sigma=asked.start_sigma or 0.5)
     if abs(args.seed - args.fresh_seed) < args.episodes:
         raise ConfigError("--seed and --fresh-seed ranges overlap")
     work = Path(args.work)
@@ -185,8 +187,8 @@ def main(argv: list[str] | None = None) -> None:
              "B_control": ("before_B", "control_B")}
     result = {
         "command": "python -m bench.kb_growth " + " ".join(argv or sys.argv[1:]),
-        "task": args.task, "policy": args.policy, "sampler": args.sampler,
-        "num_steps": args.num_steps, "start_sigma": args.start_sigma,
+        "task": args.task, "policy": args.policy,
+        **{k: v for k, v in args.request.as_dict().items() if v is not None},
         "seeds_A": [args.seed, args.seed + args.episodes - 1],
         "seeds_B": [args.fresh_seed, args.fresh_seed + args.episodes - 1],
         "phases": {k: rate(v) for k, v in phases.items()},

@@ -28,6 +28,7 @@ import numpy as np
 
 from bench.common import machine, write_json
 from client.sweep import load_grid, resolve_grid
+from proto.contract import SAMPLING_FIELDS
 from ragdp.bundle import load_bundle
 from ragdp.policy import Policy
 from ragdp.threads import set_threads
@@ -47,7 +48,7 @@ def time_configs(policies: list[Policy], configs: list[dict], obs: list[np.ndarr
                  calls: int, warmup: int = 2) -> list[dict]:
     """Time every configuration in rounds (one call of each per round, `warmup` rounds not
     counted), so that a slow spell of a shared machine lands on all of them alike."""
-    plans = [p.plan(c["sampler"], c.get("num_steps"), c.get("leap_ratio"), c.get("base"))
+    plans = [p.plan(**{k: v for k, v in c.items() if k in SAMPLING_FIELDS})
              for p, c in zip(policies, configs)]
     times: list[list[float]] = [[] for _ in configs]
     nfe: list[int | None] = [None] * len(configs)

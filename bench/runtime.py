@@ -376,7 +376,7 @@ def section_lerobot(bench: Bench) -> dict:
             ours.net, bench.backends[name].kind if name != "auto" else "auto",
             horizon=ours.horizons.horizon, cache_dir=bench.cache_dir,
             fingerprint=ours.fingerprint, buckets=(1,))
-        ms = _act_ms(ours, ours.plan("ddim", steps), _windows(ours, 1),
+        ms = _act_ms(ours, ours.plan(sampler="ddim", num_steps=steps), _windows(ours, 1),
                      max(10, bench.args.rounds))
         out[f"ragdp_{name}_ms_per_step"] = ms / steps
         out[f"speedup_{name}"] = peer["median_ms_per_step"] / (ms / steps)

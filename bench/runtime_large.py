@@ -355,7 +355,7 @@ def main(argv: list[str] | None = None) -> int:
         p.backend = make_backend(p.net, "eager")
         p.encoder.use_engines("torch")
         calls["default, eager, frames new"] = act_ms(p, plan, obs, new, max(2, args.rounds // 2))
-        calls["ddim-10, eager"] = act_ms(p, p.plan("ddim", 10), obs, new, 2)
+        calls["ddim-10, eager"] = act_ms(p, p.plan(sampler="ddim", num_steps=10), obs, new, 2)
         results["calls"] = calls
         results["default_request"] = {"sampler": plan.sampler, "nfe": plan.expected_nfe,
                                       "start_sigma": plan.start_sigma}

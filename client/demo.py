@@ -18,6 +18,7 @@ from pathlib import Path
 
 from envs.base import EVAL_SEED_START
 from envs.tasks import task_names
+from proto.contract import add_sampling_arguments, sampling_from_args
 from ragdp.errors import EpisodesFailed, cli
 
 from .rollout import add_server_args, server_policies
@@ -26,8 +27,7 @@ from .sweep import demo_grid, resolve_grid, run_grid
 
 def grid_for(args: argparse.Namespace) -> list[dict]:
     grid = demo_grid()
-    asked = {k: getattr(args, k) for k in ("sampler", "num_steps", "leap_ratio", "base",
-                                           "start_sigma") if getattr(args, k) is not None}
+    asked = {k: v for k, v in sampling_from_args(args).as_dict().items() if v is not None}
     if not asked and args.policy is None:
         return grid
     base = grid[0]
@@ -49,11 +49,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--horizon", type=int, default=None)
     ap.add_argument("--out", type=Path, default=Path("results/demo"))
     ap.add_argument("--policy", default=None, help="a policy of the task (default: edm)")
-    ap.add_argument("--sampler", default=None)
-    ap.add_argument("--num-steps", type=int, default=None)
-    ap.add_argument("--leap-ratio", type=float, default=None)
-    ap.add_argument("--base", default=None)
-    ap.add_argument("--start-sigma", type=float, default=None)
+    add_sampling_arguments(ap)
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
     offered = {p.name: p for p in server_policies(args.server, args.api_key, args.timeout,

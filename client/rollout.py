@@ -35,22 +35,17 @@ from envs.base import EVAL_SEED_START
 from envs.episode import Chunk, call_seed
 from envs.runner import begin_run, read_records, run_episodes, run_summary, write_json_atomic
 from envs.tasks import get_task, task_names
-from proto.contract import ActRequest, PolicyInfo
+from proto.contract import (
+    ActRequest,
+    Code,
+    PolicyInfo,
+    SamplingRequest,
+    add_sampling_arguments,
+    sampling_from_args,
+)
 from proto.wire import to_json
 from ragdp.errors import ConfigError, EpisodesFailed, cli
 from ragdp_client import PolicyChoiceError, RemoteError, RetryPolicy, connect, select_policy
-
-
-@dataclasses.dataclass(frozen=True)
-class Request:
-    """The sampling settings of every call of a run (None: the policy's default)."""
-    policy: str | None = None
-    sampler: str | None = None
-    num_steps: int | None = None
-    leap_ratio: float | None = None
-    base: str | None = None
-    start_sigma: float | None = None
-    retrieval_k: int | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -90,10 +85,10 @@ class RemoteAct:
     (observation_index) puts the task's flat observation into the policy's order."""
 
     def __init__(self, server: str, api_key: str | None, timeout_s: float, budget_s: float,
-                 request: Request, grow: GrowKB | None = None,
+                 policy: str, request: SamplingRequest, grow: GrowKB | None = None,
                  index: tuple[int, ...] | None = None):
         self.transport = connect(server, api_key, timeout_s, RetryPolicy(budget_s=budget_s))
-        self.request, self.grow = request, grow
+        self.policy, self.request, self.grow = policy, request, grow
         self.index = None if index is None else np.asarray(index)
         self.episode_seed, self.calls = 0, 0
         self.session = ""
@@ -106,10 +101,10 @@ class RemoteAct:
     def __call__(self, obs) -> Chunk:
         if self.index is not None:
             obs = obs[..., self.index]
-        r = self.transport.act(ActRequest(observation=obs,
+        r = self.transport.act(ActRequest(observation=obs, policy=self.policy,
                                           seed=call_seed(self.episode_seed, self.calls),
                                           session=self.session, reset=self.calls == 0,
-                                          **dataclasses.asdict(self.request)))
+                                          **self.request.as_dict()))
         self.calls += 1
         info = {k: v for k, v in to_json(r).items() if k not in ("actions", "chunk", "policy")}
         return Chunk(r.actions, info)
@@ -123,11 +118,12 @@ def _make_remote(*args) -> RemoteAct:
     return RemoteAct(*args)
 
 
-def choose_policy(policies: list[PolicyInfo], task: str, request: Request) -> PolicyInfo:
-    """The policy `request` means for `task`; a ConfigError whose message lists the choices
-    with a command to copy."""
+def choose_policy(policies: list[PolicyInfo], task: str, name: str | None,
+                  request: SamplingRequest) -> PolicyInfo:
+    """The policy `name` (or, unset, `request`) means for `task`; a ConfigError whose message
+    lists the choices with a command to copy."""
     try:
-        return select_policy(policies, task, request.policy, request.sampler)
+        return select_policy(policies, task, name, request.sampler)
     except PolicyChoiceError as e:
         by_name = {p.name: p for p in policies}
         offering = [n for n in e.choices if n in by_name
@@ -169,38 +165,41 @@ def check_compatible(policy: PolicyInfo, task: str) -> None:
                           f"task {task!r} takes {spec.action_dim}")
 
 
-def resolve(policy: PolicyInfo, request: Request) -> Request:
-    """Every setting made explicit from the listing (what the server would run), so that a
-    run's summary records its configuration and a resume can compare it; a ConfigError for
-    what the server would reject on every call."""
-    name = policy.name
+def resolve(policy: PolicyInfo, request: SamplingRequest) -> SamplingRequest:
+    """Every setting made explicit from the listing (what the server would run: its
+    `sampler_defaults` for the sampler asked for, else its `defaults`), so that a run's summary
+    records its configuration and a resume can compare it. Whether the server runs it at all
+    is the server's to say (`probe`)."""
+    try:
+        request.check()
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
     sampler = request.sampler or policy.defaults.sampler
     if sampler not in policy.samplers:
-        raise ConfigError(f"sampler {sampler!r} is not offered by {name}: it serves "
+        raise ConfigError(f"sampler {sampler!r} is not offered by {policy.name}: it serves "
                           f"{policy.samplers}")
-    d = policy.sampler_defaults[sampler] if request.sampler else policy.defaults
-    num_steps = d.num_steps if request.num_steps is None else request.num_steps
-    if not 1 <= num_steps <= policy.max_steps:
-        raise ConfigError(f"--num-steps must be in [1, {policy.max_steps}] for {name}")
-    ragdp = sampler.startswith("ragdp")
-    leap = request.leap_ratio
-    if leap is not None and not (0 <= leap < 1):
-        raise ConfigError("--leap-ratio must be in [0, 1)")
-    if leap not in (None, 0, 0.0) and not ragdp:
-        raise ConfigError(f"--leap-ratio applies to ragdp samplers only, not {sampler!r}")
-    if request.base is not None and not ragdp and request.base != sampler:
-        raise ConfigError("--base applies to ragdp samplers only")
-    if request.start_sigma is not None and d.start_sigma is None:
-        raise ConfigError(f"--start-sigma does not apply to {sampler!r}")
-    if request.retrieval_k is not None and not ragdp:
-        raise ConfigError(f"--retrieval-k does not apply to {sampler!r}")
-    return Request(policy=name, sampler=sampler, num_steps=num_steps,
-                   leap_ratio=(d.leap_ratio if leap is None else leap) if ragdp else 0.0,
-                   base=(request.base or d.base) if ragdp else sampler,
-                   start_sigma=request.start_sigma if request.start_sigma is not None
-                   else d.start_sigma,
-                   retrieval_k=request.retrieval_k if request.retrieval_k is not None
-                   else d.retrieval_k)
+    return request.filled(policy.sampler_defaults[sampler] if request.sampler
+                          else policy.defaults)
+
+
+def probe(server: str, policy: PolicyInfo, request: SamplingRequest, api_key: str | None,
+          timeout_s: float, budget_s: float) -> None:
+    """One call with `request` on a neutral observation (the middle of nothing: zeros, blank
+    frames): a ConfigError with the server's own message for a request it refuses, before
+    any episode runs (the server validates; the client does not repeat its rules)."""
+    obs = np.zeros((policy.n_obs_steps, policy.obs_dim), np.float32)
+    images = {k: np.zeros((policy.n_obs_steps, *shape), np.uint8)
+              for k, shape in policy.image_shapes.items()} or None
+    transport = connect(server, api_key, timeout_s, RetryPolicy(budget_s=budget_s))
+    try:
+        transport.act(ActRequest(observation=obs, images=images, policy=policy.name, seed=0,
+                                 **request.as_dict()))
+    except RemoteError as e:
+        if e.code == Code.INVALID_ARGUMENT.label:
+            raise ConfigError(f"the server refuses this request: {e}") from None
+        raise ConfigError(f"{server}: {e}") from None
+    finally:
+        transport.close()
 
 
 def format_summary(s: dict[str, Any]) -> str:
@@ -246,24 +245,30 @@ def server_policies(server: str, api_key: str | None = None, timeout_s: float = 
         probe.close()
 
 
-def plan_run(task: str, server: str, request: Request, api_key: str | None = None,
-             timeout_s: float = 30.0, budget_s: float = 20.0) -> tuple[PolicyInfo, Request]:
-    """Ask the server what it serves; the policy and the fully resolved request of a run."""
-    policy = choose_policy(server_policies(server, api_key, timeout_s, budget_s), task, request)
-    check_compatible(policy, task)
-    return policy, resolve(policy, request)
+def plan_run(task: str, server: str, request: SamplingRequest, api_key: str | None = None,
+             timeout_s: float = 30.0, budget_s: float = 20.0, policy: str | None = None,
+             check: bool = True) -> tuple[PolicyInfo, SamplingRequest]:
+    """Ask the server what it serves; the policy and the fully resolved request of a run
+    (with `check`, also whether the server runs that request: `probe`)."""
+    info = choose_policy(server_policies(server, api_key, timeout_s, budget_s), task, policy,
+                         request)
+    check_compatible(info, task)
+    resolved = resolve(info, request)
+    if check:
+        probe(server, info, resolved, api_key, timeout_s, budget_s)
+    return info, resolved
 
 
-def rollout(task: str, server: str, request: Request, episodes: int, seed: int, num_envs: int,
-            out: Path | None, resume: bool = False, api_key: str | None = None,
+def rollout(task: str, server: str, request: SamplingRequest, episodes: int, seed: int,
+            num_envs: int, out: Path | None, resume: bool = False, api_key: str | None = None,
             timeout_s: float = 30.0, budget_s: float = 20.0, horizon: int | None = None,
-            progress: bool = True, ray: str | None = None,
-            grow_kb: bool = False) -> dict[str, Any]:
+            progress: bool = True, ray: str | None = None, grow_kb: bool = False,
+            policy: str | None = None) -> dict[str, Any]:
     """Run a rollout and return (and write) its summary. KeyboardInterrupt carries the partial
     summary in its args. `grow_kb`: every successful episode is added to the server's
     knowledge base as it ends (the admin call; RAGDP_ADMIN_KEY), so later episodes retrieve
     from it."""
-    policy, request = plan_run(task, server, request, api_key, timeout_s, budget_s)
+    policy, request = plan_run(task, server, request, api_key, timeout_s, budget_s, policy)
     grow = None
     if grow_kb:
         key = os.environ.get("RAGDP_ADMIN_KEY")
@@ -280,13 +285,13 @@ def rollout(task: str, server: str, request: Request, episodes: int, seed: int, 
         grow = GrowKB(server, key, policy.name, task, tuple(policy.observation_keys),
                       tuple(int(policy.observation_dims[k]) for k in policy.observation_keys),
                       index)
-    factory = functools.partial(_make_remote, server, api_key, timeout_s, budget_s, request,
-                                grow, index)
+    factory = functools.partial(_make_remote, server, api_key, timeout_s, budget_s,
+                                policy.name, request, grow, index)
     seeds = list(range(seed, seed + episodes))
     jsonl = out.with_suffix(".jsonl") if out else None
     header = {"task": task, "server": server, "policy": policy.name,
               "policy_fingerprint": policy.fingerprint or None,
-              **{k: v for k, v in dataclasses.asdict(request).items() if k != "policy"},
+              **request.as_dict(),
               "horizon": horizon or get_task(task).horizon,
               "seeds": [seeds[0], seeds[-1]], "num_envs": num_envs,
               **({"grow_kb": True} if grow_kb else {})}
@@ -334,14 +339,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--task", required=True, choices=task_names())
     add_server_args(ap)
     ap.add_argument("--policy", default=None)
-    ap.add_argument("--sampler", default=None)
-    ap.add_argument("--leap-ratio", type=float, default=None)
-    ap.add_argument("--num-steps", type=int, default=None)
-    ap.add_argument("--base", default=None, help="base solver of a ragdp sampler")
-    ap.add_argument("--start-sigma", type=float, default=None,
-                    help="ragdp-sde / ragdp-warm: the start noise level")
-    ap.add_argument("--retrieval-k", type=int, default=None,
-                    help="ragdp samplers: nearest chunks averaged into the start")
+    add_sampling_arguments(ap)
     ap.add_argument("--episodes", type=int, default=50)
     ap.add_argument("--seed", type=int, default=EVAL_SEED_START)
     ap.add_argument("--num-envs", type=int, default=4)
@@ -353,9 +351,10 @@ def main(argv: list[str] | None = None) -> int:
                     help="add every successful episode to the server's knowledge base as it "
                          "ends (its admin call: RAGDP_ADMIN_KEY; HTTP; not resumable)")
     args = ap.parse_args(argv)
-    request = Request(policy=args.policy, sampler=args.sampler, num_steps=args.num_steps,
-                      leap_ratio=args.leap_ratio, base=args.base, start_sigma=args.start_sigma,
-                      retrieval_k=args.retrieval_k)
+    try:
+        request = sampling_from_args(args)
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
     out = args.out
     if out is None:
         parts = (args.task, args.policy or "default", args.sampler or "default",
@@ -365,7 +364,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         s = rollout(args.task, args.server, request, args.episodes, args.seed, args.num_envs,
                     out, args.resume, args.api_key, args.timeout, args.retry_budget,
-                    args.horizon, not args.no_progress, args.ray, args.grow_kb)
+                    args.horizon, not args.no_progress, args.ray, args.grow_kb, args.policy)
     except KeyboardInterrupt as e:
         s = e.args[0] if e.args and isinstance(e.args[0], dict) else None
         if s:

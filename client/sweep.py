@@ -25,17 +25,16 @@ import argparse
 import csv
 import json
 import sys
-from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
 from envs.base import EVAL_SEED_START
 from envs.runner import check_same_run
 from envs.tasks import get_task, task_names
-from proto.contract import PolicyInfo
+from proto.contract import SAMPLING_FIELDS, PolicyInfo, SamplingRequest
 from ragdp.errors import ConfigError, EpisodesFailed, cli
 
-from .rollout import Request, add_server_args, plan_run, rollout, server_policies
+from .rollout import add_server_args, plan_run, rollout, server_policies
 
 
 def paper_grid() -> list[dict[str, Any]]:
@@ -207,15 +206,13 @@ def run_grid(task: str, configs: list[dict], out: Path, *, server: str, episodes
     results: dict[str, dict] = {}
     for i, c in enumerate(configs, 1):
         path = out / f"{c['name']}.json"
-        request = Request(policy=c["policy"], sampler=c["sampler"], num_steps=c.get("num_steps"),
-                          leap_ratio=c.get("leap_ratio"), base=c.get("base"),
-                          start_sigma=c.get("start_sigma"), retrieval_k=c.get("retrieval_k"))
+        request = SamplingRequest(**{k: c.get(k) for k in SAMPLING_FIELDS})
         if path.exists():
             prev = json.loads(path.read_text())
-            policy, resolved = plan_run(task, server, request, api_key, timeout_s, budget_s)
+            policy, resolved = plan_run(task, server, request, api_key, timeout_s, budget_s,
+                                        c["policy"], check=False)
             header = {"task": task, "policy": policy.name,
-                      "policy_fingerprint": policy.fingerprint or None,
-                      **{k: v for k, v in asdict(resolved).items() if k != "policy"},
+                      "policy_fingerprint": policy.fingerprint or None, **resolved.as_dict(),
                       "horizon": horizon or get_task(task).horizon, "seeds": [seed]}
             check_same_run(path, prev, header)
             if prev.get("complete") and prev["episodes"] == episodes:
@@ -227,7 +224,7 @@ def run_grid(task: str, configs: list[dict], out: Path, *, server: str, episodes
             results[c["name"]] = rollout(task, server, request, episodes, seed, num_envs, path,
                                          resume=True, api_key=api_key, timeout_s=timeout_s,
                                          budget_s=budget_s, horizon=horizon, progress=progress,
-                                         ray=ray)
+                                         ray=ray, policy=c["policy"])
         except KeyboardInterrupt:
             print(f"interrupted in {c['name']}: rerun the same command to resume",
                   file=sys.stderr)

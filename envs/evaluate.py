@@ -17,6 +17,7 @@ import json
 import sys
 from pathlib import Path
 
+from proto.contract import SamplingRequest, add_sampling_arguments, sampling_from_args
 from ragdp.errors import ConfigError, EpisodesFailed, cli
 
 from .base import EVAL_SEED_START
@@ -34,9 +35,7 @@ from .tasks import get_task
 class InProcessPolicy:
     """An act-function over a loaded bundle; per-call seeds derive from the episode seed."""
 
-    def __init__(self, bundle: str, policy: str | None, sampler: str | None,
-                 num_steps: int | None, leap_ratio: float | None, base: str | None,
-                 start_sigma: float | None = None, retrieval_k: int | None = None,
+    def __init__(self, bundle: str, policy: str | None, request: SamplingRequest,
                  backend: str = "auto", threads: int = 1,
                  index: tuple[int, ...] | None = None):
         import tempfile
@@ -50,8 +49,7 @@ class InProcessPolicy:
         if policy is None:
             raise ConfigError(f"{bundle} holds {sorted(b.policies)}: choose one with --policy")
         self.policy = b.policies[policy]
-        self.plan = self.policy.plan(sampler, num_steps, leap_ratio, base, start_sigma,
-                                     retrieval_k)
+        self.plan = self.policy.plan(request)
         if backend != "eager":
             self.policy.use_backend(backend, cache_dir=Path(tempfile.gettempdir()) / "ragdp-cache",
                                     buckets=(1,))
@@ -146,14 +144,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--bundle", required=True)
     ap.add_argument("--task", required=True)
     ap.add_argument("--policy", default=None)
-    ap.add_argument("--sampler", default=None)
-    ap.add_argument("--num-steps", type=int, default=None)
-    ap.add_argument("--leap-ratio", type=float, default=None)
-    ap.add_argument("--base", default=None, help="base solver of a ragdp sampler")
-    ap.add_argument("--start-sigma", type=float, default=None,
-                    help="ragdp-sde / ragdp-warm: the sigma the start chunk is noised to")
-    ap.add_argument("--retrieval-k", type=int, default=None,
-                    help="neighbours averaged into the start chunk (default 1)")
+    add_sampling_arguments(ap)
     ap.add_argument("--backend", default="auto", help="network engine (default auto)")
     ap.add_argument("--episodes", type=int, default=20)
     ap.add_argument("--seed", type=int, default=EVAL_SEED_START)
@@ -167,16 +158,15 @@ def main(argv: list[str] | None = None) -> int:
         get_task(args.task)
     except KeyError as e:
         raise ConfigError(str(e.args[0])) from None
+    try:
+        request = sampling_from_args(args)
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
     info = describe(args.bundle, args.policy, args.task)
-    factory = functools.partial(_make_policy, args.bundle, info["policy"], args.sampler,
-                                args.num_steps, args.leap_ratio, args.base, args.start_sigma,
-                                args.retrieval_k, args.backend,
-                                index=info["observation_index"])
+    factory = functools.partial(_make_policy, args.bundle, info["policy"], request,
+                                args.backend, index=info["observation_index"])
     summary = evaluate(args.task, args.bundle, info, factory,
-                       list(range(args.seed, args.seed + args.episodes)),
-                       {"sampler": args.sampler, "num_steps": args.num_steps,
-                        "leap_ratio": args.leap_ratio, "base": args.base,
-                        "start_sigma": args.start_sigma, "retrieval_k": args.retrieval_k},
+                       list(range(args.seed, args.seed + args.episodes)), request.as_dict(),
                        workers=args.workers, horizon=args.horizon, out=args.out,
                        resume=args.resume, progress=not args.no_progress)
     lo, hi = summary["ci95"]

@@ -23,6 +23,7 @@ from typing import Any
 
 from tqdm import tqdm
 
+from proto.contract import SAMPLING_FIELDS
 from ragdp.digest import write_atomic
 from ragdp.errors import ConfigError
 
@@ -200,8 +201,7 @@ class ResumeMismatch(ConfigError):
 
 
 # What makes two runs' episodes the same experiment; a summary's header records them all.
-RUN_KEYS = ("task", "policy", "sampler", "num_steps", "leap_ratio", "base", "horizon",
-            "start_sigma", "retrieval_k")
+RUN_KEYS = ("task", "policy", *SAMPLING_FIELDS, "horizon")
 
 
 def check_same_run(path: Path, prev: dict, header: dict) -> None:

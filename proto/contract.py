@@ -16,7 +16,10 @@ checks for both transports, and `transport` for a field only one transport has.
 
 from __future__ import annotations
 
+import dataclasses
 import enum
+import math
+import typing
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -51,9 +54,110 @@ def opt(doc: str, **extra: Any) -> Any:
     return field(default=None, metadata=meta(doc, **extra))
 
 
+# -- sampling ---------------------------------------------------------------------------------
+@dataclass(kw_only=True)
+class SamplingRequest:
+    """How a chunk is sampled: the one definition of a request's sampling settings, their
+    bounds and their defaults (unset: the policy's, `defaults` / `sampler_defaults` in the
+    listing). `ActRequest` carries these fields (flat, on both transports) and the listing's
+    `SamplerDefaults` resolves them; the server's batching key, a gRPC stream's inherited
+    settings, a run's resume check, the rollout tools, `RemotePolicy`, `Policy.plan` and every
+    command line's sampling flags (`add_sampling_arguments`) take them from here, so a new
+    sampling setting is a field here and the code that uses it."""
+    sampler: str | None = opt("The sampler (`samplers` in the listing); unset: the policy's "
+                              "default request (`defaults`).", min_length=1)
+    num_steps: int | None = opt("T of the sampler's schedule; unset: `sampler_defaults`.",
+                                ge=1)
+    leap_ratio: float | None = opt("r in [0, 1), ragdp-vp and ragdp-ve only.", ge=0.0, lt=1.0)
+    base: str | None = opt("The solver a ragdp sampler runs (e.g. dpmpp, ddpm).", min_length=1)
+    start_sigma: float | None = opt("ragdp-sde / ragdp-warm: the noise level the start chunk "
+                                    "is noised to before the last num_steps steps.", gt=0.0)
+    retrieval_k: int | None = opt("ragdp samplers: how many nearest chunks are averaged "
+                                  "(weighted by distance) into the start chunk.", ge=1)
+
+    @property
+    def sampling(self) -> SamplingRequest:
+        """These settings alone (of an ActRequest or SamplerDefaults: without the rest)."""
+        return SamplingRequest(**{n: getattr(self, n) for n in SAMPLING_FIELDS})
+
+    def as_dict(self) -> dict[str, Any]:
+        return {n: getattr(self, n) for n in SAMPLING_FIELDS}
+
+    def key(self) -> tuple:
+        """Hashable: requests with equal keys sample alike."""
+        return tuple(getattr(self, n) for n in SAMPLING_FIELDS)
+
+    def check(self) -> None:
+        """The contract's bounds (a ValueError naming the field); what a policy's model
+        allows besides is ragdp.sampling's to say."""
+        for f in dataclasses.fields(SamplingRequest):
+            problem = bound_problem(f, getattr(self, f.name))
+            if problem:
+                raise ValueError(problem)
+
+    def filled(self, defaults: SamplerDefaults) -> SamplingRequest:
+        """Every unset setting from `defaults` (a listing's resolved request for this sampler:
+        `sampler_defaults[sampler]`, or `defaults` when no sampler is asked for)."""
+        return SamplingRequest(**{n: getattr(defaults, n) if getattr(self, n) is None
+                                  else getattr(self, n) for n in SAMPLING_FIELDS})
+
+
+SAMPLING_FIELDS = ("sampler", "num_steps", "leap_ratio", "base", "start_sigma", "retrieval_k")
+"""SamplingRequest's fields, in order (checked against the dataclass below)."""
+
+
+def bound_problem(f: dataclasses.Field, value: Any) -> str | None:
+    """What is wrong with `value` for the contract field `f` (a finite number within its
+    metadata bounds, a string of its minimum length), or None."""
+    if value is None:
+        return None
+    md, name = f.metadata, f.name
+    if "min_length" in md and len(value) < md["min_length"]:
+        return f"{name}: must not be empty (leave it out for the default)"
+    if not isinstance(value, (int, float)) or isinstance(value, bool):
+        return None
+    lo, hi = md.get("ge", md.get("gt")), md.get("lt", md.get("le"))
+    if lo is not None and hi is not None:
+        rule = (f"in {'[' if 'ge' in md else '('}{lo:g}, {hi:g}{')' if 'lt' in md else ']'}")
+    elif lo is not None:
+        rule = f"{'>=' if 'ge' in md else '>'} {lo:g}"
+    elif hi is not None:
+        rule = f"{'<' if 'lt' in md else '<='} {hi:g}"
+    else:
+        rule = "a finite number"
+    ok = math.isfinite(value) and (lo is None or (value >= lo if "ge" in md else value > lo)) \
+        and (hi is None or (value < hi if "lt" in md else value <= hi))
+    return None if ok else f"{name} must be {rule}, got {value}"
+
+
+def add_sampling_arguments(parser: Any) -> None:
+    """The sampling flags of a command line (`--sampler`, `--num-steps`, ...), one per
+    SamplingRequest field, with its doc as help; `sampling_from_args` reads them back."""
+    hints = typing.get_type_hints(SamplingRequest)
+    for f in dataclasses.fields(SamplingRequest):
+        kind = next(a for a in typing.get_args(hints[f.name]) if a is not type(None))
+        parser.add_argument("--" + f.name.replace("_", "-"), type=kind, default=None,
+                            help=f.metadata["doc"].replace("%", "%%"))
+
+
+def sampling_argv(request: SamplingRequest) -> list[str]:
+    """The command-line flags that ask for `request`'s set settings (`add_sampling_arguments`)."""
+    return [part for n, v in request.as_dict().items() if v is not None
+            for part in ("--" + n.replace("_", "-"), str(v))]
+
+
+def sampling_from_args(args: Any) -> SamplingRequest:
+    """The SamplingRequest of parsed `add_sampling_arguments` flags, checked."""
+    request = SamplingRequest(**{n: getattr(args, n) for n in SAMPLING_FIELDS})
+    request.check()
+    return request
+
+
 # -- act --------------------------------------------------------------------------------------
-@dataclass
-class ActRequest:
+@dataclass(kw_only=True)
+class ActRequest(SamplingRequest):
+    """One chunk for one observation window: the sampling settings (SamplingRequest's fields)
+    and these."""
     observation: Observation = field(metadata=meta(
         "The last T_o observations: a list of T_o flat vectors in the policy's observation key "
         "order, or an object keyed by observation name with T_o rows each (gRPC: the oneof "
@@ -67,20 +171,10 @@ class ActRequest:
         "RAGDP_MAX_IMAGE_BYTES); the whole request stays under the body limit.")
     policy: str | None = opt("The policy to run (`name` in the listing). Default: the server's "
                              "default policy (`is_default` in the listing).", min_length=1)
-    sampler: str | None = opt("Default: the policy's default request (`defaults`).",
-                              min_length=1)
-    num_steps: int | None = opt("T of the sampler's schedule. Default: `sampler_defaults`.",
-                                ge=1)
-    leap_ratio: float | None = opt("r in [0, 1), ragdp samplers only.", ge=0.0, lt=1.0)
-    base: str | None = opt("The solver a ragdp sampler runs (e.g. dpmpp, ddpm).", min_length=1)
     seed: int | None = opt("Sampling seed in [0, 2^64); drawn by the server (and returned) "
                            "when absent. Equal seeds give equal actions.", ge=0, lt=SEED_LIMIT)
     return_chunk: bool = field(default=False, metadata=meta(
         "Also return the full T_p-step chunk."))
-    start_sigma: float | None = opt("ragdp-sde / ragdp-warm: the noise level the start chunk "
-                                    "is noised to before the last num_steps steps.", gt=0.0)
-    retrieval_k: int | None = opt("ragdp samplers: how many nearest chunks are averaged "
-                                  "(weighted by distance) into the start chunk.", ge=1)
     session: str | None = opt(
         "ragdp-warm: the robot's session id (any string up to 128 characters). The server "
         "keeps its last chunk (bounded, expiring) to warm-start the next call; gRPC StreamAct "
@@ -131,15 +225,11 @@ class ActResponse:
 
 
 # -- listing ----------------------------------------------------------------------------------
-@dataclass
-class SamplerDefaults:
-    sampler: str = field(metadata=meta("The sampler."))
-    num_steps: int = field(metadata=meta("Its default T."))
-    leap_ratio: float = field(metadata=meta("Its default leap ratio (0 for plain samplers)."))
-    base: str = field(metadata=meta("The solver it runs."))
+@dataclass(kw_only=True)
+class SamplerDefaults(SamplingRequest):
+    """A request resolved by the server: every sampling setting it runs (sampler, num_steps,
+    leap_ratio, base always set; start_sigma and retrieval_k where they apply) and its cost."""
     nfe: int = field(metadata=meta("Network evaluations this request costs."))
-    start_sigma: float | None = opt("Its start noise level (ragdp-sde, ragdp-warm).")
-    retrieval_k: int | None = opt("Neighbours averaged into its start chunk (ragdp samplers).")
 
 
 @dataclass
@@ -309,3 +399,6 @@ MESSAGES: dict[str, type] = {
     "Retrieval": Retrieval, "SamplerDefaults": SamplerDefaults, "PolicyInfo": PolicyInfo,
     "ListPoliciesResponse": PolicyList,
 }
+
+
+assert SAMPLING_FIELDS == tuple(f.name for f in dataclasses.fields(SamplingRequest))

@@ -15,6 +15,7 @@ bundle is assembled in a temporary sibling directory and renamed into place.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import os
 import shutil
@@ -28,6 +29,8 @@ from typing import Literal
 import torch
 from pydantic import Field, ValidationError, model_validator
 from safetensors.torch import load_file, save_file
+
+from proto.contract import SamplingRequest, add_sampling_arguments, sampling_from_args
 
 from . import __version__
 from .config import DataSpec, Frozen, Horizons, ImageSpec, ObservationSpec, PolicySpec
@@ -376,34 +379,27 @@ def replace_knowledge_base(path: str | Path, kb: KnowledgeBase, source: dict) ->
     return path
 
 
-def set_defaults(path: str | Path, policy: str, sampler: str | None = None,
-                 num_steps: int | None = None, leap_ratio: float | None = None,
-                 make_default: bool = False, start_sigma: float | None = None,
-                 retrieval_k: int | None = None) -> Manifest:
-    """Change a policy's default request (and, with `make_default`, make it the bundle's
-    default policy) in place; weights and fingerprints are untouched."""
+def set_defaults(path: str | Path, policy: str, request: SamplingRequest,
+                 make_default: bool = False) -> Manifest:
+    """Change a policy's default request (the settings `request` sets; and, with
+    `make_default`, make it the bundle's default policy) in place; weights and fingerprints
+    are untouched."""
     path = Path(path)
     m = read_manifest(path)
     specs = {p.name: p for p in m.policies}
     if policy not in specs:
         raise BundleError(f"{path}: no policy {policy!r}; it has {list(specs)}")
-    d = specs[policy].defaults.model_dump()
-    d.update({k: v for k, v in (("sampler", sampler), ("num_steps", num_steps),
-                                ("leap_ratio", leap_ratio), ("start_sigma", start_sigma),
-                                ("retrieval_k", retrieval_k)) if v is not None})
+    d = dataclasses.asdict(specs[policy].defaults)
+    d.update({k: v for k, v in request.as_dict().items() if v is not None})
     try:
         spec = PolicySpec.model_validate({**specs[policy].model_dump(), "defaults": d})
         new = Manifest.model_validate({
             **m.model_dump(), "policies": [spec if p.name == policy else p for p in m.policies],
             "default_policy": policy if make_default else m.default_policy})
         spec.noise_model()
-        from .sampling import PARTIAL_SAMPLERS, SamplingError, make_plan
-        dd = spec.defaults
-        make_plan(spec.noise_model(), dd.sampler, dd.num_steps,
-                  dd.leap_ratio if dd.sampler.startswith("ragdp")
-                  and dd.sampler not in PARTIAL_SAMPLERS else None,
-                  start_sigma=dd.start_sigma, retrieval_k=dd.retrieval_k)
-    except (ValidationError, SamplingError) as e:
+        from .sampling import SamplingError, check_default
+        check_default(spec.noise_model(), spec.defaults)
+    except (ValidationError, SamplingError, ValueError) as e:
         raise BundleError(f"{path}: invalid defaults for {policy!r}: {e}") from None
     write_manifest(path, new.model_dump_json(indent=1))
     return new
@@ -429,11 +425,7 @@ def main(argv: list[str] | None = None) -> None:
                                            "bundle's default policy)")
     dflt.add_argument("bundle")
     dflt.add_argument("--policy", required=True)
-    dflt.add_argument("--sampler")
-    dflt.add_argument("--num-steps", type=int)
-    dflt.add_argument("--leap-ratio", type=float)
-    dflt.add_argument("--start-sigma", type=float)
-    dflt.add_argument("--retrieval-k", type=int)
+    add_sampling_arguments(dflt)
     dflt.add_argument("--make-default", action="store_true",
                       help="also make it the policy a request without `policy` gets")
     sl = sub.add_parser("seal", help="accept bundle.json as it is now (after an intended "
@@ -444,10 +436,13 @@ def main(argv: list[str] | None = None) -> None:
         print(merge_bundles(args.out, args.sources, args.weights_dtype, args.replace))
         return
     if args.cmd == "defaults":
-        m = set_defaults(args.bundle, args.policy, args.sampler, args.num_steps,
-                         args.leap_ratio, args.make_default, args.start_sigma, args.retrieval_k)
+        try:
+            request = sampling_from_args(args)
+        except ValueError as e:
+            raise BundleError(str(e)) from None
+        m = set_defaults(args.bundle, args.policy, request, args.make_default)
         print(json.dumps({"default_policy": m.default_policy, "defaults": {
-            p.name: p.defaults.model_dump() for p in m.policies}}, indent=1))
+            p.name: dataclasses.asdict(p.defaults) for p in m.policies}}, indent=1))
         return
     if args.cmd == "seal":
         print(seal(args.bundle))

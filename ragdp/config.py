@@ -7,6 +7,8 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from proto.contract import SamplingRequest
+
 from .noise import NoiseModel, noise_model_from_dict
 from .normalize import Normalizer
 from .sampling import samplers_for
@@ -58,15 +60,6 @@ class Horizons(Frozen):
         return WindowSpec(self.n_obs_steps, self.horizon, self.n_action_steps)
 
 
-class SamplerDefaults(Frozen):
-    sampler: str
-    num_steps: int = Field(ge=1)
-    leap_ratio: float = Field(0.0, ge=0.0, lt=1.0)
-    # ragdp-sde / ragdp-warm defaults (None: ragdp.sampling's); retrieval_k for any ragdp sampler
-    start_sigma: float | None = Field(None, gt=0.0)
-    retrieval_k: int | None = Field(None, ge=1)
-
-
 class ImageSpec(Frozen):
     """One camera observation: frames of shape (C, H, W), uint8 (scaled to [0, 1] by / 255) or
     float in [0, 1], normalised per channel, (x - offset[c]) * scale[c], before the encoder."""
@@ -112,7 +105,7 @@ class PolicySpec(Frozen):
     preset: str
     network: dict
     noise: dict
-    defaults: SamplerDefaults
+    defaults: SamplingRequest               # its default request: sampler and num_steps set
     weights: str = Field(pattern=r"^[A-Za-z0-9_.-]+\.safetensors$")
     weights_dtype: Literal["float32", "float16"] = "float32"   # on disk; loaded as float32
     provenance: dict = Field(default_factory=dict)
@@ -122,7 +115,11 @@ class PolicySpec(Frozen):
     def _consistent(self):
         UNetConfig.from_dict(self.network)
         model = noise_model_from_dict(self.noise)
-        if self.defaults.sampler not in samplers_for(model.kind):
+        d = self.defaults
+        if d.sampler is None or d.num_steps is None:
+            raise ValueError("defaults: a default request names its sampler and num_steps")
+        d.check()
+        if d.sampler not in samplers_for(model.kind):
             raise ValueError(f"default sampler {self.defaults.sampler!r} is not valid for a "
                              f"{model.kind.upper()} model")
         return self

@@ -19,6 +19,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from proto.contract import SamplingRequest
+
 from .config import Horizons, ImageSpec, ObservationSpec, PolicySpec
 from .errors import ConfigError
 from .kb import KnowledgeBase
@@ -33,9 +35,11 @@ from .sampling import (
     RowNoise,
     SamplingError,
     SamplingPlan,
+    check_request,
     make_plan,
     run_plan,
     samplers_for,
+    sampling_request,
 )
 from .unet import ConditionalUnet1D
 from .vision import FrameFeatures, ImagePrevious
@@ -156,19 +160,22 @@ class Policy:
             "n_action_steps": self.horizons.n_action_steps,
             "samplers": self.samplers, "max_steps": self.noise_model.max_steps,
             "defaults": plan_summary(self.plan()),
-            "sampler_defaults": {s: plan_summary(self.plan(s)) for s in self.samplers},
+            "sampler_defaults": {s: plan_summary(self.plan(sampler=s)) for s in self.samplers},
             "knowledge_base_entries": len(self.kb) if self.kb is not None else 0,
             "fingerprint": self.fingerprint,
         }
 
     # -- requests -----------------------------------------------------------------------------
-    def plan(self, sampler: str | None = None, num_steps: int | None = None,
-             leap_ratio: float | None = None, base: str | None = None,
-             start_sigma: float | None = None, retrieval_k: int | None = None
-             ) -> SamplingPlan:
+    def plan(self, request: SamplingRequest | None = None, **settings) -> SamplingPlan:
+        """The plan of a sampling request (`request` and/or its fields as keywords; unset
+        fields: this policy's defaults), validated once and cached per request."""
+        # checked as asked, before the defaults fill it (an empty name is no default)
+        request = check_request(self.noise_model, sampling_request(request, **settings))
         d = self.spec.defaults
-        sampler = sampler or d.sampler
+        sampler = request.sampler or d.sampler
         partial = sampler in PARTIAL_SAMPLERS
+        leap_ratio, start_sigma, retrieval_k = (request.leap_ratio, request.start_sigma,
+                                                request.retrieval_k)
         if sampler.startswith("ragdp"):
             if self.kb is None:
                 raise SamplingError(f"policy {self.name!r} has no knowledge base; "
@@ -178,17 +185,20 @@ class Policy:
         if sampler == d.sampler:
             start_sigma = d.start_sigma if start_sigma is None else start_sigma
             retrieval_k = d.retrieval_k if retrieval_k is None else retrieval_k
+        num_steps = request.num_steps
         if num_steps is None and not (partial and sampler != d.sampler):
             # the default's T serves the leap samplers too when the default is one of them
             # (a leap ratio is a share of T); otherwise the model's own step count
             leaps = ("ragdp-vp", "ragdp-ve")
             num_steps = d.num_steps if sampler == d.sampler or (
                 sampler in leaps and d.sampler in leaps) else self.noise_model.cfg.default_steps
-        key = (sampler, num_steps, leap_ratio, base, start_sigma, retrieval_k)
+        filled = SamplingRequest(sampler=sampler, num_steps=num_steps, leap_ratio=leap_ratio,
+                                 base=request.base, start_sigma=start_sigma,
+                                 retrieval_k=retrieval_k)
+        key = filled.key()
         plan = self._plans.get(key)
         if plan is None:                        # plans are immutable: one per request kind
-            plan = make_plan(self.noise_model, sampler, num_steps, leap_ratio, base,
-                             start_sigma=start_sigma, retrieval_k=retrieval_k)
+            plan = make_plan(self.noise_model, filled)
             if len(self._plans) < 512:
                 self._plans[key] = plan
         return plan
@@ -414,8 +424,4 @@ def blend(chunks: np.ndarray, distances: np.ndarray, found: np.ndarray) -> np.nd
 
 def plan_summary(plan: SamplingPlan) -> dict:
     """A resolved request as the listing shows it (contract SamplerDefaults)."""
-    partial = plan.sampler in PARTIAL_SAMPLERS
-    return {"sampler": plan.sampler, "num_steps": plan.num_steps, "leap_ratio": plan.leap_ratio,
-            "base": plan.base, "nfe": plan.expected_nfe,
-            "start_sigma": plan.start_sigma if partial else None,
-            "retrieval_k": plan.retrieval_k if plan.needs_retrieval else None}
+    return {**plan.request.as_dict(), "nfe": plan.expected_nfe}

@@ -36,12 +36,15 @@ fractional timesteps between the trained ones, as k-diffusion wraps a discrete m
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
 
 import torch
+
+from proto.contract import SAMPLING_FIELDS, SamplingRequest
 
 from .errors import ConfigError
 from .noise import NoiseModel
@@ -119,6 +122,17 @@ class SamplingPlan:
         return self.start != "prior"
 
     @property
+    def request(self) -> SamplingRequest:
+        """The request this plan runs, every setting resolved (start_sigma for the partial
+        samplers, retrieval_k for the retrieving ones, else unset): equal requests, equal
+        plans."""
+        return SamplingRequest(
+            sampler=self.sampler, num_steps=self.num_steps, leap_ratio=self.leap_ratio,
+            base=self.base,
+            start_sigma=self.start_sigma if self.sampler in PARTIAL_SAMPLERS else None,
+            retrieval_k=self.retrieval_k if self.needs_retrieval else None)
+
+    @property
     def noise_draws(self) -> int:
         """Standard-normal samples `run_plan` draws: the start, and an ancestral solver's fresh
         noise before every step but the last."""
@@ -142,15 +156,41 @@ class SamplingPlan:
         return n
 
 
-def make_plan(model: NoiseModel, sampler: str, num_steps: int | None = None,
-              leap_ratio: float | None = None, base: str | None = None,
-              start_noise: float | None = None, start_sigma: float | None = None,
-              retrieval_k: int | None = None) -> SamplingPlan:
-    """Validate a request against `model` and resolve it. Defaults come from the model config:
-    its native step count, and its default base sampler for RAGDP. `start_noise` overrides
-    RAGDP-VE's start noise scale (default sigma_max, as in Algorithm 2). `start_sigma` and
-    `retrieval_k` belong to ragdp-sde / ragdp-warm (k also to every retrieving sampler)."""
+def sampling_request(request: SamplingRequest | None = None, **settings) -> SamplingRequest:
+    """`request` (or an empty one) with `settings` (SamplingRequest's fields) set on it."""
+    unknown = sorted(set(settings) - set(SAMPLING_FIELDS))
+    if unknown:
+        raise TypeError(f"unknown sampling settings {unknown}; known: {', '.join(SAMPLING_FIELDS)}")
+    request = SamplingRequest() if request is None else request.sampling
+    return dataclasses.replace(request, **settings) if settings else request
+
+
+def check_request(model: NoiseModel, request: SamplingRequest) -> SamplingRequest:
+    """The contract's bounds of `request` (SamplingRequest.check), num_steps against this
+    model's range; a SamplingError that says what is wrong."""
+    if request.num_steps is not None and not 1 <= request.num_steps <= model.max_steps:
+        raise SamplingError(f"num_steps must be in [1, {model.max_steps}] for this model, got "
+                            f"{request.num_steps}")     # the model's range, more than >= 1
+    try:
+        request.check()
+    except ValueError as e:
+        raise SamplingError(str(e)) from None
+    return request
+
+
+def make_plan(model: NoiseModel, request: SamplingRequest | None = None, *,
+              start_noise: float | None = None, **settings) -> SamplingPlan:
+    """Validate a request (`request` and/or its fields as keywords) against `model` and
+    resolve it: first the contract's bounds (SamplingRequest.check), then what this model
+    allows. Defaults come from the model config: its native step count, and its default base
+    sampler for RAGDP. `start_noise` (an ablation's, not a request's) overrides RAGDP-VE's
+    start noise scale (default sigma_max, as in Algorithm 2). `start_sigma` and `retrieval_k`
+    belong to ragdp-sde / ragdp-warm (k also to every retrieving sampler)."""
+    request = check_request(model, sampling_request(request, **settings))
+    sampler, num_steps, leap_ratio, base, start_sigma, retrieval_k = request.key()
     kind = model.kind
+    if sampler is None:
+        raise SamplingError(f"sampler: required; valid: {', '.join(samplers_for(kind))}")
     if sampler not in SAMPLER_NAMES:
         raise SamplingError(f"unknown sampler {sampler!r}; known: {', '.join(SAMPLER_NAMES)}")
     allowed = samplers_for(kind)
@@ -179,9 +219,7 @@ def make_plan(model: NoiseModel, sampler: str, num_steps: int | None = None,
     if start_sigma is not None:
         raise SamplingError(f"start_sigma applies to {' and '.join(PARTIAL_SAMPLERS)} only")
 
-    r = 0.0 if leap_ratio is None else float(leap_ratio)
-    if not (0.0 <= r < 1.0) or math.isnan(r):
-        raise SamplingError(f"leap_ratio must be in [0, 1), got {leap_ratio}")
+    r = 0.0 if leap_ratio is None else float(leap_ratio)     # in [0, 1): request.check()
     base = base or model.cfg.default_sampler
     if base not in BASE_SAMPLERS:
         raise SamplingError(f"unknown base sampler {base!r}; known: {', '.join(BASE_SAMPLERS)}")
@@ -239,6 +277,14 @@ def _partial_plan(model: NoiseModel, sampler: str, num_steps: int | None,
     sigmas = model.schedule_from(n, s)
     return SamplingPlan(sampler, base, n, 0.0, sigmas, "retrieved", s, k,
                         warm=sampler == "ragdp-warm")
+
+
+def check_default(model: NoiseModel, request: SamplingRequest) -> SamplingPlan:
+    """The plan of a policy's stored default request (PolicySpec.defaults), whose leap ratio
+    is kept for the leap samplers (ragdp-vp, ragdp-ve) whatever the default sampler is:
+    SamplingError when the model cannot run it."""
+    leaps = request.sampler in ("ragdp-vp", "ragdp-ve")
+    return make_plan(model, request, leap_ratio=request.leap_ratio if leaps else None)
 
 
 class RowNoise:

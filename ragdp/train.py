@@ -48,8 +48,10 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 from safetensors.torch import load_file, save_file
 from tqdm import tqdm
 
+from proto.contract import SamplingRequest
+
 from .bundle import KB_DIR, manifest_quat, read_manifest, save_bundle, verify_files
-from .config import Horizons, PolicySpec, SamplerDefaults
+from .config import Horizons, PolicySpec
 from .dataset import TrainingData, load_training_data
 from .distill import CTMObjective
 from .errors import ConfigError, cli
@@ -292,7 +294,7 @@ class Trainer:
 
     def export_bundle(self, losses: dict) -> Path:
         cfg = self.cfg
-        defaults = SamplerDefaults(sampler=self.noise_model.cfg.default_sampler,
+        defaults = SamplingRequest(sampler=self.noise_model.cfg.default_sampler,
                                    num_steps=self.noise_model.cfg.default_steps,
                                    leap_ratio=0.0 if cfg.model == "ctm" else 0.75)
         spec = PolicySpec(

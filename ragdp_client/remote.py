@@ -10,13 +10,14 @@ policy of the task that offers the asked `sampler`; only a real ambiguity is an 
 
 from __future__ import annotations
 
+import dataclasses
 import uuid
 from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
 
-from proto.contract import ActRequest, ActResponse, PolicyInfo
+from proto.contract import SAMPLING_FIELDS, ActRequest, ActResponse, PolicyInfo, SamplingRequest
 
 from .transport import RetryPolicy, Tls, Transport, connect
 
@@ -62,23 +63,27 @@ def select_policy(policies: list[PolicyInfo], task: str | None = None,
 
 
 class RemotePolicy:
-    """A policy behind a ragdp server. Sampling settings given here apply to every call
-    (None: the policy's default request); `act` returns un-normalised actions to execute."""
+    """A policy behind a ragdp server. The sampling request given here (`sampling`, and/or
+    its fields as keywords: `sampler="ragdp-warm", num_steps=2`) applies to every call (unset
+    fields: the policy's default request); `act` returns un-normalised actions to execute."""
 
     def __init__(self, server: str = "http://127.0.0.1:8000", *, task: str | None = None,
-                 policy: str | None = None, sampler: str | None = None,
-                 num_steps: int | None = None, leap_ratio: float | None = None,
-                 base: str | None = None, start_sigma: float | None = None,
-                 retrieval_k: int | None = None, api_key: str | None = None,
-                 timeout_s: float = 30.0, retry: RetryPolicy = RetryPolicy(),
-                 transport: Transport | None = None, tls: Tls = Tls()):
+                 policy: str | None = None, sampling: SamplingRequest | None = None,
+                 api_key: str | None = None, timeout_s: float = 30.0,
+                 retry: RetryPolicy = RetryPolicy(), transport: Transport | None = None,
+                 tls: Tls = Tls(), **settings: Any):
         """`server`: http(s)://HOST:PORT or grpc(s)://HOST:PORT; `tls`: the CA file to trust
         and the client certificate to present over https / grpcs (default: RAGDP_CA_FILE,
         RAGDP_CLIENT_CERT, RAGDP_CLIENT_KEY)."""
+        unknown = sorted(set(settings) - set(SAMPLING_FIELDS))
+        if unknown:
+            raise TypeError(f"unknown arguments {unknown}; sampling settings are "
+                            f"{', '.join(SAMPLING_FIELDS)}")
+        self.sampling = dataclasses.replace(sampling or SamplingRequest(), **settings)
+        self.sampling.check()
         self.transport = transport or connect(server, api_key, timeout_s, retry, tls)
-        self.info = select_policy(self.transport.policies(), task, policy, sampler)
-        self.settings = {"sampler": sampler, "num_steps": num_steps, "leap_ratio": leap_ratio,
-                         "base": base, "start_sigma": start_sigma, "retrieval_k": retrieval_k}
+        self.info = select_policy(self.transport.policies(), task, policy,
+                                  self.sampling.sampler)
         self.last: ActResponse | None = None
         self.reset()
 
@@ -102,7 +107,7 @@ class RemotePolicy:
             obs = np.asarray(observation, dtype=np.float32)
         req = ActRequest(observation=obs, policy=self.info.name, seed=seed,
                          return_chunk=return_chunk, session=self.session, reset=self._reset,
-                         images=dict(images) if images else None, **self.settings)
+                         images=dict(images) if images else None, **self.sampling.as_dict())
         self.last = self.transport.act(req)
         self._reset = False
         return self.last

@@ -69,14 +69,14 @@ def main() -> None:
     obs = np.repeat(ref["state"].numpy()[None, None], T, axis=1)   # LeRobot's first window
     images = {"observation.image": np.repeat(ref["image"].numpy()[None, None], T, axis=1)}
     for steps in (100, 10):
-        r = p.act(obs, p.plan("ddpm", steps), [7], images=images)
+        r = p.act(obs, p.plan(sampler="ddpm", num_steps=steps), [7], images=images)
         want = ref[f"actions_{steps}"].numpy()
         print(f"ddpm {steps}: max |ragdp - LeRobot| = {np.abs(r.actions[0] - want).max():.2g} "
               f"(actions up to {np.abs(want).max():.0f})")
     print(f"encoder + conditioning: {median_ms(lambda: p.condition(obs, images), 10):.1f} ms")
     print("| sampler | num_steps | leap_ratio | NFE | ms / call | ms / executed action |")
     for sampler, steps, leap in CONFIGS:
-        plan = p.plan(sampler, steps, leap)
+        plan = p.plan(sampler=sampler, num_steps=steps, leap_ratio=leap)
         ms = median_ms(lambda plan=plan: p.act(obs, plan, [0], images=images), args.rounds)
         print(f"| {sampler} | {steps} | {leap or '-'} | {plan.expected_nfe} | {ms:.0f} | "
               f"{ms / p.horizons.n_action_steps:.1f} |")

@@ -12,7 +12,14 @@ import grpc
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
-from proto.contract import ERROR_CODE_KEY, REQUEST_ID_KEY, SEED_LIMIT, ActRequest, PolicyList
+from proto.contract import (
+    ERROR_CODE_KEY,
+    REQUEST_ID_KEY,
+    SAMPLING_FIELDS,
+    SEED_LIMIT,
+    ActRequest,
+    PolicyList,
+)
 from proto.ragdp.v1 import policy_pb2 as pb
 from proto.ragdp.v1 import policy_pb2_grpc as pb_grpc
 from proto.wire import WireError, from_message, to_message
@@ -26,8 +33,8 @@ SERVICE_NAME = pb.DESCRIPTOR.services_by_name["PolicyService"].full_name
 OPEN_SERVICES = (health.SERVICE_NAME,)
 
 
-INHERITED = ("policy", "sampler", "num_steps", "leap_ratio", "base", "start_sigma",
-             "retrieval_k", "session")
+INHERITED = ("policy", *SAMPLING_FIELDS, "session")
+"""What a StreamAct request leaves unset takes from the stream's first request."""
 
 
 def inherit(first: ActRequest, req: ActRequest, index: int) -> ActRequest:

@@ -88,7 +88,7 @@ def warm_up(entry: Entry) -> float:
     plan = p.plan()
     if plan.num_steps > 2:
         try:
-            plan = p.plan(plan.sampler, 2)
+            plan = p.plan(sampler=plan.sampler, num_steps=2)
         except SamplingError:
             pass
     t = time.perf_counter()

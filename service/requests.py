@@ -43,10 +43,8 @@ class Job:
 
     @property
     def key(self) -> tuple:
-        """Jobs with equal keys may share a batch."""
-        p = self.plan
-        return (self.entry.name, p.sampler, p.base, p.num_steps, p.leap_ratio, p.start_sigma,
-                p.retrieval_k)
+        """Jobs with equal keys (policy, resolved sampling request) may share a batch."""
+        return (self.entry.name, *self.plan.request.key())
 
     @staticmethod
     def stack_images(jobs: list[Job]) -> dict[str, np.ndarray] | None:
@@ -124,18 +122,13 @@ def prepare(registry: Registry, req: ActRequest, timeout_s: float | None = None,
             now: float | None = None, limits: ImageLimits = ImageLimits()) -> Job:
     """Validate `req`; `timeout_s` is the transport's deadline (relative to arrival), `limits`
     the server's image limits (ImageLimits.of(settings))."""
-    for name in ("policy", "sampler", "base", "session"):
+    for name in ("policy", "session"):
         _nonempty(name, getattr(req, name))
     entry = resolve_entry(registry, req.policy)
-    if req.leap_ratio is not None and not math.isfinite(req.leap_ratio):
-        raise invalid(f"leap_ratio must be in [0, 1), got {req.leap_ratio}")
-    if req.start_sigma is not None and not math.isfinite(req.start_sigma):
-        raise invalid(f"start_sigma must be a positive number, got {req.start_sigma}")
     if req.session is not None and len(req.session) > MAX_SESSION_ID:
         raise invalid(f"session: at most {MAX_SESSION_ID} characters")
-    try:
-        plan = entry.policy.plan(req.sampler, req.num_steps, req.leap_ratio, req.base,
-                                 req.start_sigma, req.retrieval_k)
+    try:        # the contract's bounds, then what the policy's model allows (ragdp.sampling)
+        plan = entry.policy.plan(req.sampling)
     except SamplingError as e:
         raise invalid(f"policy {entry.name!r}: {e}") from None
     if max_nfe is not None and plan.expected_nfe > max_nfe:

@@ -115,7 +115,7 @@ def test_a_whole_sampling_run_through_a_backend_equals_eager(policies, cache, ki
         policy = policies[("square_ph", name)]
         backend = _backend(policies, cache, "square_ph", name, kind)
         model = policy.noise_model
-        plan = make_plan(model, sampler, 10)
+        plan = make_plan(model, sampler=sampler, num_steps=10)
         _, _, cond = _inputs(policy, 4)
         shape = (policy.horizons.horizon, policy.action_dim)
         with torch.inference_mode():
@@ -377,7 +377,7 @@ def test_cudagraph_without_a_gpu_falls_back_to_eager_and_says_why(policies):
     assert "needs the network on a CUDA device" in backend.describe()["fallback_reason"]
     with pytest.raises(BackendUnavailable, match="CUDA device"):
         make_backend(net, "cudagraph", strict=True)
-    with pytest.raises(BackendError, match="f32/bf16 only, not f16"):
+    with pytest.raises(BackendError, match="runs f32/bf16/int8 only, not f16"):
         make_backend(net, "openvino", precision="f16", strict=True)
 
 

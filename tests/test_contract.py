@@ -200,7 +200,8 @@ def test_image_shapes_travel_as_shape_messages():
         name="t-p", policy="p", task="t", bundle="b", model="vp", is_default=True,
         observation_keys=["s"], observation_dims={"s": 2}, obs_dim=2, action_dim=2,
         n_obs_steps=2, horizon=8, n_action_steps=4, samplers=["ddim"], max_steps=10, max_nfe=10,
-        defaults=c.SamplerDefaults("ddim", 10, 0.0, "ddim", 10),
+        defaults=c.SamplerDefaults(sampler="ddim", num_steps=10, leap_ratio=0.0, base="ddim",
+                                     nfe=10),
         sampler_defaults={}, knowledge_base_entries=0, fingerprint="f",
         image_shapes={"cam": [3, 96, 96]})
     msg = to_message(info)

@@ -75,7 +75,7 @@ def lerobot_plan(p):
     """The plan of the checkpoint's own scheduler (the noise model's sampler and steps; the
     bundle's default request is ragdp-warm where it has a knowledge base)."""
     cfg = p.noise_model.cfg
-    return p.plan(cfg.default_sampler, cfg.default_steps)
+    return p.plan(sampler=cfg.default_sampler, num_steps=cfg.default_steps)
 
 
 def run_like_lerobot(p, ref, meta) -> torch.Tensor:
@@ -164,7 +164,7 @@ def test_converted_bundle_serves_every_vp_sampler_and_retrieval(bundles):
     window = ref["episode.frames"].numpy()[:2][None]
     for sampler, steps, leap in [("ddpm", 10, None), ("ddim", 10, None), ("dpmpp", 5, None),
                                  ("ragdp-vp", 20, 0.75)]:
-        r = p.act(window, p.plan(sampler, steps, leap), [0])
+        r = p.act(window, p.plan(sampler=sampler, num_steps=steps, leap_ratio=leap), [0])
         assert r.actions.shape == (1, 8, 2) and np.isfinite(r.actions).all()
         assert r.nfe == (5 if sampler == "ragdp-vp" else steps)
     assert r.retrieval    # ragdp-vp started from a retrieved chunk
@@ -181,7 +181,8 @@ def test_default_request_is_ragdp_warm_with_a_knowledge_base(bundles):
     assert (d.sampler, d.num_steps, d.start_sigma) == ("ragdp-warm", steps,
                                                        min(sigma, p.noise_model.sigma_max))
     assert p.plan().expected_nfe == steps and p.plan().warm
-    assert p.plan("ragdp-vp").expected_nfe == 10 and p.plan("ragdp-ve").expected_nfe == 10
+    assert p.plan(sampler="ragdp-vp").expected_nfe == 10
+    assert p.plan(sampler="ragdp-ve").expected_nfe == 10
     assert "PARTIAL_DEFAULTS" in p.spec.provenance["default_request"]
     ref, _ = reference("pusht_ddpm")
     window = ref["episode.frames"].numpy()[:2][None]
@@ -404,7 +405,7 @@ def test_image_encoder_and_conditioning_match_lerobot(tmp_path, name):
     net = ConditionalUnet1D(ckpt.unet).eval()
     net.load_state_dict(ckpt.state)
     model = VPNoiseModel(ckpt.noise)
-    plan = make_plan(model, ckpt.defaults.sampler, ckpt.defaults.num_steps)
+    plan = make_plan(model, sampler=ckpt.defaults.sampler, num_steps=ckpt.defaults.num_steps)
     noise = SharedGeneratorNoise(meta["run_seed"], (len(cond), ckpt.horizons.horizon,
                                                     ckpt.action_dim))
     with torch.inference_mode():
@@ -555,7 +556,8 @@ def test_cli_converts_an_image_policy_with_a_state_knowledge_base(tmp_path):
     assert "ragdp-vp" in p.samplers
     ref, _ = reference("image_crop")
     obs, images = lerobot_inputs(p, ref)
-    r = p.act(obs, p.plan("ragdp-vp", 10, 0.5), [0, 1, 2], images=images)
+    plan = p.plan(sampler="ragdp-vp", num_steps=10, leap_ratio=0.5)
+    r = p.act(obs, plan, [0, 1, 2], images=images)
     assert r.retrieval[0] is not None and r.nfe == 5 and np.isfinite(r.actions).all()
 
 

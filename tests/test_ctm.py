@@ -76,16 +76,16 @@ def test_heun_step_matches_the_heun_solver_row_by_row():
 
 def test_plans_validate_the_ctm_sampler():
     ctm = CTMNoiseModel(CTMConfig())
-    plan = make_plan(ctm, "ctm", 2)
+    plan = make_plan(ctm, sampler="ctm", num_steps=2)
     assert plan.expected_nfe == 2 and plan.start == "prior"
     with pytest.raises(SamplingError, match="not valid for a CTM model"):
-        make_plan(ctm, "dpmpp", 10)
+        make_plan(ctm, sampler="dpmpp", num_steps=10)
     with pytest.raises(SamplingError, match="not valid for a VE model"):
-        make_plan(VENoiseModel(VEConfig()), "ctm", 2)
+        make_plan(VENoiseModel(VEConfig()), sampler="ctm", num_steps=2)
     with pytest.raises(SamplingError, match="num_steps"):
-        make_plan(ctm, "ctm", 41)
+        make_plan(ctm, sampler="ctm", num_steps=41)
     # the advertised maximum works (it once asked the schedule for 41 points and failed)
-    top = make_plan(ctm, "ctm", ctm.max_steps)
+    top = make_plan(ctm, sampler="ctm", num_steps=ctm.max_steps)
     assert top.expected_nfe == ctm.max_steps and len(top.sigmas) == ctm.max_steps + 1
     assert (top.sigmas[:-1] > top.sigmas[1:]).all() and top.sigmas[-1] == 0
 

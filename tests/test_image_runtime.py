@@ -114,7 +114,7 @@ def test_each_frame_is_encoded_once_and_the_actions_equal_the_uncached_path(bund
         pytest.skip(f"{name} has no knowledge base: no {sampler}")
     counters = _count(p)
     T = p.horizons.n_obs_steps
-    plan = p.plan(sampler, 3) if sampler == "ddim" else p.plan()
+    plan = p.plan(sampler=sampler, num_steps=3) if sampler == "ddim" else p.plan()
     rng = np.random.default_rng(1)
     stream = {k: rng.integers(0, 256, (6, *s.shape), dtype=np.uint8) for k, s in p.images.items()}
     cams = len(p.images)
@@ -148,13 +148,14 @@ def test_the_cache_never_reuses_another_frames_features(bundles):
     counters = _count(p)
     rng = np.random.default_rng(2)
     obs, images = _window(p, rng)
-    first = p.act(obs, p.plan("ddim", 2), [0], images=images)
+    first = p.act(obs, p.plan(sampler="ddim", num_steps=2), [0], images=images)
     changed = {k: v.copy() for k, v in images.items()}
     changed["observation.image"][0, 1, 0, 0, 0] ^= 1
     before = counters[0].frames
-    r = p.act(obs, p.plan("ddim", 2), [0], previous=first.previous, images=changed)
+    r = p.act(obs, p.plan(sampler="ddim", num_steps=2), [0], previous=first.previous,
+              images=changed)
     assert counters[0].frames - before == 1        # the unchanged frame reused, the other not
-    fresh = p.act(obs, p.plan("ddim", 2), [0], images=changed)
+    fresh = p.act(obs, p.plan(sampler="ddim", num_steps=2), [0], images=changed)
     np.testing.assert_allclose(r.actions, fresh.actions, rtol=1e-6, atol=1e-5)
 
 

@@ -134,7 +134,7 @@ def test_a_policy_starts_a_row_without_neighbour_from_the_prior(tiny_bundle):
     policy = load_bundle(tiny_bundle).policies["edm"]
     obs = np.repeat(policy.obs_norm.unnormalize(np.zeros((1, 2, 23), np.float32)), 2, axis=0)
     obs[1] += _ivf_with_an_empty_list(policy.kb)
-    plan = policy.plan("ragdp-ve", leap_ratio=0.75)
+    plan = policy.plan(sampler="ragdp-ve", leap_ratio=0.75)
     res = policy.act(obs, plan, [3, 4])
     assert res.starts == ["retrieved", "prior"] and res.errors == {}
     assert res.retrieval[0] is not None and res.retrieval[1] is None
@@ -147,7 +147,7 @@ def test_a_policy_starts_a_row_without_neighbour_from_the_prior(tiny_bundle):
     np.testing.assert_allclose(res.chunks[1], policy.action_norm.unnormalize(alone.x.numpy()[0]),
                                atol=1e-5)
     # a plan that would return the retrieved chunk itself has no answer for that row
-    only = policy.plan("ragdp-ve", leap_ratio=0.99)
+    only = policy.plan(sampler="ragdp-ve", leap_ratio=0.99)
     assert only.start == "retrieved-only"
     res = policy.act(obs, only, [3, 4])
     assert list(res.errors) == [1] and "no neighbour" in res.errors[1]

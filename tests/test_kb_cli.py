@@ -43,7 +43,7 @@ def test_rebuild_with_hnsw_and_extend(bundle, square_demos):
     # the extended knowledge base still serves retrieval through the policy
     obs = np.stack([d[:2] for d in load_training_data(square_demos).train.obs[:2]])
     p = b.policies["edm"]
-    r = p.act(obs, p.plan("ragdp-ve", leap_ratio=0.75), [0, 1])
+    r = p.act(obs, p.plan(sampler="ragdp-ve", leap_ratio=0.75), [0, 1])
     assert [x["distance"] for x in r.retrieval] == pytest.approx([0, 0], abs=1e-3)
 
 

@@ -126,7 +126,8 @@ def test_kb_build_from_a_lerobot_dataset_retrieves_each_windows_own_frame(bundle
     assert checked == 9
     # and the policy serves RAGDP-VP from it
     p = b.policies["diffusion"]
-    res = p.act(episodes.obs[5][:To][None], p.plan("ragdp-vp", 100, 0.9), [0])
+    plan = p.plan(sampler="ragdp-vp", num_steps=100, leap_ratio=0.9)
+    res = p.act(episodes.obs[5][:To][None], plan, [0])
     assert res.nfe == 10 and np.isfinite(res.actions).all()
 
 

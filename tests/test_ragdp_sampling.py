@@ -15,7 +15,7 @@ SEEDS = list(range(10, 26))
 
 
 def run(model, sampler, retrieved=None, seeds=SEEDS, **kw):
-    plan = make_plan(model, sampler, **kw)
+    plan = make_plan(model, sampler=sampler, **kw)
     den = model.denoiser(NETS[model.kind], torch.zeros(len(seeds), 1))
     out = run_plan(plan, model, den, RowNoise(seeds, GMM.shape, dtype=torch.float64), retrieved)
     assert out.nfe == plan.expected_nfe
@@ -75,14 +75,14 @@ def test_ragdp_ve_on_a_ddpm_model_is_its_sampler_on_coarse_steps():
         plain = run(VP, base, num_steps=20)
         rag = run(VP, "ragdp-ve", chunks(0.0), num_steps=20, leap_ratio=0.0, base=base)
         torch.testing.assert_close(rag.x, plain.x, rtol=0, atol=1e-5)
-    plan = make_plan(VP, "ragdp-ve", num_steps=100, leap_ratio=0.9)
+    plan = make_plan(VP, sampler="ragdp-ve", num_steps=100, leap_ratio=0.9)
     assert plan.expected_nfe == 10 and plan.base == "ddpm"
     assert torch.equal(plan.sigmas, VP.schedule(100)[::10])
 
 
 @pytest.mark.parametrize("r,nfe", [(0.75, 10), (0.875, 5), (0.95, 2), (0.99, 0)])
 def test_ragdp_ve_takes_coarse_steps_over_the_full_range(r, nfe):
-    plan = make_plan(VE, "ragdp-ve", num_steps=40, leap_ratio=r)
+    plan = make_plan(VE, sampler="ragdp-ve", num_steps=40, leap_ratio=r)
     assert plan.expected_nfe == nfe
     if nfe:
         assert float(plan.sigmas[0]) == pytest.approx(80.0)   # always from sigma_max
@@ -95,7 +95,8 @@ def test_ragdp_ve_takes_coarse_steps_over_the_full_range(r, nfe):
 
 
 def test_heun_base_counts_two_evaluations_per_step_but_the_last():
-    assert make_plan(VE, "ragdp-ve", num_steps=40, leap_ratio=0.75, base="heun").expected_nfe == 19
+    plan = make_plan(VE, sampler="ragdp-ve", num_steps=40, leap_ratio=0.75, base="heun")
+    assert plan.expected_nfe == 19
 
 
 @pytest.mark.parametrize("model,kw,match", [

@@ -22,7 +22,7 @@ class BatchNoise:
 
 
 def _sample(model, net, sampler, steps, seed=0, **kw):
-    plan = make_plan(model, sampler, num_steps=steps, **kw)
+    plan = make_plan(model, sampler=sampler, num_steps=steps, **kw)
     cond = torch.zeros(N, 1)
     noise = BatchNoise(seed)
     out = run_plan(plan, model, model.denoiser(net, cond), noise)
@@ -86,7 +86,7 @@ def test_same_seed_same_output_and_rows_independent_of_batch():
     """RowNoise: every row has its own generator, so a row's result does not depend on the
     batch it runs in."""
     net = vp_epsilon_net(GMM, VP)
-    plan = make_plan(VP, "ddpm", num_steps=20)
+    plan = make_plan(VP, sampler="ddpm", num_steps=20)
     def run(seeds):
         cond = torch.zeros(len(seeds), 1)
         return run_plan(plan, VP, VP.denoiser(net, cond),

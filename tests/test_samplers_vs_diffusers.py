@@ -26,7 +26,7 @@ VP_KW = dict(num_train_timesteps=100, beta_schedule="squaredcos_cap_v2",
 
 def _ours(model, net, sampler, steps, seed):
     """Our run for one row; returns the trajectory in VP or VE coordinates like diffusers."""
-    plan = make_plan(model, sampler, num_steps=steps)
+    plan = make_plan(model, sampler=sampler, num_steps=steps)
     traj = []
     sig = plan.sigmas.double()
 
@@ -131,7 +131,8 @@ def test_vp_partial_start_matches_diffusers_euler(prediction, steps, start_sigma
     model = VPNoiseModel(VPConfig(clip_sample=False, prediction_type=prediction))
     net = (vp_epsilon_net if prediction == "epsilon" else vp_sample_net)(GMM, model)
     chunk = GMM.mu[1][None].double() + 0.05
-    plan = make_plan(model, "ragdp-sde", steps, start_sigma=start_sigma, base="ddim")
+    plan = make_plan(model, sampler="ragdp-sde", num_steps=steps, start_sigma=start_sigma,
+                     base="ddim")
     assert plan.expected_nfe == steps and float(plan.sigmas[0]) == start_sigma
     traj = []
     run_plan(plan, model, model.denoiser(net, torch.zeros(1, 1)),

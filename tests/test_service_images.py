@@ -88,7 +88,8 @@ def test_an_image_request_answers_identically_on_both_transports(server, transpo
     assert (a.retrieval is not None) == a.sampler.startswith("ragdp")
     # the policy's own answer (in this thread: equal up to float rounding across threads)
     policy = server.service.registry.lookup(name).policy
-    own = policy.act(obs[None], policy.plan(sampler, steps, leap), [11],
+    plan = policy.plan(sampler=sampler, num_steps=steps, leap_ratio=leap)
+    own = policy.act(obs[None], plan, [11],
                      images={k: v[None] for k, v in images.items()})
     np.testing.assert_allclose(a.chunk, own.chunks[0], rtol=0, atol=1e-5)
     # lossy JPEG and a data URL are accepted too

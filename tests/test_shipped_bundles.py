@@ -36,7 +36,7 @@ def test_shipped_bundle_serves_its_task(path):
         mid = policy.obs_norm.unnormalize(np.zeros((1, policy.observation.dim), np.float32))
         obs = np.repeat(mid[:, None], h.n_obs_steps, axis=1)
         sampler = "ragdp-ve" if policy.noise_model.kind == "ve" else "ragdp-vp"
-        default, ragdp = policy.plan(), policy.plan(sampler, leap_ratio=0.9)
+        default, ragdp = policy.plan(), policy.plan(sampler=sampler, leap_ratio=0.9)
         for plan in (default, ragdp):
             r1 = policy.act(obs, plan, seeds=[7])
             r2 = policy.act(obs, plan, seeds=[7])
@@ -44,7 +44,7 @@ def test_shipped_bundle_serves_its_task(path):
             assert np.isfinite(r1.actions).all(), name
             np.testing.assert_array_equal(r1.actions, r2.actions)  # seeded: reproducible
             assert r1.nfe == plan.expected_nfe, name
-        plain = policy.plan(policy.noise_model.cfg.default_sampler)   # DDPM-100 / DPM++-40
+        plain = policy.plan(sampler=policy.noise_model.cfg.default_sampler)   # DDPM-100 / DPM++-40
         assert r1.retrieval is not None and ragdp.expected_nfe < plain.expected_nfe, name
         # every policy's default request (DDPM and EDM) is the measured <= 2 NFE start
         assert default.sampler == "ragdp-warm" and default.expected_nfe <= 2, name

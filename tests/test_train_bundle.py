@@ -40,7 +40,7 @@ def test_saved_bundle_reloads_and_acts_the_same(trained, square_demos, model, sa
     obs = np.stack([d[:2] for d in data.train.obs[:3]])           # window [o0, o1] of 3 demos
     a = load_bundle(trained[model]).policies[model]
     b = load_bundle(trained[model]).policies[model]
-    plan = a.plan(sampler, **kw)
+    plan = a.plan(sampler=sampler, **kw)
     ra, rb = a.act(obs, plan, seeds=[1, 2, 3]), b.act(obs, plan, seeds=[1, 2, 3])
     np.testing.assert_array_equal(ra.actions, rb.actions)
     assert ra.actions.shape == (3, 8, 7) and ra.chunks.shape == (3, 16, 7)
@@ -168,7 +168,8 @@ def test_merged_bundle_serves_both_policies_from_one_knowledge_base(tiny_bundle,
     assert b.policies["ddpm"].kb is b.policies["edm"].kb
     assert b.policies["edm"].samplers == ["dpmpp", "euler", "heun", "ragdp-vp", "ragdp-ve",
                                           "ragdp-sde", "ragdp-warm", "ragdp-auto"]
-    assert b.policies["ddpm"].samplers == ["ddpm", "ddim", "dpmpp", "ragdp-vp"]
+    assert b.policies["ddpm"].samplers == ["ddpm", "ddim", "dpmpp", "ragdp-vp", "ragdp-ve",
+                                           "ragdp-sde", "ragdp-warm"]
     from ragdp.bundle import merge_bundles
     with pytest.raises(BundleError, match="policy names must be unique"):
         merge_bundles(tiny_bundle.parent / "dup", [trained["ddpm"], trained["ddpm"]])
@@ -187,8 +188,8 @@ def test_float16_weights_halve_the_files_and_barely_move_the_actions(trained, sq
     assert (half / "edm.safetensors").stat().st_size < 0.6 * full_size
     obs = np.stack([d[:2] for d in load_training_data(square_demos).train.obs[:2]])
     a, b = load_bundle(trained["edm"]).policies["edm"], load_bundle(half).policies["edm"]
-    ra = a.act(obs, a.plan("dpmpp", 10), [3, 4]).actions
-    rb = b.act(obs, b.plan("dpmpp", 10), [3, 4]).actions
+    ra = a.act(obs, a.plan(sampler="dpmpp", num_steps=10), [3, 4]).actions
+    rb = b.act(obs, b.plan(sampler="dpmpp", num_steps=10), [3, 4]).actions
     np.testing.assert_allclose(ra, rb, atol=2e-2)
     assert not np.array_equal(ra, rb)
     # other weights, other fingerprint; the same files loaded again, the same one

@@ -52,16 +52,16 @@ def test_the_partial_schedule_moves_at_every_step():
         ramp = model._karras(n + 1, 0.7)
         assert np.array_equal(s[:-1], ramp[:-2])
         assert float(ramp[-2]) == pytest.approx(model.cfg.sigma_min)
-    plan = make_plan(model, "ragdp-sde", 3, start_sigma=0.7)
+    plan = make_plan(model, sampler="ragdp-sde", num_steps=3, start_sigma=0.7)
     assert plan.expected_nfe == 3 and plan.start_sigma == 0.7 and float(plan.sigmas[0]) == 0.7
     for bad, words in (({"start_sigma": 0.001}, "start_sigma must be in"),
                        ({"start_sigma": 81.0}, "start_sigma must be in"),
                        ({"leap_ratio": 0.5}, "not at a leap ratio"),
-                       ({"retrieval_k": 0}, "retrieval_k must be in")):
+                       ({"retrieval_k": 0}, "retrieval_k must be >= 1")):
         with pytest.raises(SamplingError, match=words):
-            make_plan(model, "ragdp-sde", 1, **bad)
+            make_plan(model, sampler="ragdp-sde", num_steps=1, **bad)
     with pytest.raises(SamplingError, match="start_sigma and retrieval_k do not apply"):
-        make_plan(model, "dpmpp", 4, start_sigma=1.0)
+        make_plan(model, sampler="dpmpp", num_steps=4, start_sigma=1.0)
 
 
 def test_the_partial_schedule_of_a_ddpm_model_stays_in_its_trained_range():
@@ -80,20 +80,20 @@ def test_the_partial_schedule_of_a_ddpm_model_stays_in_its_trained_range():
     assert float(model.sigma_to_t(mid)) == pytest.approx(70.5, abs=1e-9)
     for bad in (lo, lo / 2, hi * 1.01):
         with pytest.raises(SamplingError, match="start_sigma must be in"):
-            make_plan(model, "ragdp-sde", 1, start_sigma=bad)
+            make_plan(model, sampler="ragdp-sde", num_steps=1, start_sigma=bad)
     for sampler in ("ragdp-sde", "ragdp-warm"):
-        plan = make_plan(model, sampler)
+        plan = make_plan(model, sampler=sampler)
         assert (plan.num_steps, plan.start_sigma, plan.base) == (*PARTIAL_DEFAULTS["vp"],
                                                                  "dpmpp")
         assert plan.warm == (sampler == "ragdp-warm") and plan.expected_nfe == plan.num_steps
         with pytest.raises(SamplingError, match="valid: ddpm, ddim, dpmpp"):
-            make_plan(model, sampler, 2, base="heun")
-    # a short linear-beta model tops out below the default start: its default starts at the top
-    short = VPNoiseModel(VPConfig(beta_schedule="linear"))
+            make_plan(model, sampler=sampler, num_steps=2, base="heun")
+    # a low-beta linear model tops out below the default start: its default starts at the top
+    short = VPNoiseModel(VPConfig(beta_schedule="linear", beta_end=0.002))
     assert short.sigma_max < PARTIAL_DEFAULTS["vp"][1]
-    assert make_plan(short, "ragdp-sde").start_sigma == short.sigma_max
+    assert make_plan(short, sampler="ragdp-sde").start_sigma == short.sigma_max
     with pytest.raises(SamplingError, match="not valid for a VP model"):
-        make_plan(model, "ragdp-auto")
+        make_plan(model, sampler="ragdp-auto")
 
 
 @pytest.mark.parametrize("prediction", ["epsilon", "sample"])
@@ -117,7 +117,7 @@ def test_one_gaussian_partial_start_is_the_closed_form_posterior_mean(prediction
                  model.train_sigmas.log()[min(int(t.floor()) + 1, 99)] * (t - t.floor())).exp()
             return x_vp * torch.sqrt(1 + s**2) - s * eps_net(x_vp, t)
     chunk = torch.full((1, *shape), -0.1, dtype=torch.float64)
-    plan = make_plan(model, "ragdp-sde", steps, start_sigma=1.5, base="ddim")
+    plan = make_plan(model, sampler="ragdp-sde", num_steps=steps, start_sigma=1.5, base="ddim")
     out = run_plan(plan, model, model.denoiser(net, torch.zeros(1, 1)),
                    RowNoise([3], shape, dtype=torch.float64), retrieved=chunk).x
     eps = torch.randn(shape, generator=torch.Generator().manual_seed(3), dtype=torch.float64)
@@ -136,14 +136,14 @@ def test_sde_from_sigma_max_with_a_zero_chunk_is_sampling_from_the_prior(edm, wi
     sigmas."""
     import dataclasses
     obs = np.stack(wins[:3])
-    sde_plan = edm.plan("ragdp-sde", 5, start_sigma=edm.noise_model.sigma_max)
+    sde_plan = edm.plan(sampler="ragdp-sde", num_steps=5, start_sigma=edm.noise_model.sigma_max)
     values = edm.kb.values
     try:
         edm.kb.values = np.zeros_like(values)
         sde = edm.act(obs, sde_plan, [1, 2, 3])
     finally:
         edm.kb.values = values
-    prior = dataclasses.replace(edm.plan("dpmpp", 5), sigmas=sde_plan.sigmas)
+    prior = dataclasses.replace(edm.plan(sampler="dpmpp", num_steps=5), sigmas=sde_plan.sigmas)
     plain = edm.act(obs, prior, [1, 2, 3])
     # (on a DDPM model the prior is N(0, 1 + sigma_max^2): 1 + 2e-7 times sigma_max's noise)
     np.testing.assert_allclose(sde.chunks, plain.chunks, atol=1e-5)
@@ -151,7 +151,7 @@ def test_sde_from_sigma_max_with_a_zero_chunk_is_sampling_from_the_prior(edm, wi
 
 def test_almost_no_start_noise_returns_the_start_chunk(edm, wins):
     obs = np.stack(wins[:2])
-    r = edm.act(obs, edm.plan("ragdp-sde", 1, start_sigma=_lowest(edm)), [4, 5])
+    r = edm.act(obs, edm.plan(sampler="ragdp-sde", num_steps=1, start_sigma=_lowest(edm)), [4, 5])
     retrieved = edm.kb.retrieve(edm.quat.apply(obs) if edm.quat else obs).chunks[:, 0]
     np.testing.assert_allclose(r.chunks, edm.action_norm.unnormalize(retrieved),
                                atol=_tolerance(edm))
@@ -165,7 +165,8 @@ def test_top_k_blends_the_nearest_chunks_by_distance(edm, wins):
     np.testing.assert_allclose(out, 0.5, atol=1e-9)        # the far one has ~no weight
     out = blend(chunks, d, np.array([[True, False, True]]))
     np.testing.assert_allclose(out, 0.0, atol=1e-9)        # a neighbour not found: no weight
-    r = edm.act(np.stack(wins[:2]), edm.plan("ragdp-sde", 1, start_sigma=0.5, retrieval_k=4),
+    r = edm.act(np.stack(wins[:2]),
+                edm.plan(sampler="ragdp-sde", num_steps=1, start_sigma=0.5, retrieval_k=4),
                 [0, 1])
     assert np.isfinite(r.chunks).all() and r.starts == ["retrieved"] * 2
 
@@ -175,7 +176,7 @@ def test_warm_start_shifts_the_previous_chunk_and_fills_from_retrieval(edm, wins
     g = guess(prev, retrieved, 8)
     np.testing.assert_array_equal(g[:8], prev[8:])
     np.testing.assert_array_equal(g[8:], retrieved[8:])
-    plan = edm.plan("ragdp-warm", 1, start_sigma=0.5)
+    plan = edm.plan(sampler="ragdp-warm", num_steps=1, start_sigma=0.5)
     first = edm.act(np.stack(wins[:2]), plan, [7, 8])
     assert first.starts == ["retrieved", "retrieved"]
     # row 0 continues its episode, row 1 has no previous chunk: each equals its request alone
@@ -188,14 +189,14 @@ def test_warm_start_shifts_the_previous_chunk_and_fills_from_retrieval(edm, wins
     np.testing.assert_allclose(both.chunks[1], alone1.chunks[0], atol=1e-5)
     assert not np.allclose(both.chunks[0], edm.act(nxt[:1], plan, [9]).chunks[0], atol=1e-4)
     # with almost no noise the warm start returns the shifted previous chunk
-    low = edm.plan("ragdp-warm", 1, start_sigma=_lowest(edm))
+    low = edm.plan(sampler="ragdp-warm", num_steps=1, start_sigma=_lowest(edm))
     r = edm.act(nxt[:1], low, [9], previous=[first.previous[0]])
     np.testing.assert_allclose(r.chunks[0][:8], edm.action_norm.unnormalize(
         first.previous[0].chunk[8:]), atol=_tolerance(edm))
 
 
 def test_a_jump_in_the_observation_is_a_new_episode(edm, wins):
-    plan = edm.plan("ragdp-warm", 1, start_sigma=0.5)
+    plan = edm.plan(sampler="ragdp-warm", num_steps=1, start_sigma=0.5)
     first = edm.act(np.stack(wins[:1]), plan, [1])
     far = Previous(first.previous[0].chunk, first.previous[0].key + 10 * edm.jump_limit)
     r = edm.act(np.stack(wins[1:2]), plan, [2], previous=[far])
@@ -282,7 +283,7 @@ def test_auto_gives_familiar_rows_one_step_and_the_others_more(tiny_bundle):
     obs = np.asarray(raw, np.float32)
     if edm.quat is not None:              # the keys are of canonicalised windows already
         assert np.allclose(edm.quat.apply(obs), obs, atol=1e-5)
-    plan = edm.plan("ragdp-auto", start_sigma=0.5)
+    plan = edm.plan(sampler="ragdp-auto", start_sigma=0.5)
     easy, hard = plan.tiers
     assert (easy.expected_nfe, hard.expected_nfe, plan.expected_nfe) == (1, 2, 2)
     r = kb.retrieve(obs)

@@ -35,6 +35,7 @@ normalisation statistics, weights that do not fit the network or the image encod
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import re
 from dataclasses import dataclass
@@ -45,6 +46,8 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file
 
+from proto.contract import SamplingRequest
+
 from ..bundle import ENCODER, save_bundle
 from ..config import (
     DataSpec,
@@ -53,7 +56,6 @@ from ..config import (
     ImageSpec,
     ObservationSpec,
     PolicySpec,
-    SamplerDefaults,
 )
 from ..errors import ConfigError
 from ..kb import KnowledgeBase, sha256_file
@@ -132,7 +134,7 @@ class LeRobotCheckpoint:
     unet: UNetConfig
     noise: VPConfig
     horizons: Horizons
-    defaults: SamplerDefaults
+    defaults: SamplingRequest
     files: dict[str, str]           # checkpoint file -> sha256
     rename_map: dict
     image_keys: list[str]           # camera features (read with allow_images only)
@@ -446,7 +448,7 @@ def read_checkpoint(path: str | Path, data_stats: dict | None = None,
              if f.is_file() and f.suffix in (".json", ".safetensors")}
     cfg["normalization_source"] = norm_source
     return LeRobotCheckpoint(path, cfg, keys, dims, action_dim, norms, state, unet, noise,
-                             horizons, SamplerDefaults(sampler=sampler, num_steps=steps),
+                             horizons, SamplingRequest(sampler=sampler, num_steps=steps),
                              files, rename, images, raw, weights, encoder)
 
 
@@ -475,12 +477,12 @@ def action_normalizer(ckpt: LeRobotCheckpoint) -> Normalizer:
 LEAP_RATIO = 0.9
 
 
-def default_request(ckpt: LeRobotCheckpoint, has_kb: bool) -> tuple[SamplerDefaults, str]:
+def default_request(ckpt: LeRobotCheckpoint, has_kb: bool) -> tuple[SamplingRequest, str]:
     """The converted policy's default request and why. With a knowledge base: ragdp-warm at
     ragdp.sampling.PARTIAL_DEFAULTS["vp"] (read now, at conversion: the values chosen on
     development seeds for VP models) and LEAP_RATIO for the leap samplers; without one (the
     ragdp samplers need it): LeRobot's own scheduler."""
-    from ..sampling import PARTIAL_DEFAULTS, make_plan, samplers_for
+    from ..sampling import PARTIAL_DEFAULTS, check_default, samplers_for
 
     own = ckpt.defaults
     lerobot = f"{own.sampler} at {own.num_steps} steps (the checkpoint's own scheduler)"
@@ -489,14 +491,14 @@ def default_request(ckpt: LeRobotCheckpoint, has_kb: bool) -> tuple[SamplerDefau
                      "convert with --data DATASET_DIR (the policy's training dataset) for "
                      "ragdp-warm at a few network evaluations")
     if "ragdp-warm" not in samplers_for("vp") or "vp" not in PARTIAL_DEFAULTS:
-        return own.model_copy(update={"leap_ratio": LEAP_RATIO}), (
+        return dataclasses.replace(own, leap_ratio=LEAP_RATIO), (
             f"{lerobot}: this ragdp serves no ragdp-warm for VP models")
     steps, sigma = PARTIAL_DEFAULTS["vp"]
     model = VPNoiseModel(ckpt.noise)
     sigma = min(float(sigma), float(model.sigma_max))
-    defaults = SamplerDefaults(sampler="ragdp-warm", num_steps=steps, leap_ratio=LEAP_RATIO,
+    defaults = SamplingRequest(sampler="ragdp-warm", num_steps=steps, leap_ratio=LEAP_RATIO,
                                start_sigma=sigma)
-    make_plan(model, "ragdp-warm", steps, None, None, start_sigma=sigma)   # valid here
+    check_default(model, defaults)      # valid here
     return defaults, (
         f"ragdp-warm, {steps} network evaluations from sigma {sigma:g} "
         "(ragdp.sampling.PARTIAL_DEFAULTS['vp'] at conversion); ragdp-vp and ragdp-ve at leap "
