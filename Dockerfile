@@ -60,7 +60,7 @@ RUN pip install --find-links /tmp/wheels $(python3 docker/requirements.py serve)
  && find /opt/venv -name __pycache__ -prune -exec rm -rf {} +
 COPY ragdp/ /src/ragdp/
 COPY service/ /src/service/
-COPY proto/ /src/proto/
+COPY ragdp_wire/ /src/ragdp_wire/
 RUN cp pyproject.toml README.md /src/ \
  && pip install --no-deps /src \
  && python -c "import service.__main__, ragdp.runtime.ov, ragdp.runtime.ort" \
@@ -112,7 +112,7 @@ RUN pip install $(python3 docker/requirements.py client --without robosuite) \
 COPY ragdp/ ragdp/
 COPY envs/ envs/
 COPY client/ client/
-COPY proto/ proto/
+COPY ragdp_wire/ ragdp_wire/
 COPY ragdp_client/ ragdp_client/
 RUN pip install --no-deps . \
  && python -c "import client.rollout, envs.tasks; envs.tasks.make_env('square_ph')"

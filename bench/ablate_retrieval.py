@@ -25,8 +25,8 @@ from pathlib import Path
 
 from envs.base import EVAL_SEED_START
 from envs.evaluate import InProcessPolicy, describe, evaluate
-from envs.runner import WorkerSetupError
-from proto.contract import add_sampling_arguments, sampling_from_args
+from envs.worker import WorkerSetupError
+from ragdp_wire.contract import add_sampling_arguments, sampling_from_args
 
 
 class ZeroChunks:

@@ -12,8 +12,8 @@ from concurrent.futures import ProcessPoolExecutor
 import grpc
 import httpx
 
-from proto.ragdp.v1 import policy_pb2 as pb
-from proto.ragdp.v1 import policy_pb2_grpc as pb_grpc
+from ragdp_wire.v1 import policy_pb2 as pb
+from ragdp_wire.v1 import policy_pb2_grpc as pb_grpc
 
 
 def serving(http_url: str, grpc_target: str) -> bool:

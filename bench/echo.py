@@ -30,9 +30,9 @@ import uvloop
 from fastapi import FastAPI, Request
 from fastapi.responses import Response
 
-from proto import contract as c
-from proto.ragdp.v1 import policy_pb2_grpc as pb_grpc
-from proto.wire import from_json, to_message
+from ragdp_wire import contract as c
+from ragdp_wire.v1 import policy_pb2_grpc as pb_grpc
+from ragdp_wire.wire import from_json, to_message
 from service.connections import protocol_class
 
 

@@ -38,9 +38,9 @@ from pathlib import Path
 
 from bench.common import wait_http
 from envs.episode import wilson_interval
-from envs.runner import write_json_atomic
-from proto.contract import add_sampling_arguments, sampling_argv, sampling_from_args
+from ragdp.atomic import write_json_atomic
 from ragdp.errors import ConfigError, cli
+from ragdp_wire.contract import add_sampling_arguments, sampling_argv, sampling_from_args
 
 ROOT = Path(__file__).resolve().parents[1]
 

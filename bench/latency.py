@@ -28,10 +28,10 @@ import numpy as np
 
 from bench.common import machine, write_json
 from client.sweep import load_grid, resolve_grid
-from proto.contract import SAMPLING_FIELDS
 from ragdp.bundle import load_bundle
 from ragdp.policy import Policy
 from ragdp.threads import set_threads
+from ragdp_wire.contract import SAMPLING_FIELDS
 
 
 def observation_windows(policy: Policy, n: int) -> np.ndarray:

@@ -15,7 +15,7 @@ import json
 from pathlib import Path
 
 from bench.common import new_figure, save_success_plot, success_errorbar
-from envs.runner import write_json_atomic
+from ragdp.atomic import write_json_atomic
 
 
 def points(sweep: Path) -> tuple[list[dict], dict | None]:

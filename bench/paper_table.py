@@ -130,7 +130,7 @@ def main(argv: list[str] | None = None) -> None:
     text = "\n".join(lines)
     print(text)
     if args.out:
-        from envs.runner import write_json_atomic
+        from ragdp.atomic import write_json_atomic
         write_json_atomic(args.out, {"tasks": per_task, "mean": means, "bases": bases,
                                      "paper": PAPER})
 

@@ -35,8 +35,8 @@ import numpy as np
 
 from bench.clients import closed_loop, free_port, serving
 from bench.common import machine, write_json
-from proto import contract as c
-from proto.wire import to_json, to_message
+from ragdp_wire import contract as c
+from ragdp_wire.wire import to_json, to_message
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLERS = {"base dpmpp-40": dict(sampler="dpmpp", num_steps=40),

@@ -46,11 +46,11 @@ import numpy as np
 
 from bench.clients import closed_loop, free_port
 from bench.common import machine, write_json
-from proto import contract as c
-from proto.ragdp.v1 import policy_pb2_grpc as pb_grpc
-from proto.wire import to_json, to_message
 from ragdp.bundle import load_bundle
 from ragdp.threads import set_threads
+from ragdp_wire import contract as c
+from ragdp_wire.v1 import policy_pb2_grpc as pb_grpc
+from ragdp_wire.wire import to_json, to_message
 
 ROOT = Path(__file__).resolve().parents[1]
 

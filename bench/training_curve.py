@@ -23,7 +23,7 @@ from pathlib import Path
 
 from bench.common import new_figure, save_success_plot, success_errorbar
 from envs.base import EVAL_SEED_START
-from envs.runner import write_json_atomic
+from ragdp.atomic import write_json_atomic
 
 
 def snapshots(run: Path, every: int) -> list[tuple[int, Path]]:

@@ -18,8 +18,8 @@ from pathlib import Path
 
 from envs.base import EVAL_SEED_START
 from envs.tasks import task_names
-from proto.contract import add_sampling_arguments, sampling_from_args
 from ragdp.errors import EpisodesFailed, cli
+from ragdp_wire.contract import add_sampling_arguments, sampling_from_args
 
 from .rollout import add_server_args, server_policies
 from .sweep import demo_grid, resolve_grid, run_grid

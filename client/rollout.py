@@ -33,9 +33,13 @@ import numpy as np
 
 from envs.base import EVAL_SEED_START
 from envs.episode import Chunk, call_seed
-from envs.runner import begin_run, read_records, run_episodes, run_summary, write_json_atomic
+from envs.ray_pool import ray_executor
+from envs.runner import begin_run, read_records, run_episodes, run_summary
 from envs.tasks import get_task, task_names
-from proto.contract import (
+from ragdp.atomic import write_json_atomic
+from ragdp.errors import ConfigError, EpisodesFailed, cli
+from ragdp_client import PolicyChoiceError, RemoteError, RetryPolicy, connect, select_policy
+from ragdp_wire.contract import (
     ActRequest,
     Code,
     PolicyInfo,
@@ -43,9 +47,7 @@ from proto.contract import (
     add_sampling_arguments,
     sampling_from_args,
 )
-from proto.wire import to_json
-from ragdp.errors import ConfigError, EpisodesFailed, cli
-from ragdp_client import PolicyChoiceError, RemoteError, RetryPolicy, connect, select_policy
+from ragdp_wire.wire import to_json
 
 
 @dataclasses.dataclass(frozen=True)
@@ -302,7 +304,8 @@ def rollout(task: str, server: str, request: SamplingRequest, episodes: int, see
         records = run_episodes(task, seeds, factory, n_obs_steps=policy.n_obs_steps,
                                n_action_steps=policy.n_action_steps, workers=num_envs,
                                horizon=horizon, jsonl=jsonl, resume=resume, progress=progress,
-                               desc=f"{task} {policy.name} {request.sampler}", ray=ray)
+                               desc=f"{task} {policy.name} {request.sampler}",
+                               executor=ray_executor(ray, task, factory) if ray else None)
     except KeyboardInterrupt:
         interrupted = True
         records = read_records(jsonl) if jsonl else []

@@ -31,8 +31,8 @@ from typing import Any
 from envs.base import EVAL_SEED_START
 from envs.runner import check_same_run
 from envs.tasks import get_task, task_names
-from proto.contract import SAMPLING_FIELDS, PolicyInfo, SamplingRequest
 from ragdp.errors import ConfigError, EpisodesFailed, cli
+from ragdp_wire.contract import SAMPLING_FIELDS, PolicyInfo, SamplingRequest
 
 from .rollout import add_server_args, plan_run, rollout, server_policies
 

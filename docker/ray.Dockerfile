@@ -39,7 +39,7 @@ RUN pip install --find-links /tmp/wheels \
  && pip install --no-deps $(python3 docker/requirements.py client --only robosuite)
 COPY ragdp/ ragdp/
 COPY service/ service/
-COPY proto/ proto/
+COPY ragdp_wire/ ragdp_wire/
 COPY envs/ envs/
 COPY client/ client/
 COPY ragdp_client/ ragdp_client/

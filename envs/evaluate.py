@@ -17,19 +17,15 @@ import json
 import sys
 from pathlib import Path
 
-from proto.contract import SamplingRequest, add_sampling_arguments, sampling_from_args
+from ragdp.atomic import write_json_atomic
 from ragdp.errors import ConfigError, EpisodesFailed, cli
+from ragdp_wire.contract import SamplingRequest, add_sampling_arguments, sampling_from_args
 
 from .base import EVAL_SEED_START
 from .episode import Chunk, call_seed
-from .runner import (
-    WorkerSetupError,
-    begin_run,
-    run_episodes,
-    run_summary,
-    write_json_atomic,
-)
+from .runner import begin_run, run_episodes, run_summary
 from .tasks import get_task
+from .worker import WorkerSetupError
 
 
 class InProcessPolicy:

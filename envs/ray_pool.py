@@ -4,7 +4,7 @@ Each episode is one task (1 CPU) on the cluster; a task builds its worker proces
 environment and act-function (one simulator and one client connection per process, as a
 local worker does) from the run's picklable factory on its first episode and reuses them for
 the next episodes of the same run that Ray schedules on that process. The episode itself is
-`envs.runner._run_one`, the same function the local workers run, so a seed gives the same
+`envs.worker.run_one`, the same function the local workers run, so a seed gives the same
 episode locally and on Ray. Ray retries a task whose worker or node died (the episode starts
 again from its seed).
 
@@ -17,12 +17,13 @@ from __future__ import annotations
 import os
 import uuid
 from collections.abc import Callable
-from concurrent.futures import Executor, Future
+from concurrent.futures import Future
+from functools import partial
 from typing import Any
 
 from ragdp.errors import ConfigError
 
-from . import runner
+from . import worker
 from .episode import ActFn
 
 _RUN: dict[str, Any] = {"id": None}
@@ -31,10 +32,9 @@ _RUN: dict[str, Any] = {"id": None}
 def _episode(run_id: str, task: str, make_act: Callable[[], ActFn], seed: int,
              n_obs_steps: int, n_action_steps: int, horizon: int | None) -> dict:
     if _RUN["id"] != run_id:          # first episode of this run in this process
-        runner._WORKER.clear()
-        runner.setup_worker(task, make_act)
+        worker.setup(task, make_act)
         _RUN["id"] = run_id
-    return runner._run_one(seed, n_obs_steps, n_action_steps, horizon)
+    return worker.run_one(seed, n_obs_steps, n_action_steps, horizon)
 
 
 def connect(address: str) -> None:
@@ -57,19 +57,21 @@ def connect(address: str) -> None:
                           f"--head`, or use --ray local") from None
 
 
-class RayExecutor(Executor):
+class RayExecutor:
     """`submit(seed, n_obs_steps, n_action_steps, horizon)` -> a Future of the episode's
-    record (a dict, as a local worker returns it)."""
+    record (a dict, as a local worker returns it); an envs.worker.EpisodeExecutor with
+    `workers` episodes in flight."""
 
-    def __init__(self, address: str, task: str, make_act: Callable[[], ActFn]):
+    def __init__(self, address: str, task: str, make_act: Callable[[], ActFn], workers: int):
         import ray
         connect(address)
+        self.in_flight = workers
         self._ray = ray
         self._fn = ray.remote(num_cpus=1, max_retries=2)(_episode)
         self._args = (uuid.uuid4().hex, task, ray.put(make_act))
         self._refs: list = []
 
-    def submit(self, seed: int, *args) -> Future:    # type: ignore[override]
+    def submit(self, seed: int, *args) -> Future:
         ref = self._fn.remote(self._args[0], self._args[1], self._args[2], seed, *args)
         self._refs.append(ref)
         return ref.future()
@@ -82,5 +84,12 @@ class RayExecutor(Executor):
             except Exception:  # noqa: BLE001 - finished already
                 pass
 
-    def shutdown(self, wait: bool = True, *, cancel_futures: bool = False) -> None:
+    def shutdown(self) -> None:
         self._refs.clear()
+
+
+def ray_executor(address: str, task: str, make_act: Callable[[], ActFn]
+                 ) -> Callable[[int], RayExecutor]:
+    """What `envs.runner.run_episodes(executor=...)` takes: Ray tasks on the cluster at
+    `address` (local, auto or HOST:PORT) for this run's episodes."""
+    return partial(RayExecutor, address, task, make_act)

@@ -10,63 +10,20 @@ is recorded with `error` set, never as a success.
 
 from __future__ import annotations
 
-import functools
 import json
-import multiprocessing as mp
 import os
-import signal
-import traceback
 from collections.abc import Callable
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, Future, wait
 from pathlib import Path
-from typing import Any
 
 from tqdm import tqdm
 
-from proto.contract import SAMPLING_FIELDS
-from ragdp.digest import write_atomic
+from ragdp.atomic import write_json_atomic, write_text_atomic
 from ragdp.errors import ConfigError
+from ragdp_wire.contract import SAMPLING_FIELDS
 
-from .episode import ActFn, EpisodeRecord, run_episode, summarize
-
-_WORKER: dict[str, Any] = {}
-
-
-class WorkerSetupError(ConfigError):
-    """A worker could not build its environment or act-function (bad task, bundle or sampling
-    settings): no episode can run, so the run stops with this message."""
-
-
-def _init_worker(task: str, make_act: Callable[[], ActFn]) -> None:
-    signal.signal(signal.SIGINT, signal.SIG_IGN)   # the parent handles Ctrl-C
-    setup_worker(task, make_act)
-
-
-def setup_worker(task: str, make_act: Callable[[], ActFn]) -> None:
-    """Build this process's environment and act-function (a local worker's, or a Ray task's:
-    envs.ray_pool)."""
-    try:
-        from .tasks import make_env
-        _WORKER["env"] = make_env(task)
-        _WORKER["act"] = make_act()
-    except Exception as e:  # noqa: BLE001 - reported by the first episode (a raising
-        # initializer would only break the pool, hiding the message)
-        _WORKER["setup_error"] = f"{type(e).__name__}: {e}".strip()[:2000]
-
-
-def _run_one(seed: int, n_obs_steps: int, n_action_steps: int, horizon: int | None) -> dict:
-    if "setup_error" in _WORKER:
-        return {"setup_error": _WORKER["setup_error"]}
-    try:
-        rec = run_episode(_WORKER["env"], seed, _WORKER["act"], n_obs_steps, n_action_steps,
-                          horizon)
-    except Exception as e:  # noqa: BLE001 - recorded, not swallowed
-        rec = EpisodeRecord(seed=seed, success=False, length=0, score={}, calls=0, call_ms=[],
-                            call_info=[], wall_s=0.0,
-                            error=f"{type(e).__name__}: {e}".strip()[:2000])
-        if os.environ.get("RAGDP_DEBUG"):
-            traceback.print_exc()
-    return rec.to_json()
+from .episode import ActFn, EpisodeRecord, summarize
+from .worker import EpisodeExecutor, LocalExecutor, WorkerSetupError
 
 
 def read_records(path: Path) -> list[EpisodeRecord]:
@@ -129,11 +86,12 @@ def run_episodes(task: str, seeds: list[int], make_act: Callable[[], ActFn], *,
                  n_obs_steps: int, n_action_steps: int, workers: int = 1,
                  horizon: int | None = None, jsonl: Path | None = None, resume: bool = False,
                  progress: bool = True, desc: str = "episodes",
-                 ray: str | None = None) -> list[EpisodeRecord]:
+                 executor: Callable[[int], EpisodeExecutor] | None = None
+                 ) -> list[EpisodeRecord]:
     """Run an episode per seed; returns the records (earlier ones first when resuming).
-    `workers` episodes run at once: in local worker processes, or with `ray` (local, auto or
-    a cluster's HOST:PORT) as Ray tasks on the cluster (envs.ray_pool). KeyboardInterrupt
-    stops new episodes, keeps the finished ones, and re-raises."""
+    `workers` episodes run at once, in local worker processes (envs.worker.LocalExecutor) or
+    in what `executor(workers)` makes (envs.ray_pool.ray_executor: Ray tasks on a cluster).
+    KeyboardInterrupt stops new episodes, keeps the finished ones, and re-raises."""
     done: list[EpisodeRecord] = []
     if jsonl is not None:
         jsonl.parent.mkdir(parents=True, exist_ok=True)
@@ -146,22 +104,14 @@ def run_episodes(task: str, seeds: list[int], make_act: Callable[[], ActFn], *,
     bar = tqdm(total=len(seeds), initial=len(finished), desc=desc, disable=not progress,
                dynamic_ncols=True)
     sink = RecordSink(jsonl, done) if jsonl is not None else None
-    if ray is not None:
-        from .ray_pool import RayExecutor
-        pool: Any = RayExecutor(ray, task, make_act)
-        submit, in_flight = pool.submit, workers
-    else:
-        ctx = mp.get_context("spawn")
-        pool = ProcessPoolExecutor(max_workers=max(1, min(workers, len(todo) or 1)),
-                                   mp_context=ctx, initializer=_init_worker,
-                                   initargs=(task, make_act))
-        submit, in_flight = functools.partial(pool.submit, _run_one), 2 * workers
+    n = max(1, min(workers, len(todo) or 1))
+    pool = executor(n) if executor is not None else LocalExecutor(n, task, make_act)
     pending: set[Future] = set()
     queue = list(todo)
     try:
         while queue or pending:
-            while queue and len(pending) < in_flight:
-                pending.add(submit(queue.pop(0), n_obs_steps, n_action_steps, horizon))
+            while queue and len(pending) < pool.in_flight:
+                pending.add(pool.submit(queue.pop(0), n_obs_steps, n_action_steps, horizon))
             finished_now, pending = wait(pending, return_when=FIRST_COMPLETED)
             for fut in finished_now:
                 result = fut.result()
@@ -178,16 +128,10 @@ def run_episodes(task: str, seeds: list[int], make_act: Callable[[], ActFn], *,
     except (KeyboardInterrupt, WorkerSetupError):
         for fut in pending:
             fut.cancel()
-        # Stop the running episodes too: the workers ignore SIGINT (see _init_worker), so the
-        # interpreter's exit would otherwise wait for each of them to finish its episode,
-        # minutes on a long horizon. Their results would be dropped anyway.
-        for proc in list((getattr(pool, "_processes", None) or {}).values()):
-            proc.terminate()
-        if ray is not None:
-            pool.terminate()
+        pool.terminate()        # their results would be dropped anyway
         raise
     finally:
-        pool.shutdown(wait=False, cancel_futures=True)
+        pool.shutdown()
         bar.close()
         if sink is not None and sink.records:
             sink.sync()
@@ -248,12 +192,3 @@ def run_summary(header: dict, records: list[EpisodeRecord], n_seeds: int,
     complete = (not interrupted and len(records) == n_seeds
                 and all(r.error is None for r in records))
     return {**header, "complete": complete, **summarize(records)}
-
-
-def write_text_atomic(path: Path, text: str) -> None:
-    """`text` written atomically (ragdp.digest.write_atomic)."""
-    write_atomic(path, text.encode())
-
-
-def write_json_atomic(path: Path, payload: dict) -> None:
-    write_text_atomic(path, json.dumps(payload, indent=1))

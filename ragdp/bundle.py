@@ -30,7 +30,7 @@ import torch
 from pydantic import Field, ValidationError, model_validator
 from safetensors.torch import load_file, save_file
 
-from proto.contract import SamplingRequest, add_sampling_arguments, sampling_from_args
+from ragdp_wire.contract import SamplingRequest, add_sampling_arguments, sampling_from_args
 
 from . import __version__
 from .config import DataSpec, Frozen, Horizons, ImageSpec, ObservationSpec, PolicySpec

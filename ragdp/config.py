@@ -7,7 +7,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from proto.contract import SamplingRequest
+from ragdp_wire.contract import SamplingRequest
 
 from .noise import NoiseModel, noise_model_from_dict
 from .normalize import Normalizer

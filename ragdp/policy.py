@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from proto.contract import SamplingRequest
+from ragdp_wire.contract import SamplingRequest
 
 from .config import Horizons, ImageSpec, ObservationSpec, PolicySpec
 from .errors import ConfigError

@@ -44,7 +44,7 @@ from typing import Literal
 
 import torch
 
-from proto.contract import SAMPLING_FIELDS, SamplingRequest
+from ragdp_wire.contract import SAMPLING_FIELDS, SamplingRequest
 
 from .errors import ConfigError
 from .noise import NoiseModel

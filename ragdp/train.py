@@ -48,7 +48,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 from safetensors.torch import load_file, save_file
 from tqdm import tqdm
 
-from proto.contract import SamplingRequest
+from ragdp_wire.contract import SamplingRequest
 
 from .bundle import KB_DIR, manifest_quat, read_manifest, save_bundle, verify_files
 from .config import Horizons, PolicySpec

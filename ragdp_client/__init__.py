@@ -6,11 +6,11 @@
     with RemotePolicy("http://127.0.0.1:8000", task="square_ph") as policy:
         actions = policy.act(observation)          # (T_o, obs_dim) -> (T_a, action_dim)
 
-The messages are the contract's dataclasses (proto/contract.py); errors are `RequestRejected`
+The messages are the contract's dataclasses (ragdp_wire/contract.py); errors are `RequestRejected`
 (not worth retrying) and `ServerUnavailable` (transient failures outlasted the retry budget).
 """
 
-from proto.contract import ActRequest, ActResponse, Code, PolicyInfo
+from ragdp_wire.contract import ActRequest, ActResponse, Code, PolicyInfo
 
 from .remote import PolicyChoiceError, RemotePolicy, select_policy
 from .transport import (

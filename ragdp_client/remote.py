@@ -17,7 +17,13 @@ from typing import Any
 
 import numpy as np
 
-from proto.contract import SAMPLING_FIELDS, ActRequest, ActResponse, PolicyInfo, SamplingRequest
+from ragdp_wire.contract import (
+    SAMPLING_FIELDS,
+    ActRequest,
+    ActResponse,
+    PolicyInfo,
+    SamplingRequest,
+)
 
 from .transport import RetryPolicy, Tls, Transport, connect
 

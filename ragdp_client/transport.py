@@ -6,7 +6,7 @@ RAGDP_CA_FILE, else the system's trusted CAs), and `client_cert` / `client_key` 
 RAGDP_CLIENT_CERT / RAGDP_CLIENT_KEY) are presented when the server asks for one (mutual TLS). A
 certificate that does not verify is refused at once (`RequestRejected`), never retried.
 
-Every call has a timeout. Failures are sorted by the server's error code (proto/contract.py
+Every call has a timeout. Failures are sorted by the server's error code (ragdp_wire/contract.py
 `Code`): a retryable one (queue full, not ready, shutting down, deadline passed in the queue)
 and a connection failure or timeout are retried with jittered exponential back-off until the
 retry budget, counted in seconds, is spent (long enough to outlast a server restart); any other
@@ -25,7 +25,7 @@ from dataclasses import dataclass
 from typing import TypeVar
 from urllib.parse import urlparse
 
-from proto.contract import (
+from ragdp_wire.contract import (
     ERROR_CODE_KEY,
     REQUEST_ID_KEY,
     ActRequest,
@@ -34,7 +34,7 @@ from proto.contract import (
     PolicyInfo,
     PolicyList,
 )
-from proto.wire import from_json, from_message, to_json, to_message
+from ragdp_wire.wire import from_json, from_message, to_json, to_message
 
 T = TypeVar("T")
 
@@ -191,7 +191,7 @@ class GrpcTransport:
         """`tls`: a TLS channel (grpcs://) trusting and presenting what it says; None: plain."""
         import grpc
 
-        from proto.ragdp.v1 import policy_pb2, policy_pb2_grpc
+        from ragdp_wire.v1 import policy_pb2, policy_pb2_grpc
         self._grpc, self._pb = grpc, policy_pb2
         self.channel = grpc.insecure_channel(target) if tls is None else \
             grpc.secure_channel(target, tls.grpc_credentials())

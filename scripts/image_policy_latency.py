@@ -31,9 +31,9 @@ from safetensors.torch import load_file
 ROOT = Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
 
-from proto import contract as c  # noqa: E402
 from ragdp.bundle import load_bundle  # noqa: E402
 from ragdp_client import GrpcTransport, HttpTransport  # noqa: E402
+from ragdp_wire import contract as c  # noqa: E402
 
 CONFIGS = [("ddpm", 100, None), ("ddpm", 10, None), ("ddim", 10, None), ("dpmpp", 10, None),
            ("dpmpp", 5, None), ("ragdp-vp", 100, 0.9), ("ragdp-vp", 100, 0.95)]

@@ -288,8 +288,9 @@ def rollout(args) -> dict:
     from lerobot.processor.pipeline import PolicyProcessorPipeline
 
     from envs.episode import EpisodeRecord, call_seed
-    from envs.runner import begin_run, read_records, run_summary, write_json_atomic
+    from envs.runner import begin_run, read_records, run_summary
     from envs.tasks import get_task, make_env
+    from ragdp.atomic import write_json_atomic
 
     torch.set_num_threads(args.threads)
     ckpt = Path(args.checkpoint)

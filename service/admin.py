@@ -22,11 +22,11 @@ import sys
 import time
 from pathlib import Path
 
-from proto.contract import KnowledgeBaseUpdate
 from ragdp.bundle import policy_fingerprint, read_manifest
 from ragdp.digest import KB_DIR
 from ragdp.kb.grow import kb_files
 from ragdp.kb.store import KnowledgeBase
+from ragdp_wire.contract import KnowledgeBaseUpdate
 
 from .errors import Code, ServiceError
 from .registry import Entry, Registry

@@ -9,7 +9,7 @@ from pathlib import Path
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from proto.contract import MAX_IMAGE_BYTES, MAX_IMAGE_PIXELS
+from ragdp_wire.contract import MAX_IMAGE_BYTES, MAX_IMAGE_PIXELS
 
 ROOT = Path(__file__).resolve().parents[1]
 # The shipped default bundle, served when no bundle is named.

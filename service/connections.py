@@ -38,7 +38,7 @@ import orjson
 from uvicorn.protocols.http.flow_control import HIGH_WATER_LIMIT
 from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
 
-from proto.contract import Code
+from ragdp_wire.contract import Code
 
 # an answer written by the protocol itself (no request cycle): status line, headers, JSON
 _REASONS = {400: "Bad Request", 408: "Request Timeout", 413: "Content Too Large",

@@ -1,9 +1,9 @@
-"""The server's one error type. Its `Code` (proto/contract.py) carries the HTTP status, the
+"""The server's one error type. Its `Code` (ragdp_wire/contract.py) carries the HTTP status, the
 gRPC status and whether a client may retry, so both transports answer a failure the same way."""
 
 from __future__ import annotations
 
-from proto.contract import Code
+from ragdp_wire.contract import Code
 
 __all__ = ["Code", "ServiceError", "bounded", "invalid"]
 

@@ -12,7 +12,7 @@ import grpc
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
-from proto.contract import (
+from ragdp_wire.contract import (
     ERROR_CODE_KEY,
     REQUEST_ID_KEY,
     SAMPLING_FIELDS,
@@ -20,9 +20,9 @@ from proto.contract import (
     ActRequest,
     PolicyList,
 )
-from proto.ragdp.v1 import policy_pb2 as pb
-from proto.ragdp.v1 import policy_pb2_grpc as pb_grpc
-from proto.wire import WireError, from_message, to_message
+from ragdp_wire.v1 import policy_pb2 as pb
+from ragdp_wire.v1 import policy_pb2_grpc as pb_grpc
+from ragdp_wire.wire import WireError, from_message, to_message
 
 from .errors import Code, ServiceError, bounded
 from .service import PolicyService, new_request_id

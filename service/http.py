@@ -1,6 +1,6 @@
 """The HTTP transport (FastAPI): /act, /v1/policies, /healthz, /readyz, /metrics.
 
-Bodies follow the contract (proto/contract.py) through strict models built from it
+Bodies follow the contract (ragdp_wire/contract.py) through strict models built from it
 (service/schemas.py). /act parses its body with pydantic-core's JSON parser and answers with
 orjson, skipping FastAPI's generic body handling; every error, including the ones raised
 before routing (size, key, timeouts, unknown paths) or by a bug, is `{"detail", "code",
@@ -23,8 +23,8 @@ from pydantic import ValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from proto import contract as c
 from ragdp import __version__
+from ragdp_wire import contract as c
 
 from .admin import busy
 from .connections import jittered

@@ -17,8 +17,8 @@ from typing import Any
 
 import numpy as np
 
-from proto.contract import MAX_IMAGE_BYTES, MAX_IMAGE_PIXELS
 from ragdp.policy import Policy
+from ragdp_wire.contract import MAX_IMAGE_BYTES, MAX_IMAGE_PIXELS
 
 from .errors import invalid
 

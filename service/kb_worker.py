@@ -24,7 +24,6 @@ from pathlib import Path
 import numpy as np
 from pydantic import ValidationError
 
-from proto.contract import Code
 from ragdp.bundle import BundleError, Manifest, read_manifest
 from ragdp.dataset import DemoSet
 from ragdp.digest import KB_DIR
@@ -32,6 +31,7 @@ from ragdp.errors import ConfigError
 from ragdp.kb.grow import DemoNameTaken, check_demos, grow_bundle, kb_files
 from ragdp.kb.store import KnowledgeBase
 from ragdp.threads import set_threads
+from ragdp_wire.contract import Code
 
 from .errors import ServiceError, bounded, invalid
 from .schemas import AddDemonstrationsModel, validation_error

@@ -10,11 +10,11 @@ from pathlib import Path
 
 import numpy as np
 
-from proto.contract import PolicyInfo, SamplerDefaults
 from ragdp.bundle import BundleError, load_bundle, read_manifest
 from ragdp.digest import MANIFEST
 from ragdp.policy import Policy
 from ragdp.sampling import SamplingError
+from ragdp_wire.contract import PolicyInfo, SamplerDefaults
 
 from .config import DEFAULT_BUNDLE, BundleRef
 

@@ -13,10 +13,10 @@ from typing import Any
 
 import numpy as np
 
-from proto.contract import SEED_LIMIT, ActRequest
 from ragdp.policy import ObservationError, Policy
 from ragdp.sampling import SamplingError, SamplingPlan
 from ragdp.warm import Previous
+from ragdp_wire.contract import SEED_LIMIT, ActRequest
 
 from .errors import invalid
 from .images import ImageLimits, image_windows

@@ -1,5 +1,5 @@
 """The HTTP bodies as pydantic models, built from the contract's dataclasses
-(proto/contract.py): same fields, same docs, strict types (no `true` or `"7"` for a number),
+(ragdp_wire/contract.py): same fields, same docs, strict types (no `true` or `"7"` for a number),
 unknown fields refused, and the contract's bounds in the OpenAPI schema."""
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ from typing import Any, Union
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model
 
-from proto import contract as c
+from ragdp_wire import contract as c
 
 from .errors import Code
 

@@ -17,9 +17,9 @@ from collections.abc import Callable
 from concurrent.futures import Future
 from pathlib import Path
 
-from proto.contract import ActRequest, ActResponse, PolicyInfo, Retrieval, Timing
 from ragdp.sampling import SAMPLER_NAMES
 from ragdp.threads import set_threads
+from ragdp_wire.contract import ActRequest, ActResponse, PolicyInfo, Retrieval, Timing
 
 from .admin import KnowledgeBaseAdmin
 from .config import Settings

@@ -1,4 +1,4 @@
-"""The one contract (proto/contract.py) against everything derived from it: the .proto's
+"""The one contract (ragdp_wire/contract.py) against everything derived from it: the .proto's
 messages field by field, the HTTP models, the generated docs, and both wire encodings."""
 
 from __future__ import annotations
@@ -13,9 +13,9 @@ import pytest
 from google.protobuf.descriptor import FieldDescriptor as FD
 from pydantic import ValidationError
 
-from proto import contract as c
-from proto.ragdp.v1 import policy_pb2 as pb
-from proto.wire import (
+from ragdp_wire import contract as c
+from ragdp_wire.v1 import policy_pb2 as pb
+from ragdp_wire.wire import (
     WireError,
     field_kinds,
     from_json,
@@ -112,7 +112,7 @@ def test_http_request_types_are_strict():
 
 
 def test_docs_are_generated_from_the_contract():
-    r = subprocess.run([sys.executable, "-m", "proto.docs", "--check"], cwd=ROOT,
+    r = subprocess.run([sys.executable, "-m", "ragdp_wire.docs", "--check"], cwd=ROOT,
                        capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
 

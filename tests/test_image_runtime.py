@@ -16,13 +16,13 @@ import torch
 from test_convert_lerobot import DATASET, IMAGE_POLICIES, image_checkpoint
 from test_service_support import running
 
-from proto import contract as c
 from ragdp.bundle import load_bundle
 from ragdp.convert import convert
 from ragdp.runtime.encoder import TorchEncoder, make_encoder_engine
 from ragdp.vision import FrameFeatures, ImagePrevious
 from ragdp.warm import Previous
 from ragdp_client import HttpTransport
+from ragdp_wire import contract as c
 
 
 @pytest.fixture(scope="module")

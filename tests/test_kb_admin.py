@@ -209,8 +209,8 @@ def test_the_kb_cli_adds_a_file_to_a_running_server(bundle, square_demos):
 
 def test_a_rollout_grows_the_knowledge_base_with_its_successful_episodes(tmp_path, monkeypatch):
     from client.rollout import rollout
-    from proto.contract import SamplingRequest as Request
     from ragdp.errors import ConfigError
+    from ragdp_wire.contract import SamplingRequest as Request
     shipped = tmp_path / "square_ph"
     shutil.copytree(ROOT / "models" / "square_ph", shipped)
     with running(shipped, admin_key=ADMIN) as srv, \

@@ -28,8 +28,10 @@ def server():
 
 
 def run(module: str, *args) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", module, "--no-progress", *map(str, args)],
-                          cwd=ROOT, capture_output=True, text=True, timeout=600, check=True)
+    r = subprocess.run([sys.executable, "-m", module, "--no-progress", *map(str, args)],
+                       cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    return r
 
 
 def episodes(out: Path) -> dict[int, dict]:

@@ -25,9 +25,9 @@ from test_client import ServerProcess
 from test_service_support import free_port, stub
 
 from bench.clients import serving
-from proto import contract as c
-from proto.ragdp.v1 import policy_pb2 as pb
 from ragdp_client import GrpcTransport, HttpTransport, RetryPolicy
+from ragdp_wire import contract as c
+from ragdp_wire.v1 import policy_pb2 as pb
 
 ROOT = Path(__file__).resolve().parents[1]
 BUNDLE = ROOT / "models" / "square_ph"

@@ -6,8 +6,8 @@ from __future__ import annotations
 import numpy as np
 from test_service_support import flat, running, windows
 
-from proto import contract as c
 from ragdp_client import HttpTransport
+from ragdp_wire import contract as c
 
 
 def test_auto_backend_serves_the_eager_answers(tiny_bundle, square_demos, tmp_path):

@@ -103,12 +103,12 @@ def test_generated_grpc_code_is_reproducible(tmp_path):
 
     import grpc_tools
 
-    from proto.generate import generate
-    from proto.ragdp.v1 import policy_pb2_grpc
+    from ragdp_wire.generate import generate
+    from ragdp_wire.v1 import policy_pb2_grpc
     if version("grpcio-tools") != policy_pb2_grpc.GRPC_GENERATED_VERSION:
         pytest.skip(f"checked-in code is from grpcio-tools {policy_pb2_grpc.GRPC_GENERATED_VERSION}"
                     f", installed {version('grpcio-tools')}")
     assert grpc_tools
     for rel in generate(tmp_path):
         assert (tmp_path / rel).read_bytes() == (ROOT / rel).read_bytes(), \
-            f"{rel} is stale: run python -m proto.generate"
+            f"{rel} is stale: run python -m ragdp_wire.generate"

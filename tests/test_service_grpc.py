@@ -10,8 +10,8 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 from test_service_support import KEYS, flat, running, stub, windows
 
-from proto.ragdp.v1 import policy_pb2 as pb
-from proto.wire import array_to_tensor, tensor_to_array
+from ragdp_wire.v1 import policy_pb2 as pb
+from ragdp_wire.wire import array_to_tensor, tensor_to_array
 
 EDM, DDPM = "square_ph-edm", "square_ph-ddpm"
 

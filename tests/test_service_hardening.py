@@ -22,10 +22,10 @@ import pytest
 import torch
 from test_service_support import flat, free_port, running, windows
 
-from proto import contract as c
-from proto.ragdp.v1 import policy_pb2 as pb
-from proto.wire import array_to_tensor
 from ragdp_client import GrpcTransport, RequestRejected, RetryPolicy
+from ragdp_wire import contract as c
+from ragdp_wire.v1 import policy_pb2 as pb
+from ragdp_wire.wire import array_to_tensor
 from service.config import BundleRef
 from service.registry import load_entries
 from service.server import BackgroundServer
@@ -135,7 +135,7 @@ def test_an_unexpected_exception_is_internal_json_logged_and_counted(tiny_bundle
                                       "server log", "code": "internal", "request_id": "probe-42"}
         ch = grpc.insecure_channel(srv.grpc_target)
         with pytest.raises(grpc.RpcError) as e:
-            from proto.ragdp.v1 import policy_pb2_grpc
+            from ragdp_wire.v1 import policy_pb2_grpc
             policy_pb2_grpc.PolicyServiceStub(ch).Act(
                 pb.ActRequest(policy=EDM, flat=array_to_tensor(window)), timeout=10)
         ch.close()
@@ -164,7 +164,7 @@ def test_grpc_impossible_tensors_are_invalid_argument_and_not_retried(server, wi
                     status="invalid_argument")
     for shape, data in (([1] * 40, [0.0]), ([2**40, 2**40], [0.0]), ([2**62, 2**62, 0], [])):
         ch = grpc.insecure_channel(server.grpc_target)
-        from proto.ragdp.v1 import policy_pb2_grpc
+        from ragdp_wire.v1 import policy_pb2_grpc
         stub = policy_pb2_grpc.PolicyServiceStub(ch)
         with pytest.raises(grpc.RpcError) as e:
             stub.Act(pb.ActRequest(policy=EDM, flat=pb.Tensor(shape=shape, data=data)),
@@ -184,7 +184,7 @@ def test_grpc_impossible_tensors_are_invalid_argument_and_not_retried(server, wi
 
 
 def test_impossible_tensors_log_no_traceback(server, caplog):
-    from proto.ragdp.v1 import policy_pb2_grpc
+    from ragdp_wire.v1 import policy_pb2_grpc
     ch = grpc.insecure_channel(server.grpc_target)
     stub = policy_pb2_grpc.PolicyServiceStub(ch)
     with caplog.at_level("INFO"):
@@ -207,7 +207,7 @@ def test_error_details_echo_client_text_bounded(server, window):
     r = httpx.post(f"{server.http_url}/act", timeout=60,
                    json={"policy": EDM, "observation": {huge: [[0.0]] * 2}})
     assert r.status_code == 422 and len(r.json()["detail"]) < 2100
-    from proto.ragdp.v1 import policy_pb2_grpc
+    from ragdp_wire.v1 import policy_pb2_grpc
     ch = grpc.insecure_channel(server.grpc_target)
     with pytest.raises(grpc.RpcError) as e:
         policy_pb2_grpc.PolicyServiceStub(ch).Act(

@@ -19,11 +19,11 @@ from PIL import Image
 from test_convert_lerobot import DATASET, FIXTURES, image_checkpoint
 from test_service_support import comparable, running, stub
 
-from proto import contract as c
-from proto.ragdp.v1 import policy_pb2 as pb
-from proto.wire import array_to_tensor
 from ragdp.convert import convert
 from ragdp_client import GrpcTransport, HttpTransport, RemotePolicy
+from ragdp_wire import contract as c
+from ragdp_wire.v1 import policy_pb2 as pb
+from ragdp_wire.wire import array_to_tensor
 from service.config import Settings
 from service.images import ImageLimits
 from service.requests import prepare

@@ -16,8 +16,8 @@ import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from test_service_support import flat, running, stub, windows
 
-from proto.ragdp.v1 import policy_pb2 as pb
-from proto.wire import array_to_tensor, tensor_to_array
+from ragdp_wire.v1 import policy_pb2 as pb
+from ragdp_wire.wire import array_to_tensor, tensor_to_array
 from service.config import BundleRef
 from service.registry import load_entries
 

@@ -21,8 +21,8 @@ import numpy as np
 import pytest
 from test_service_support import KEYS, free_port
 
-from proto.ragdp.v1 import policy_pb2 as pb
-from proto.ragdp.v1 import policy_pb2_grpc as pb_grpc
+from ragdp_wire.v1 import policy_pb2 as pb
+from ragdp_wire.v1 import policy_pb2_grpc as pb_grpc
 
 ROOT = Path(__file__).resolve().parents[1]
 ADMIN = "admin-secret"

@@ -13,7 +13,7 @@ import grpc
 import h5py
 import numpy as np
 
-from proto import contract as c
+from ragdp_wire import contract as c
 from service.config import BundleRef, Settings
 from service.registry import Loader
 from service.server import BackgroundServer
@@ -71,6 +71,6 @@ def running(bundle: Path, loader: Loader | None = None, ready: bool = True,
 
 
 def stub(target: str):
-    from proto.ragdp.v1 import policy_pb2_grpc
+    from ragdp_wire.v1 import policy_pb2_grpc
     channel = grpc.insecure_channel(target)
     return channel, policy_pb2_grpc.PolicyServiceStub(channel)

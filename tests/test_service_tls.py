@@ -21,8 +21,8 @@ from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import NameOID
 from test_service_support import flat, running, windows
 
-from proto import contract as c
 from ragdp_client import RemoteError, RequestRejected, RetryPolicy, Tls, connect
+from ragdp_wire import contract as c
 
 EDM = "square_ph-edm"
 QUICK = RetryPolicy(budget_s=2.0)

@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 from test_service_support import comparable, running
 
-from proto import contract as c
 from ragdp.bundle import read_manifest
 from ragdp.normalize import Normalizer
 from ragdp_client import GrpcTransport, HttpTransport
+from ragdp_wire import contract as c
 
 ROOT = Path(__file__).resolve().parents[1]
 BUNDLES = [ROOT / "models" / "square_ph", ROOT / "models" / "pusht"]

@@ -11,12 +11,12 @@ import numpy as np
 import pytest
 from test_service_support import flat, running, windows
 
-from proto import contract as c
 from ragdp.bundle import load_bundle
 from ragdp.noise import VENoiseModel, VPConfig, VPNoiseModel
 from ragdp.sampling import PARTIAL_DEFAULTS, RowNoise, SamplingError, make_plan, run_plan
 from ragdp.warm import Previous, guess
 from ragdp_client import GrpcTransport, HttpTransport
+from ragdp_wire import contract as c
 from service.sessions import SessionStore
 
 EDM = "square_ph-edm"
@@ -246,8 +246,8 @@ def test_sessions_over_http_stay_with_their_client(tiny_bundle, wins):
 
 
 def test_a_grpc_stream_is_a_session_and_act_takes_one(tiny_bundle, wins):
-    from proto.ragdp.v1 import policy_pb2_grpc
-    from proto.wire import to_message
+    from ragdp_wire.v1 import policy_pb2_grpc
+    from ragdp_wire.wire import to_message
     with running(tiny_bundle) as srv:
         import grpc
         ch = grpc.insecure_channel(srv.grpc_target)

@@ -46,7 +46,7 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file
 
-from proto.contract import SamplingRequest
+from ragdp_wire.contract import SamplingRequest
 
 from ..bundle import ENCODER, save_bundle
 from ..config import (

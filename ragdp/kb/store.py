@@ -24,7 +24,8 @@ import faiss
 import numpy as np
 from safetensors.numpy import save_file
 
-from ..digest import sha256_file, write_atomic
+from ..atomic import write_atomic
+from ..digest import sha256_file
 from ..normalize import Normalizer
 
 FORMAT = "ragdp.kb/1"

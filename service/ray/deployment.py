@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from ray import serve
 from starlette.types import Receive, Scope, Send
 
-from proto.contract import REQUEST_ID_KEY, ActRequest, ActResponse, Code, PolicyInfo
+from ragdp_wire.contract import REQUEST_ID_KEY, ActRequest, ActResponse, Code, PolicyInfo
 
 from ..config import Settings
 from ..errors import ServiceError

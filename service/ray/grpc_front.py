@@ -23,7 +23,7 @@ from ray import serve
 from ray.exceptions import ActorUnavailableError, RayActorError, RayTaskError
 from ray.serve.exceptions import BackPressureError, DeploymentUnavailableError
 
-from proto.contract import ActRequest, ActResponse, Code, PolicyInfo
+from ragdp_wire.contract import ActRequest, ActResponse, Code, PolicyInfo
 
 from ..config import Settings
 from ..errors import ServiceError

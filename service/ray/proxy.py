@@ -25,7 +25,7 @@ import secrets
 from starlette.middleware import Middleware
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from proto.contract import REQUEST_ID_KEY, Code
+from ragdp_wire.contract import REQUEST_ID_KEY, Code
 
 log = logging.getLogger("service.ray.proxy")
 

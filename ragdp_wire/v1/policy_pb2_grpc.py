@@ -3,7 +3,7 @@
 import grpc
 import warnings
 
-from proto.ragdp.v1 import policy_pb2 as proto_dot_ragdp_dot_v1_dot_policy__pb2
+from ragdp_wire.v1 import policy_pb2 as ragdp_dot_v1_dot_policy__pb2
 
 GRPC_GENERATED_VERSION = '1.86.0'
 GRPC_VERSION = grpc.__version__
@@ -18,7 +18,7 @@ except ImportError:
 if _version_not_supported:
     raise RuntimeError(
         f'The grpc package installed is at version {GRPC_VERSION},'
-        + ' but the generated code in proto/ragdp/v1/policy_pb2_grpc.py depends on'
+        + ' but the generated code in ragdp/v1/policy_pb2_grpc.py depends on'
         + f' grpcio>={GRPC_GENERATED_VERSION}.'
         + f' Please upgrade your grpc module to grpcio>={GRPC_GENERATED_VERSION}'
         + f' or downgrade your generated code using grpcio-tools<={GRPC_VERSION}.'
@@ -36,18 +36,18 @@ class PolicyServiceStub:
         """
         self.Act = channel.unary_unary(
                 '/ragdp.v1.PolicyService/Act',
-                request_serializer=proto_dot_ragdp_dot_v1_dot_policy__pb2.ActRequest.SerializeToString,
-                response_deserializer=proto_dot_ragdp_dot_v1_dot_policy__pb2.ActResponse.FromString,
+                request_serializer=ragdp_dot_v1_dot_policy__pb2.ActRequest.SerializeToString,
+                response_deserializer=ragdp_dot_v1_dot_policy__pb2.ActResponse.FromString,
                 _registered_method=True)
         self.StreamAct = channel.stream_stream(
                 '/ragdp.v1.PolicyService/StreamAct',
-                request_serializer=proto_dot_ragdp_dot_v1_dot_policy__pb2.ActRequest.SerializeToString,
-                response_deserializer=proto_dot_ragdp_dot_v1_dot_policy__pb2.ActResponse.FromString,
+                request_serializer=ragdp_dot_v1_dot_policy__pb2.ActRequest.SerializeToString,
+                response_deserializer=ragdp_dot_v1_dot_policy__pb2.ActResponse.FromString,
                 _registered_method=True)
         self.ListPolicies = channel.unary_unary(
                 '/ragdp.v1.PolicyService/ListPolicies',
-                request_serializer=proto_dot_ragdp_dot_v1_dot_policy__pb2.ListPoliciesRequest.SerializeToString,
-                response_deserializer=proto_dot_ragdp_dot_v1_dot_policy__pb2.ListPoliciesResponse.FromString,
+                request_serializer=ragdp_dot_v1_dot_policy__pb2.ListPoliciesRequest.SerializeToString,
+                response_deserializer=ragdp_dot_v1_dot_policy__pb2.ListPoliciesResponse.FromString,
                 _registered_method=True)
 
 
@@ -84,18 +84,18 @@ def add_PolicyServiceServicer_to_server(servicer, server):
     rpc_method_handlers = {
             'Act': grpc.unary_unary_rpc_method_handler(
                     servicer.Act,
-                    request_deserializer=proto_dot_ragdp_dot_v1_dot_policy__pb2.ActRequest.FromString,
-                    response_serializer=proto_dot_ragdp_dot_v1_dot_policy__pb2.ActResponse.SerializeToString,
+                    request_deserializer=ragdp_dot_v1_dot_policy__pb2.ActRequest.FromString,
+                    response_serializer=ragdp_dot_v1_dot_policy__pb2.ActResponse.SerializeToString,
             ),
             'StreamAct': grpc.stream_stream_rpc_method_handler(
                     servicer.StreamAct,
-                    request_deserializer=proto_dot_ragdp_dot_v1_dot_policy__pb2.ActRequest.FromString,
-                    response_serializer=proto_dot_ragdp_dot_v1_dot_policy__pb2.ActResponse.SerializeToString,
+                    request_deserializer=ragdp_dot_v1_dot_policy__pb2.ActRequest.FromString,
+                    response_serializer=ragdp_dot_v1_dot_policy__pb2.ActResponse.SerializeToString,
             ),
             'ListPolicies': grpc.unary_unary_rpc_method_handler(
                     servicer.ListPolicies,
-                    request_deserializer=proto_dot_ragdp_dot_v1_dot_policy__pb2.ListPoliciesRequest.FromString,
-                    response_serializer=proto_dot_ragdp_dot_v1_dot_policy__pb2.ListPoliciesResponse.SerializeToString,
+                    request_deserializer=ragdp_dot_v1_dot_policy__pb2.ListPoliciesRequest.FromString,
+                    response_serializer=ragdp_dot_v1_dot_policy__pb2.ListPoliciesResponse.SerializeToString,
             ),
     }
     generic_handler = grpc.method_handlers_generic_handler(
@@ -123,8 +123,8 @@ class PolicyService:
             request,
             target,
             '/ragdp.v1.PolicyService/Act',
-            proto_dot_ragdp_dot_v1_dot_policy__pb2.ActRequest.SerializeToString,
-            proto_dot_ragdp_dot_v1_dot_policy__pb2.ActResponse.FromString,
+            ragdp_dot_v1_dot_policy__pb2.ActRequest.SerializeToString,
+            ragdp_dot_v1_dot_policy__pb2.ActResponse.FromString,
             options,
             channel_credentials,
             insecure,
@@ -150,8 +150,8 @@ class PolicyService:
             request_iterator,
             target,
             '/ragdp.v1.PolicyService/StreamAct',
-            proto_dot_ragdp_dot_v1_dot_policy__pb2.ActRequest.SerializeToString,
-            proto_dot_ragdp_dot_v1_dot_policy__pb2.ActResponse.FromString,
+            ragdp_dot_v1_dot_policy__pb2.ActRequest.SerializeToString,
+            ragdp_dot_v1_dot_policy__pb2.ActResponse.FromString,
             options,
             channel_credentials,
             insecure,
@@ -177,8 +177,8 @@ class PolicyService:
             request,
             target,
             '/ragdp.v1.PolicyService/ListPolicies',
-            proto_dot_ragdp_dot_v1_dot_policy__pb2.ListPoliciesRequest.SerializeToString,
-            proto_dot_ragdp_dot_v1_dot_policy__pb2.ListPoliciesResponse.FromString,
+            ragdp_dot_v1_dot_policy__pb2.ListPoliciesRequest.SerializeToString,
+            ragdp_dot_v1_dot_policy__pb2.ListPoliciesResponse.FromString,
             options,
             channel_credentials,
             insecure,

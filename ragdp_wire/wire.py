@@ -1,4 +1,4 @@
-"""Contract objects (proto/contract.py) to and from their two wire forms, by field name:
+"""Contract objects (ragdp_wire/contract.py) to and from their two wire forms, by field name:
 
 - `to_message(obj, cls)` / `from_message(msg, cls)`: gRPC (protobuf messages of
   ragdp/v1/policy.proto); a `Matrix` is a `Tensor`, an `Observation` the oneof `flat`/`keyed`,
@@ -82,7 +82,7 @@ def grpc_fields(cls: type) -> list[str]:
 
 # -- protobuf ---------------------------------------------------------------------------------
 def _pb():
-    from .ragdp.v1 import policy_pb2
+    from .v1 import policy_pb2
     return policy_pb2
 
 

@@ -2,7 +2,7 @@
 
 Every message that crosses the wire is a dataclass here: the server's HTTP models (and so the
 OpenAPI schema), its gRPC encoding, both clients' decoding and docs/api.md are derived from
-these definitions (`service.schemas`, `proto.wire`, `python -m proto.docs`), and
+these definitions (`service.schemas`, `ragdp_wire.wire`, `python -m ragdp_wire.docs`), and
 tests/test_contract.py proves field by field that `ragdp/v1/policy.proto` says the same.
 
 This module imports only the standard library, so the robot-side client (`ragdp_client`)

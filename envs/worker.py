@@ -1,0 +1,98 @@
+"""The episode worker: what every process that runs episodes holds (its environment and its
+act-function, built once), and the executors that run episodes in such processes.
+
+`LocalExecutor` runs them in local worker processes; `envs.ray_pool.RayExecutor` as Ray tasks
+on a cluster. Both run `run_one`, so a seed gives the same episode either way, and both offer
+`submit(seed, n_obs_steps, n_action_steps, horizon) -> Future[dict]`, `terminate()` and
+`shutdown()` (`EpisodeExecutor`): `envs.runner.run_episodes` takes one."""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import signal
+import traceback
+from collections.abc import Callable
+from concurrent.futures import Future, ProcessPoolExecutor
+from typing import Any, Protocol
+
+from ragdp.errors import ConfigError
+
+from .episode import ActFn, EpisodeRecord, run_episode
+
+_STATE: dict[str, Any] = {}
+
+
+class WorkerSetupError(ConfigError):
+    """A worker could not build its environment or act-function (bad task, bundle or sampling
+    settings): no episode can run, so the run stops with this message."""
+
+
+class EpisodeExecutor(Protocol):
+    in_flight: int          # how many episodes to keep submitted at once
+
+    def submit(self, seed: int, n_obs_steps: int, n_action_steps: int,
+               horizon: int | None) -> Future: ...
+
+    def terminate(self) -> None:
+        """Stop the episodes still running or waiting (Ctrl-C, a setup error)."""
+
+    def shutdown(self) -> None: ...
+
+
+def setup(task: str, make_act: Callable[[], ActFn]) -> None:
+    """Build this process's environment and act-function; a failure is kept and reported by
+    the first episode (a raising initializer would only break the pool, hiding the message)."""
+    _STATE.clear()
+    try:
+        from .tasks import make_env
+        _STATE["env"] = make_env(task)
+        _STATE["act"] = make_act()
+    except Exception as e:  # noqa: BLE001 - reported by run_one
+        _STATE["setup_error"] = f"{type(e).__name__}: {e}".strip()[:2000]
+
+
+def run_one(seed: int, n_obs_steps: int, n_action_steps: int, horizon: int | None) -> dict:
+    """One episode in this worker: its record as JSON, or {"setup_error": why}."""
+    if "setup_error" in _STATE:
+        return {"setup_error": _STATE["setup_error"]}
+    try:
+        rec = run_episode(_STATE["env"], seed, _STATE["act"], n_obs_steps, n_action_steps,
+                          horizon)
+    except Exception as e:  # noqa: BLE001 - recorded, not swallowed
+        rec = EpisodeRecord(seed=seed, success=False, length=0, score={}, calls=0, call_ms=[],
+                            call_info=[], wall_s=0.0,
+                            error=f"{type(e).__name__}: {e}".strip()[:2000])
+        if os.environ.get("RAGDP_DEBUG"):
+            traceback.print_exc()
+    return rec.to_json()
+
+
+def _init_local(task: str, make_act: Callable[[], ActFn]) -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)   # the parent handles Ctrl-C
+    setup(task, make_act)
+
+
+class LocalExecutor:
+    """`workers` local processes (spawned: no state inherited from the parent), each with its
+    own environment and act-function; two episodes per worker kept submitted."""
+
+    def __init__(self, workers: int, task: str, make_act: Callable[[], ActFn]):
+        self.in_flight = 2 * workers
+        self._before = set(mp.active_children())
+        self._pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
+                                         initializer=_init_local, initargs=(task, make_act))
+
+    def submit(self, seed: int, n_obs_steps: int, n_action_steps: int,
+               horizon: int | None) -> Future:
+        return self._pool.submit(run_one, seed, n_obs_steps, n_action_steps, horizon)
+
+    def terminate(self) -> None:
+        """Stop the running episodes too: the workers ignore SIGINT, so the interpreter's exit
+        would otherwise wait for each to finish its episode (minutes on a long horizon)."""
+        self._pool.shutdown(wait=False, cancel_futures=True)
+        for proc in set(mp.active_children()) - self._before:
+            proc.terminate()
+
+    def shutdown(self) -> None:
+        self._pool.shutdown(wait=False, cancel_futures=True)

@@ -1,2 +1,0 @@
-"""The wire contract (ragdp.v1) and its generated Python code; regenerate with
-`python -m proto.generate`. Importing this package never imports torch."""

@@ -1,1 +1,0 @@
-"""Generated from policy.proto by `python -m proto.generate`; do not edit by hand."""
