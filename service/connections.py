@@ -29,16 +29,16 @@ from __future__ import annotations
 
 import asyncio
 import random
-import secrets
 from collections import Counter
 from collections.abc import Callable
 
 import httptools
-import orjson
 from uvicorn.protocols.http.flow_control import HIGH_WATER_LIMIT
 from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
 
 from ragdp_wire.contract import Code
+
+from .front import error_body, error_headers, new_request_id
 
 # an answer written by the protocol itself (no request cycle): status line, headers, JSON
 _REASONS = {400: "Bad Request", 408: "Request Timeout", 413: "Content Too Large",
@@ -49,13 +49,14 @@ ADMIN_PREFIX = b"/v1/admin/"
 
 def raw_error(code: Code, detail: str) -> bytes:
     """A complete HTTP/1.1 error response in the contract's form, closing the connection."""
-    rid = secrets.token_hex(8)
-    body = orjson.dumps({"detail": detail, "code": code.label, "request_id": rid})
+    rid = new_request_id()
+    body = error_body(code, detail, rid)
     status = code.http_status
-    extra = b"retry-after: 1\r\n" if code.retryable else b""
+    headers = error_headers(code, rid, {"content-type": "application/json",
+                                        "connection": "close"})
     return (f"HTTP/1.1 {status} {_REASONS.get(status, '')}\r\n".encode()
-            + b"content-type: application/json\r\nconnection: close\r\n" + extra
-            + f"x-request-id: {rid}\r\ncontent-length: {len(body)}\r\n\r\n".encode() + body)
+            + "".join(f"{k}: {v}\r\n" for k, v in headers.items()).encode()
+            + f"content-length: {len(body)}\r\n\r\n".encode() + body)
 
 
 class ConnectionGuard:

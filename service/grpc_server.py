@@ -4,7 +4,6 @@ grpc.health.v1 health service and server reflection, on grpc.aio in the server's
 from __future__ import annotations
 
 import dataclasses
-import hmac
 import logging
 from collections.abc import AsyncIterator, Awaitable, Callable
 
@@ -25,7 +24,8 @@ from ragdp_wire.v1 import policy_pb2_grpc as pb_grpc
 from ragdp_wire.wire import WireError, from_message, to_message
 
 from .errors import Code, ServiceError, bounded
-from .service import PolicyService, new_request_id
+from .front import caller, key_matches, lower_keys, missing_key, new_request_id, request_id_from
+from .service import PolicyService
 
 log = logging.getLogger("service.grpc")
 
@@ -64,15 +64,20 @@ def peer_host(peer: str | None) -> str:
 
 
 def _caller(context, authenticated: bool) -> str:
-    """Who is asking, for the session store (as service.http.caller_of): the authenticated
-    key, not the metadata's text, at the peer's address."""
-    return f"{'key' if authenticated else ''}@{peer_host(context.peer())}"
+    """Who is asking, for the session store (service.front.caller): the authenticated key,
+    not the metadata's text, at the peer's address."""
+    return caller(authenticated, peer_host(context.peer()))
 
 
 def _metadata_id(context) -> str:
-    md = {k.lower(): v for k, v in (context.invocation_metadata() or ())}
-    given = md.get(REQUEST_ID_KEY)
-    return given if isinstance(given, str) and 0 < len(given) <= 64 else new_request_id()
+    return request_id_from(lower_keys(context.invocation_metadata()).get(REQUEST_ID_KEY))
+
+
+async def abort(context, code: Code, message: str, rid: str) -> None:
+    """End the call with the code's gRPC status, the message (bounded) in its details and the
+    trailing metadata ragdp-code and x-request-id."""
+    context.set_trailing_metadata(((ERROR_CODE_KEY, code.label), (REQUEST_ID_KEY, rid)))
+    await context.abort(grpc.StatusCode[code.grpc_name], bounded(message))
 
 
 # -- the service ------------------------------------------------------------------------------
@@ -83,10 +88,6 @@ class PolicyServicer(pb_grpc.PolicyServiceServicer):
     def __init__(self, service: PolicyService):
         self.service = service
         self.authenticated = service.settings.api_key is not None
-
-    async def _abort(self, context, code: Code, message: str, rid: str) -> None:
-        context.set_trailing_metadata(((ERROR_CODE_KEY, code.label), (REQUEST_ID_KEY, rid)))
-        await context.abort(grpc.StatusCode[code.grpc_name], bounded(message))
 
     async def _act(self, msg: pb.ActRequest, context, first: ActRequest | None = None,
                    index: int = 0, stream: bool = False) -> tuple[ActRequest, pb.ActResponse]:
@@ -109,13 +110,13 @@ class PolicyServicer(pb_grpc.PolicyServiceServicer):
                                          caller=_caller(context, self.authenticated))
             return req, to_message(out)
         except ServiceError as e:
-            await self._abort(context, e.code, e.message, rid)
+            await abort(context, e.code, e.message, rid)
         except grpc.aio.AbortError:
             raise
         except Exception as e:  # noqa: BLE001 - a bug: INTERNAL, logged, never UNKNOWN
             log.exception("request %s: unhandled %s", rid, type(e).__name__)
             self.service.refused("grpc", Code.INTERNAL, req)
-            await self._abort(context, Code.INTERNAL, f"internal error ({type(e).__name__}); "
+            await abort(context, Code.INTERNAL, f"internal error ({type(e).__name__}); "
                               f"request {rid} is in the server log", rid)
         raise AssertionError("unreachable: abort raises")
 
@@ -138,18 +139,16 @@ class PolicyServicer(pb_grpc.PolicyServiceServicer):
 
 class ApiKeyInterceptor(grpc.aio.ServerInterceptor):
     """Metadata `authorization: Bearer <key>` or `x-api-key: <key>` on every service but
-    health."""
+    health. A refused call ends like every other refusal (UNAUTHENTICATED with the trailing
+    metadata ragdp-code and x-request-id) and is counted in the metrics as HTTP's is
+    (`service.refused`)."""
 
-    def __init__(self, api_key: str):
-        self.api_key = api_key.encode()
+    def __init__(self, api_key: str, service: PolicyService):
+        self.api_key, self.service = api_key, service
 
     def _ok(self, metadata) -> bool:
-        md = {k.lower(): v for k, v in (metadata or ())}
-        given = md.get("x-api-key")
-        auth = md.get("authorization")
-        if isinstance(auth, str) and auth.lower().startswith("bearer "):
-            given = auth[7:].strip()
-        return isinstance(given, str) and hmac.compare_digest(given.encode(), self.api_key)
+        md = lower_keys(metadata)
+        return key_matches(self.api_key, md.get("authorization"), md.get("x-api-key"))
 
     async def intercept_service(self, continuation: Callable[..., Awaitable],
                                 details: grpc.HandlerCallDetails):
@@ -157,28 +156,31 @@ class ApiKeyInterceptor(grpc.aio.ServerInterceptor):
         if handler is None or details.method.lstrip("/").startswith(OPEN_SERVICES) \
                 or self._ok(details.invocation_metadata):
             return handler
-        return _deny(handler)
+        return _deny(handler, self.service)
 
 
-def _deny(handler: grpc.RpcMethodHandler) -> grpc.RpcMethodHandler:
-    message = "missing or wrong API key: send metadata 'authorization: Bearer <key>' or 'x-api-key'"
+def _deny(handler: grpc.RpcMethodHandler, service: PolicyService) -> grpc.RpcMethodHandler:
+    async def refuse(context) -> None:
+        service.refused("grpc", Code.UNAUTHENTICATED)
+        await abort(context, Code.UNAUTHENTICATED, missing_key(metadata=True),
+                    _metadata_id(context))
 
-    async def abort(_request, context):
-        await context.abort(grpc.StatusCode.UNAUTHENTICATED, message)
+    async def unary(_request, context):
+        await refuse(context)
 
-    async def abort_stream(_request, context):
-        await context.abort(grpc.StatusCode.UNAUTHENTICATED, message)
+    async def stream(_request, context):
+        await refuse(context)
         yield  # pragma: no cover - makes this an async generator
 
     kw = dict(request_deserializer=handler.request_deserializer,
               response_serializer=handler.response_serializer)
     if handler.request_streaming and handler.response_streaming:
-        return grpc.stream_stream_rpc_method_handler(abort_stream, **kw)
+        return grpc.stream_stream_rpc_method_handler(stream, **kw)
     if handler.request_streaming:
-        return grpc.stream_unary_rpc_method_handler(abort, **kw)
+        return grpc.stream_unary_rpc_method_handler(unary, **kw)
     if handler.response_streaming:
-        return grpc.unary_stream_rpc_method_handler(abort_stream, **kw)
-    return grpc.unary_unary_rpc_method_handler(abort, **kw)
+        return grpc.unary_stream_rpc_method_handler(stream, **kw)
+    return grpc.unary_unary_rpc_method_handler(unary, **kw)
 
 
 def server_credentials(s) -> grpc.ServerCredentials | None:
@@ -196,7 +198,7 @@ async def start_grpc(service: PolicyService, host: str, port: int) -> tuple[grpc
     """Start the gRPC server; returns it and the bound port. Health says NOT_SERVING until the
     service is ready."""
     s = service.settings
-    interceptors = [ApiKeyInterceptor(s.api_key)] if s.api_key else []
+    interceptors = [ApiKeyInterceptor(s.api_key, service)] if s.api_key else []
     limit = s.max_body_bytes
     server = grpc.aio.server(interceptors=interceptors, options=[
         ("grpc.max_receive_message_length", limit), ("grpc.so_reuseport", 0)])

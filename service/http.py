@@ -10,10 +10,8 @@ before routing (size, key, timeouts, unknown paths) or by a bug, is `{"detail", 
 from __future__ import annotations
 
 import asyncio
-import hmac
 import logging
 import math
-import re
 from collections.abc import Mapping
 
 import orjson
@@ -28,7 +26,8 @@ from ragdp_wire import contract as c
 
 from .admin import busy
 from .connections import jittered
-from .errors import Code, ServiceError, bounded
+from .errors import Code, ServiceError
+from .front import caller, error_body, error_headers, key_matches, missing_key, request_id_from
 from .schemas import (
     ActRequestModel,
     ActResponseModel,
@@ -38,7 +37,7 @@ from .schemas import (
     PolicyListModel,
     validation_error,
 )
-from .service import PolicyService, new_request_id
+from .service import PolicyService
 
 log = logging.getLogger("service.http")
 
@@ -48,19 +47,13 @@ ERROR_STATUSES = sorted({code.http_status for code in Code})
 REQUEST_ID = "ragdp.request_id"          # where the middleware puts the id in the ASGI scope
 CALLER = "ragdp.caller"                  # and who is asking (caller_of)
 
-_ID_OK = re.compile(r"^[A-Za-z0-9._:-]{1,64}$")
 _STATUS_CODE = {413: Code.PAYLOAD_TOO_LARGE, 404: Code.NOT_FOUND, 405: Code.METHOD_NOT_ALLOWED}
 
 
 def _error(code: Code, detail: str, request_id: str | None = None,
            status: int | None = None, headers: Mapping[str, str] | None = None) -> Response:
-    headers = dict(headers or {})
-    if code.retryable and code != Code.DEADLINE_EXCEEDED:
-        headers["Retry-After"] = "1"
-    if request_id:
-        headers["X-Request-Id"] = request_id
-    body = {"detail": bounded(detail), "code": code.label, "request_id": request_id}
-    return Response(orjson.dumps(body), status or code.http_status, headers=headers,
+    return Response(error_body(code, detail, request_id), status or code.http_status,
+                    headers=error_headers(code, request_id, headers),
                     media_type="application/json")
 
 
@@ -69,18 +62,10 @@ def _request_id(scope: Scope) -> str:
 
 
 def caller_of(scope: Scope, authenticated: bool) -> str:
-    """Who is asking, for the session store: the authenticated key (not the header's text:
-    `Bearer K` and `x-api-key K` are one caller) at the client's address."""
+    """Who is asking, for the session store (service.front.caller): the authenticated key at
+    the client's address."""
     client = scope.get("client")
-    return f"{'key' if authenticated else ''}@{client[0] if client else ''}"
-
-
-def check_key(expected: str, authorization: str | None, x_api_key: str | None) -> bool:
-    """`Authorization: Bearer <key>` or `x-api-key: <key>`, compared in constant time."""
-    given = x_api_key
-    if authorization and authorization.lower().startswith("bearer "):
-        given = authorization[7:].strip()
-    return given is not None and hmac.compare_digest(given.encode(), expected.encode())
+    return caller(authenticated, client[0] if client else None)
 
 
 class GuardMiddleware:
@@ -100,10 +85,9 @@ class GuardMiddleware:
             return await self.app(scope, receive, send)
         headers = {k.decode("latin-1").lower(): v.decode("latin-1")
                    for k, v in scope.get("headers", [])}
-        given = headers.get("x-request-id", "")
-        rid = scope[REQUEST_ID] = given if _ID_OK.match(given) else new_request_id()
+        rid = scope[REQUEST_ID] = request_id_from(headers.get("x-request-id"))
         admin = scope["path"].startswith(ADMIN_PREFIX)
-        if admin and not (self.admin_key and check_key(
+        if admin and not (self.admin_key and key_matches(
                 self.admin_key, headers.get("authorization"), headers.get("x-admin-key"))):
             self.service.refused("http", Code.PERMISSION_DENIED)
             return await _error(Code.PERMISSION_DENIED, (
@@ -116,13 +100,11 @@ class GuardMiddleware:
             return await _error(Code.RESOURCE_EXHAUSTED, busy().message, rid,
                                 headers={"Connection": "close"})(scope, receive, send)
         limit = self.admin_limit if admin else self.limit
-        if self.api_key and not admin and scope["path"] not in OPEN_PATHS and not check_key(
+        if self.api_key and not admin and scope["path"] not in OPEN_PATHS and not key_matches(
                 self.api_key, headers.get("authorization"), headers.get("x-api-key")):
             self.service.refused("http", Code.UNAUTHENTICATED)
-            r = _error(Code.UNAUTHENTICATED, "missing or wrong API key: send 'Authorization: "
-                       "Bearer <key>' or 'x-api-key: <key>'", rid)
-            r.headers["WWW-Authenticate"] = "Bearer"
-            return await r(scope, receive, send)
+            return await _error(Code.UNAUTHENTICATED, missing_key(), rid,
+                                headers={"WWW-Authenticate": "Bearer"})(scope, receive, send)
         length = headers.get("content-length")
         if length is not None and length.isdigit() and int(length) > limit:
             return await self._too_large(scope, receive, send, limit)

@@ -10,7 +10,6 @@ from __future__ import annotations
 import asyncio
 import logging
 import os
-import secrets
 import tempfile
 import time
 from collections.abc import Callable
@@ -25,6 +24,7 @@ from .admin import KnowledgeBaseAdmin
 from .config import Settings
 from .engines import EngineBuilder, build
 from .errors import Code, ServiceError
+from .front import new_request_id
 from .images import ImageLimits
 from .metrics import Metrics
 from .registry import Loader, Registry, bundle_loader, warm_up
@@ -33,10 +33,6 @@ from .runtime import Runtime
 from .sessions import SessionStore
 
 log = logging.getLogger("service")
-
-
-def new_request_id() -> str:
-    return secrets.token_hex(8)
 
 
 def _resolve(fut: asyncio.Future, value: str) -> None:

@@ -6,7 +6,7 @@ Bounded and expiring: at most `capacity` sessions, the least recently used dropp
 cannot evict every robot's warm start), and a session not used for `ttl_s` seconds is
 forgotten. A session is keyed by the client's session id *and* the policy *and* the caller
 (the authenticated key, not the header's text, at the client's address:
-`service.http.caller_of`): one robot's chunk never warm-starts another client's request, and a
+`service.front.caller`): one robot's chunk never warm-starts another client's request, and a
 session never crosses policies. Used only on the event loop (no lock).
 """
 

@@ -226,6 +226,50 @@ def test_sessions_belong_to_the_authenticated_caller_not_the_header_text(tiny_bu
         assert first.status_code == again.status_code == 200
         assert first.json()["start"] != "warm" and again.json()["start"] == "warm"
         assert len(srv.service.sessions) == 1
+        # gRPC names the caller by the same rule: the same key at the same address
+        from ragdp_wire.v1 import policy_pb2_grpc
+        with grpc.insecure_channel(srv.grpc_target) as ch:
+            r = policy_pb2_grpc.PolicyServiceStub(ch).Act(
+                pb.ActRequest(policy=EDM, flat=array_to_tensor(window), sampler="ragdp-warm",
+                              num_steps=1, session="robot-1", seed=1),
+                metadata=(("authorization", "bearer K"),), timeout=60)
+        assert r.start == "warm" and len(srv.service.sessions) == 1
+
+
+def test_a_missing_api_key_is_refused_coded_and_counted_alike_on_both_transports(tiny_bundle,
+                                                                                   window):
+    from ragdp_wire.v1 import policy_pb2_grpc
+    counted = {"policy": "unknown", "sampler": "invalid", "status": "unauthenticated"}
+    req = pb.ActRequest(policy=EDM, flat=array_to_tensor(window), num_steps=1)
+    with running(tiny_bundle, api_key="K") as srv, \
+            httpx.Client(base_url=srv.http_url, timeout=60) as cl, \
+            grpc.insecure_channel(srv.grpc_target) as ch:
+        stub = policy_pb2_grpc.PolicyServiceStub(ch)
+        r = cl.post("/act", json={"policy": EDM, "observation": window.tolist()},
+                    headers={"x-api-key": "wrong", "X-Request-Id": "robot-7.call-1"})
+        assert r.status_code == 401 and r.json()["code"] == "unauthenticated"
+        assert r.headers["x-request-id"] == r.json()["request_id"] == "robot-7.call-1"
+        assert r.headers["www-authenticate"] == "Bearer" and "retry-after" not in r.headers
+        calls = (lambda md: stub.Act(req, metadata=md, timeout=10),
+                 lambda md: list(stub.StreamAct(iter([req]), metadata=md, timeout=10)),
+                 lambda md: stub.ListPolicies(pb.ListPoliciesRequest(), metadata=md,
+                                              timeout=10))
+        ids = []
+        for call, md in zip(calls, ((("x-request-id", "robot-7.call-2"),),
+                                    (("authorization", "Bearer wrong"),),
+                                    (("x-api-key", "wrong"), ("x-request-id", "bad id!")))):
+            with pytest.raises(grpc.RpcError) as e:
+                call(md)
+            assert e.value.code() == grpc.StatusCode.UNAUTHENTICATED
+            assert "API key" in e.value.details()
+            trailer = dict(e.value.trailing_metadata())
+            assert trailer["ragdp-code"] == "unauthenticated"
+            ids.append(trailer["x-request-id"])
+        # the client's id when well formed, else a new one: HTTP's rule
+        assert ids[0] == "robot-7.call-2" and ids[2] != "bad id!" and len(set(ids)) == 3
+        text = cl.get("/metrics", headers={"x-api-key": "K"}).text
+        assert metric(text, "ragdp_requests_total", transport="http", **counted) == 1
+        assert metric(text, "ragdp_requests_total", transport="grpc", **counted) == 3
 
 
 def test_one_caller_cannot_evict_another_callers_sessions():

@@ -16,6 +16,7 @@ from ragdp_wire.contract import REQUEST_ID_KEY, ActRequest, ActResponse, Code, P
 
 from ..config import Settings
 from ..errors import ServiceError
+from ..front import request_id_from
 from ..http import create_app
 from ..service import PolicyService
 from . import APP, DEPLOYMENT, GRPC_APP
@@ -69,8 +70,8 @@ class ReplicaApp:
             await self.readiness.refresh(max_age_s=1.0)
         if scope["type"] == "http" and scope["path"] == "/readyz" and self.service.ready \
                 and not self.readiness.ready:
-            rid = next((v.decode("latin-1") for k, v in scope.get("headers", [])
-                        if k.lower() == REQUEST_ID_KEY.encode()), "")
+            rid = request_id_from(next((v.decode("latin-1") for k, v in scope.get("headers", [])
+                                   if k.lower() == REQUEST_ID_KEY.encode()), None))
             for m in error_messages(Code.UNAVAILABLE, f"not ready: {self.readiness.detail}",
                                     rid):
                 await send(m)

@@ -17,30 +17,28 @@ FastAPI app: it runs in the proxy process.
 
 from __future__ import annotations
 
-import json
 import logging
-import re
-import secrets
 
 from starlette.middleware import Middleware
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from ragdp_wire.contract import REQUEST_ID_KEY, Code
 
+from ..front import error_body, error_headers, request_id_from
+
 log = logging.getLogger("service.ray.proxy")
 
-_ID_OK = re.compile(r"^[A-Za-z0-9._:-]{1,64}$")        # as service.http accepts
 _RID = REQUEST_ID_KEY.encode()
 
 
 def error_messages(code: Code, detail: str, request_id: str,
                    status: int | None = None) -> list[Message]:
-    """The ASGI messages of a contract error response."""
-    body = json.dumps({"detail": detail, "code": code.label, "request_id": request_id}).encode()
-    headers = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),
-               (_RID, request_id.encode())]
-    if code.retryable and code != Code.DEADLINE_EXCEEDED:
-        headers.append((b"retry-after", b"1"))
+    """The ASGI messages of a contract error response (service.front's body and headers)."""
+    body = error_body(code, detail, request_id)
+    headers = [(b"content-type", b"application/json"),
+               (b"content-length", str(len(body)).encode()),
+               *((k.lower().encode(), v.encode())
+                 for k, v in error_headers(code, request_id).items())]
     return [{"type": "http.response.start", "status": status or code.http_status,
              "headers": headers},
             {"type": "http.response.body", "body": body, "more_body": False}]
@@ -64,7 +62,7 @@ def _with_request_id(scope: Scope) -> str:
     headers = [(k, v) for k, v in scope.get("headers", []) if k.lower() != _RID]
     given = next((v.decode("latin-1") for k, v in scope.get("headers", [])
                   if k.lower() == _RID), "")
-    rid = given if _ID_OK.match(given) else secrets.token_hex(8)
+    rid = request_id_from(given)
     scope["headers"] = [*headers, (_RID, rid.encode())]
     return rid
 
