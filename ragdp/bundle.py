@@ -362,10 +362,13 @@ def merge_bundles(out: str | Path, sources: list[str | Path],
                                             if m.default_policy in chosen), None))
 
 
-def replace_knowledge_base(path: str | Path, kb: KnowledgeBase, source: dict) -> Path:
-    """Rewrite a bundle with a new knowledge base; weights are carried over byte for byte."""
+def replace_knowledge_base(path: str | Path, kb: KnowledgeBase, source: dict,
+                           manifest: Manifest | None = None) -> Manifest:
+    """Rewrite a bundle with a new knowledge base; weights are carried over byte for byte.
+    `manifest`: the bundle's, when the caller has read it (the files on disk are verified
+    against it either way). Returns the new manifest."""
     path = Path(path)
-    m = read_manifest(path)
+    m = manifest if manifest is not None else read_manifest(path)
     verify_files(path, m)
     with _staged(path) as tmp:
         files = {k: v for k, v in m.files.items() if not k.startswith(f"{KB_DIR}/")}
@@ -376,7 +379,7 @@ def replace_knowledge_base(path: str | Path, kb: KnowledgeBase, source: dict) ->
         sources = (m.kb_sources if source.get("mode") == "extend" else []) + [source]
         new = m.model_copy(update={"files": files, "has_kb": True, "kb_sources": sources})
         write_manifest(tmp, new.model_dump_json(indent=1))
-    return path
+    return new
 
 
 def set_defaults(path: str | Path, policy: str, request: SamplingRequest,

@@ -28,7 +28,7 @@ from ragdp.bundle import BundleError, Manifest, read_manifest
 from ragdp.dataset import DemoSet
 from ragdp.digest import KB_DIR
 from ragdp.errors import ConfigError
-from ragdp.kb.grow import DemoNameTaken, check_demos, grow_bundle, kb_files
+from ragdp.kb.grow import DemoNameTaken, check_demos, check_loaded, grow_bundle, kb_files
 from ragdp.kb.store import KnowledgeBase
 from ragdp.threads import set_threads
 from ragdp_wire.contract import Code
@@ -43,16 +43,15 @@ MAX_NAME = 256                    # characters of a demonstration's name
 
 def demo_set(body, manifest: Manifest) -> DemoSet:
     """The body's demonstrations (AddDemonstrationsModel) as arrays in the bundle's observation
-    key order, each checked; the body's lists are dropped as they are converted."""
+    key order, checked once (their JSON form here, then ragdp.kb.grow.check_demos); the body's
+    lists are dropped as they are converted."""
     keys, dims = list(manifest.observation.keys), manifest.observation.dims
     demos = body.demonstrations
-    if not demos:
-        raise invalid("demonstrations: at least one")
     if len(demos) > MAX_DEMONSTRATIONS:
         raise invalid(f"demonstrations: at most {MAX_DEMONSTRATIONS} per call, got {len(demos)}")
     names, obs, actions = [], [], []
     for i, d in enumerate(demos):
-        where = f"demonstrations[{i}] ({bounded(repr(d.name), 80)})"
+        where = _where(i, d.name)
         if not d.name.strip() or len(d.name) > MAX_NAME or not d.name.isprintable():
             raise invalid(f"{where}.name: 1 to {MAX_NAME} printable characters, not only "
                           "spaces")
@@ -74,19 +73,21 @@ def demo_set(body, manifest: Manifest) -> DemoSet:
         if len({len(a) for a in parts}) != 1:
             raise invalid(f"{where}.observation: keys have different step counts "
                           f"{[len(a) for a in parts]}")
-        o = np.concatenate(parts, axis=1)
         try:
             a = np.asarray(d.actions, dtype=np.float32)
         except ValueError:
             raise invalid(f"{where}.actions: rows of unequal length") from None
-        check_demos(DemoSet([d.name], [o], [a]), manifest, what=where, error=invalid)
         names.append(d.name)
-        obs.append(o)
+        obs.append(np.concatenate(parts, axis=1))
         actions.append(a)
         d.observation, d.actions = {}, []          # free the lists as we go
-    if len(set(names)) != len(names):
-        raise invalid("demonstrations: names must be unique within the call")
-    return DemoSet(names, obs, actions)
+    out = DemoSet(names, obs, actions)
+    check_demos(out, manifest, error=invalid, label=_where)
+    return out
+
+
+def _where(i: int, name: str) -> str:
+    return f"demonstrations[{i}] ({bounded(repr(name), 80)})"
 
 
 def choose(served: dict[str, str], default: str | None, policy: str | None) -> str:
@@ -112,20 +113,20 @@ def run(body: bytes, job: dict) -> dict:
         raise ServiceError(*validation_error(e, "demonstrations")) from None
     del body
     bundle = choose(job["served"], job.get("default"), parsed.policy)
-    manifest = read_manifest(bundle)
+    try:
+        manifest = read_manifest(bundle)        # the one read: every step below takes it
+        check_loaded(bundle, manifest, job["loaded"].get(bundle))
+    except BundleError as e:
+        raise ServiceError(Code.CONFLICT, f"{bundle}: {e}") from None
     if not manifest.has_kb:
         raise invalid(f"the bundle {bundle} has no knowledge base to grow")
     demos = demo_set(parsed, manifest)
     source = {"via": "admin", "source": parsed.source or "",
               "names": demos.names[:20] + (["..."] if len(demos) > 20 else [])}
     del parsed
-    expect = job["loaded"].get(bundle)
     try:
-        if expect is not None and kb_files(manifest) != expect:
-            raise BundleError(f"{bundle}: its knowledge base on disk is not the one loaded (it "
-                              "was rebuilt since): reload it before adding to it")
         kb = KnowledgeBase.load(Path(bundle) / KB_DIR)
-        new, after = grow_bundle(bundle, kb, demos, source, expect)
+        new, after = grow_bundle(bundle, manifest, kb, demos, source)
     except (BundleError, DemoNameTaken, OSError) as e:
         raise ServiceError(Code.CONFLICT, f"{bundle}: {e}") from None
     except ConfigError as e:

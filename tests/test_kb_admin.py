@@ -137,6 +137,10 @@ def test_bad_demonstrations_are_refused_with_where(bundle, new_demo):
             assert r.status_code == 422, r.text
             assert words in r.json()["detail"] and "demonstrations[0]" in r.json()["detail"]
         r = cl.post("/v1/admin/knowledge-base", content=json.dumps(
+            {"demonstrations": [new_demo, new_demo]}))
+        assert r.status_code == 422 and "must be unique" in r.json()["detail"]
+        assert new_demo["name"] in r.json()["detail"]
+        r = cl.post("/v1/admin/knowledge-base", content=json.dumps(
             {"demonstrations": [new_demo], "policy": "nope"}))
         assert r.status_code == 422 and "unknown 'nope'" in r.json()["detail"]
         assert cl.post("/v1/admin/knowledge-base", json={"demonstrations": []}).status_code == 422

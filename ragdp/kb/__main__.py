@@ -75,7 +75,8 @@ def build(bundle: str, data: str, filter: str | None = None, extend: bool = Fals
     source = {"path": str(data), "sha256": digest, "filter": filter}
     if extend:
         names = [f"{data}:{n}" for n in demos.names]
-        kb, _ = grow_bundle(bundle, current, DemoSet(names, demos.obs, demos.actions), source)
+        kb, _ = grow_bundle(bundle, manifest, current,
+                            DemoSet(names, demos.obs, demos.actions), source)
         return kb
     if refit_embedding or current is None:          # z-score with the new data's statistics
         quat = manifest_quat(manifest)

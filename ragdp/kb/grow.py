@@ -10,11 +10,13 @@ with the knowledge base files, so results recorded before and after never mix.
 
 from __future__ import annotations
 
+from collections import Counter
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 
-from ..bundle import BundleError, Manifest, manifest_quat, read_manifest, replace_knowledge_base
+from ..bundle import BundleError, Manifest, manifest_quat, replace_knowledge_base
 from ..dataset import DemoSet
 from ..digest import KB_DIR
 from ..errors import ConfigError
@@ -26,26 +28,39 @@ class DemoNameTaken(ConfigError):
     """A demonstration's name is already in the knowledge base (added before?)."""
 
 
+def _named(what: str) -> Callable[[int, str], str]:
+    return lambda i, name: f"{what}: {name!r}"
+
+
 def check_demos(demos: DemoSet, manifest: Manifest, what: str = "demonstrations",
-                error: type[Exception] = ConfigError) -> None:
-    """Every demo has the bundle's observation and action widths, finite values, as many
-    actions as observations and enough steps for one window."""
+                error: type[Exception] | Callable[[str], Exception] = ConfigError,
+                label: Callable[[int, str], str] | None = None) -> None:
+    """The one check of demonstrations before they join a knowledge base (`grow_bundle`
+    does not check them again): at least one; unique names; every demo with the bundle's
+    observation and action widths, finite values, as many actions as observations and enough
+    steps for one window. `label(i, name)` names the i-th demo in a message (default
+    "WHAT: 'name'")."""
+    label = label or _named(what)
     obs_dim, A = sum(manifest.observation.dims.values()), manifest.action_dim
     shortest = manifest.horizons.window.min_length
     if not len(demos):
         raise error(f"{what}: no demonstrations")
-    for name, o, a in zip(demos.names, demos.obs, demos.actions):
+    repeated = sorted(n for n, count in Counter(demos.names).items() if count > 1)
+    if repeated:
+        raise error(f"{what}: names must be unique; repeated: {repeated[:5]}")
+    for i, (name, o, a) in enumerate(zip(demos.names, demos.obs, demos.actions)):
+        where = label(i, name)
         if o.ndim != 2 or o.shape[1] != obs_dim:
-            raise error(f"{what}: {name!r} has observations of shape {o.shape}, the bundle's "
-                        f"are (steps, {obs_dim}) (keys {manifest.observation.keys})")
+            raise error(f"{where} has observations of shape {o.shape}, the bundle's are "
+                        f"(steps, {obs_dim}) (keys {manifest.observation.keys})")
         if a.ndim != 2 or a.shape[1] != A:
-            raise error(f"{what}: {name!r} has actions of shape {a.shape}, the bundle's are "
+            raise error(f"{where} has actions of shape {a.shape}, the bundle's are "
                         f"(steps, {A})")
         if len(o) != len(a) or len(o) < shortest:
-            raise error(f"{what}: {name!r} has {len(o)} observations and {len(a)} actions; "
-                        f"they must be equal and at least {shortest} (a window's worth)")
+            raise error(f"{where} has {len(o)} observations and {len(a)} actions; they must "
+                        f"be equal and at least {shortest} (a window's worth)")
         if not (np.isfinite(o).all() and np.isfinite(a).all()):
-            raise error(f"{what}: {name!r} holds NaN or infinity")
+            raise error(f"{where} holds NaN or infinity")
 
 
 def demo_entries(demos: DemoSet, manifest: Manifest, embed: Normalizer
@@ -76,23 +91,28 @@ def kb_files(manifest: Manifest) -> dict[str, str]:
     return {k: v for k, v in manifest.files.items() if k.startswith(f"{KB_DIR}/")}
 
 
-def grow_bundle(bundle: str | Path, kb: KnowledgeBase, demos: DemoSet, source: dict,
-                expect: dict[str, str] | None = None) -> tuple[KnowledgeBase, Manifest]:
-    """Add `demos` to `kb` (the bundle's knowledge base, as loaded) and write the bundle with
-    the result. `expect`: the knowledge base files the caller loaded; when the bundle on disk
-    holds others (someone rebuilt it meanwhile), nothing is written. Returns the new knowledge
-    base and the bundle's new manifest."""
-    manifest = read_manifest(bundle)
-    if expect is not None and kb_files(manifest) != expect:
+def check_loaded(bundle: str | Path, manifest: Manifest, loaded: dict[str, str] | None) -> None:
+    """`loaded`: the knowledge base files a caller (a server) loaded; BundleError when the
+    bundle's manifest holds others (it was rebuilt since), so that nothing is overwritten."""
+    if loaded is not None and kb_files(manifest) != loaded:
         raise BundleError(f"{bundle}: its knowledge base on disk is not the one loaded (it was "
                           "rebuilt since): reload it before adding to it")
-    check_demos(demos, manifest)
+
+
+def grow_bundle(bundle: str | Path, manifest: Manifest, kb: KnowledgeBase, demos: DemoSet,
+                source: dict) -> tuple[KnowledgeBase, Manifest]:
+    """Add `demos` to `kb` and write the bundle with the result. `manifest` is the bundle's as
+    the caller read it (once: nothing here reads it again), `kb` its knowledge base, `demos`
+    already checked against it (`check_demos`). The bundle is rewritten only if its files on
+    disk still match `manifest` (`replace_knowledge_base` verifies them). Returns the new
+    knowledge base and the bundle's new manifest."""
     taken = set(kb.demo_names) & set(demos.names)
-    if taken or len(set(demos.names)) != len(demos.names):
-        raise DemoNameTaken(f"demo names must be new and unique: {sorted(taken)[:5] or 'repeated'}"
-                          " already in the knowledge base (added before?)")
+    if taken:
+        raise DemoNameTaken(f"demo names must be new: {sorted(taken)[:5]} already in the "
+                            "knowledge base (added before?)")
     new = extended(kb, demos, manifest)
     windows = len(new) - len(kb)
-    replace_knowledge_base(bundle, new, {**source, "demos": len(demos), "entries": windows,
-                                         "mode": "extend"})
-    return new, read_manifest(bundle)
+    after = replace_knowledge_base(bundle, new, {**source, "demos": len(demos),
+                                                 "entries": windows, "mode": "extend"},
+                                   manifest)
+    return new, after
