@@ -28,7 +28,6 @@ import uuid
 from pathlib import Path
 from typing import Any
 
-import httpx
 import numpy as np
 
 from envs.base import EVAL_SEED_START
@@ -38,10 +37,19 @@ from envs.runner import begin_run, read_records, run_episodes, run_summary
 from envs.tasks import get_task, task_names
 from ragdp.atomic import write_json_atomic
 from ragdp.errors import ConfigError, EpisodesFailed, cli
-from ragdp_client import PolicyChoiceError, RemoteError, RetryPolicy, connect, select_policy
+from ragdp_client import (
+    HttpTransport,
+    PolicyChoiceError,
+    RemoteError,
+    RetryPolicy,
+    connect,
+    select_policy,
+)
 from ragdp_wire.contract import (
     ActRequest,
+    AddDemonstrations,
     Code,
+    Demonstration,
     PolicyInfo,
     SamplingRequest,
     add_sampling_arguments,
@@ -61,24 +69,23 @@ class GrowKB:
     dims: tuple[int, ...]
     index: tuple[int, ...] | None = None   # the policy's flat order in the task's (None: same)
 
-    def add(self, seed: int, observations, actions) -> None:
-        """Post one episode; a failure is reported on stderr, never fails the episode."""
+    def add(self, transport: HttpTransport, seed: int, observations, actions) -> None:
+        """Post one episode over the run's own transport (its TLS settings, timeouts and
+        retries); a failure is reported on stderr, never fails the episode."""
         if self.index is not None:
             observations = observations[:, list(self.index)]
         bounds = np.cumsum((0, *self.dims))
-        demo = {"name": f"client.rollout:{self.task}:seed-{seed}:{uuid.uuid4().hex[:8]}",
-                "observation": {k: observations[:, bounds[i]:bounds[i + 1]].tolist()
-                                for i, k in enumerate(self.keys)},
-                "actions": actions.tolist()}
+        demo = Demonstration(
+            name=f"client.rollout:{self.task}:seed-{seed}:{uuid.uuid4().hex[:8]}",
+            observation={k: observations[:, bounds[i]:bounds[i + 1]]
+                         for i, k in enumerate(self.keys)},
+            actions=actions)
         try:
-            r = httpx.post(f"{self.server.rstrip('/')}/v1/admin/knowledge-base", timeout=120,
-                           headers={"x-admin-key": self.admin_key},
-                           json={"policy": self.policy, "demonstrations": [demo],
-                                 "source": f"client.rollout --grow-kb, {self.task} seed {seed}"})
-            if r.status_code != 200:
-                print(f"--grow-kb: seed {seed} not added: HTTP {r.status_code}: {r.text[:300]}",
-                      file=sys.stderr)
-        except httpx.HTTPError as e:
+            transport.add_demonstrations(AddDemonstrations(
+                [demo], policy=self.policy,
+                source=f"client.rollout --grow-kb, {self.task} seed {seed}"),
+                self.admin_key, timeout_s=120)
+        except RemoteError as e:
             print(f"--grow-kb: seed {seed} not added: {e}", file=sys.stderr)
 
 
@@ -113,7 +120,7 @@ class RemoteAct:
 
     def end_episode(self, seed: int, success: bool, observations, actions) -> None:
         if self.grow is not None and success:
-            self.grow.add(seed, observations, actions)
+            self.grow.add(self.transport, seed, observations, actions)
 
 
 def _make_remote(*args) -> RemoteAct:

@@ -30,7 +30,9 @@ from ragdp_wire.contract import (
     REQUEST_ID_KEY,
     ActRequest,
     ActResponse,
+    AddDemonstrations,
     Code,
+    KnowledgeBaseUpdate,
     PolicyInfo,
     PolicyList,
 )
@@ -65,6 +67,15 @@ class _Transient(RemoteError):
 
 @dataclass(frozen=True)
 class RetryPolicy:
+    """How long a call keeps retrying transient failures, and how it paces the retries.
+
+    The default budget, 20 s, is more than twice what a server restart takes: docs/serving.md
+    ("Restarts") measured kill -9 of the serving process -> ready in 0.40-0.61 s under load
+    (first answer within 0.83 s; the supervisor forks a new one), and issue 26's bound for any
+    kill -9 -> ready is 5 s. A cold start (the supervisor itself killed, the orchestrator
+    starting a new server) took up to 12.4 s to ready (13.2 s to a first answer) on that
+    loaded 2-core VM: the budget outlasts it, but by 1.5x, not 2x; give a larger `budget_s`
+    where cold starts on a loaded machine must be ridden out."""
     budget_s: float = 20.0         # keep retrying transient failures for this long
     backoff_s: float = 0.1         # first pause; doubled after every failure, with jitter
     max_backoff_s: float = 2.0
@@ -180,6 +191,21 @@ class HttpTransport:
         reply = self._call("POST", "/act", content=body,
                            headers={"content-type": "application/json"})
         return from_json(reply, ActResponse)
+
+    def add_demonstrations(self, request: AddDemonstrations, admin_key: str,
+                           timeout_s: float | None = None) -> KnowledgeBaseUpdate:
+        """The admin call (`POST /v1/admin/knowledge-base`, HTTP only): the demonstrations
+        join the knowledge base of the served bundle `request.policy` names, over this
+        transport's connection and TLS settings. `admin_key`: the server's RAGDP_ADMIN_KEY
+        (sent instead of the API key); `timeout_s`: this call's (an add takes longer than an
+        act). Retried like every call: a retry of an add the server had made is refused
+        (conflict: its names are taken), never added twice."""
+        body = json.dumps(to_json(request, drop_unset=True)).encode()
+        kw = {} if timeout_s is None else {"timeout": timeout_s}
+        reply = self._call("POST", "/v1/admin/knowledge-base", content=body,
+                           headers={"content-type": "application/json",
+                                    "Authorization": f"Bearer {admin_key}"}, **kw)
+        return from_json(reply, KnowledgeBaseUpdate)
 
     def close(self) -> None:
         self.client.close()

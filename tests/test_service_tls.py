@@ -154,3 +154,51 @@ def test_tls_settings_are_checked(pki):
         Settings(tls_cert_file=pki / "missing.crt", tls_key_file=pki / "server.key")
     with pytest.raises(ValidationError, match="needs the server's own"):
         Settings(tls_client_ca_file=pki / "ca.crt")
+
+
+def test_a_rollouts_knowledge_base_adds_go_over_the_clients_tls(tiny_bundle, pki, tmp_path,
+                                                                  square_demos, monkeypatch,
+                                                                  capsys):
+    """`client.rollout --grow-kb` posts its episodes over the run's own transport: the TLS
+    settings the rest of the client honours (here RAGDP_CA_FILE and a client certificate that
+    a mutual-TLS server requires)."""
+    import shutil
+
+    import h5py
+    from test_service_support import KEYS
+
+    from client.rollout import GrowKB, RemoteAct
+    bundle = tmp_path / "square_ph"
+    shutil.copytree(tiny_bundle, bundle)
+    with h5py.File(square_demos, "r") as f:
+        g = f["data/demo_1"]
+        obs = np.concatenate([np.asarray(g["obs"][k], np.float32) for k in KEYS], axis=1)
+        actions = np.asarray(g["actions"], np.float32)
+    obs[:, :3] += 0.05              # off the file's demonstrations
+    with running(bundle, admin_key="A", **_tls_settings(pki, mutual=True)) as srv:
+        grow = GrowKB(srv.http_url, "A", EDM, "square_ph", tuple(KEYS), (14, 3, 4, 2))
+
+        def entries() -> int:
+            robot = Tls(ca_file=str(pki / "ca.crt"), client_cert=str(pki / "robot.crt"),
+                        client_key=str(pki / "robot.key"))
+            t = connect(srv.http_url, tls=robot)
+            try:
+                return next(p.knowledge_base_entries for p in t.policies() if p.name == EDM)
+            finally:
+                t.close()
+
+        def episode(seed: int) -> None:
+            remote = RemoteAct(srv.http_url, None, 30.0, 2.0, EDM, c.SamplingRequest(), grow)
+            try:
+                remote.end_episode(seed, True, obs, actions)
+            finally:
+                remote.transport.close()
+
+        before = entries()
+        monkeypatch.setenv("RAGDP_CA_FILE", str(pki / "ca.crt"))
+        episode(1)                          # no client certificate: refused, reported
+        assert "seed 1 not added" in capsys.readouterr().err and entries() == before
+        monkeypatch.setenv("RAGDP_CLIENT_CERT", str(pki / "robot.crt"))
+        monkeypatch.setenv("RAGDP_CLIENT_KEY", str(pki / "robot.key"))
+        episode(2)
+        assert "not added" not in capsys.readouterr().err and entries() > before
