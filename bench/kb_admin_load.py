@@ -120,7 +120,7 @@ def run(proc: Process, body: bytes, clients: int, seconds: float,
     out = {"answers": len(lat), "errors": sum(s != 200 for *_, s in rows),
            "req_s": len(lat) / seconds, "p50_ms": float(np.percentile(lat, 50)),
            "p99_ms": float(np.percentile(lat, 99)), "max_ms": float(lat.max()),
-           "rss_mib": {"before": rss[0], "max": max(rss)}}
+           "rss_mib": {"before": rss[0], "max": max(rss), "of": proc.memory()["rss_of"]}}
     if add:
         t0 = added["posted"]
         window = [ms for end, ms, s in rows if s == 200 and t0 <= end <= t0 + 5]

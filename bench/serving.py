@@ -19,7 +19,8 @@ body and message encoded once. Sections:
 - batching: the 1-client p50 with batching on against off;
 - throughput: closed-loop clients (--clients) on HTTP and gRPC with batching on: requests/s,
   p50 / p99 latency, mean batch, against 1 client and against the in-process batch-16 rows/s;
-- memory: the server's resident set with --bundle and --also loaded.
+- memory: the resident set of the serving process (the supervisor's child; `rss_of` says
+  which) with --bundle and --also loaded, and the supervisor's own beside it.
 
 The server runs with 1 intra-op thread; so does the in-process reference. The clients share
 the machine's cores with the server: on 2 cores they cap the throughput, and the JSON says
@@ -101,11 +102,33 @@ class Process:
     def url(self) -> str:
         return f"http://127.0.0.1:{self.http}"
 
-    def rss_mib(self) -> float:
-        for line in Path(f"/proc/{self.proc.pid}/status").read_text().splitlines():
+    def serving_pid(self) -> int:
+        """The process that serves: a supervised `python -m service` (the default) forks it
+        and only supervises; one process (RAGDP_SUPERVISE=0, the echo) serves itself."""
+        pid = self.proc.pid
+        try:
+            kids = Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
+        except OSError:
+            return pid
+        return int(kids[0]) if kids else pid
+
+    def rss_mib(self, pid: int | None = None) -> float:
+        """The resident set of the serving process (or of `pid`)."""
+        pid = self.serving_pid() if pid is None else pid
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
             if line.startswith("VmRSS:"):
                 return int(line.split()[1]) / 1024
         return float("nan")
+
+    def memory(self) -> dict:
+        """Which process rss_mib measured, and the supervisor's own beside it."""
+        serving = self.serving_pid()
+        out = {"rss_mib": self.rss_mib(serving),
+               "rss_of": "the serving process (the supervisor's child)"
+               if serving != self.proc.pid else "the server (one process)"}
+        if serving != self.proc.pid:
+            out["supervisor_rss_mib"] = self.rss_mib(self.proc.pid)
+        return out
 
     def close(self) -> None:
         self.proc.send_signal(signal.SIGTERM)
@@ -265,7 +288,10 @@ def main(argv: list[str] | None = None) -> int:
     on = server([args.bundle, *args.also], args.backend, 16, 2.0)
     procs = [off, on]
     try:
-        res["rss_mib"] = on.rss_mib()
+        mem = on.memory()
+        res["rss_mib"], res["rss_of"] = mem["rss_mib"], mem["rss_of"]
+        if "supervisor_rss_mib" in mem:
+            res["supervisor_rss_mib"] = mem["supervisor_rss_mib"]
         canned = httpx.post(f"{off.url}/act", content=body,
                             headers={"content-type": "application/json"}).content
         with tempfile.NamedTemporaryFile(suffix=".json") as f:
@@ -317,7 +343,9 @@ def _print(r: dict) -> None:
         for x in r["throughput"][tr]:
             print(f"     {x['clients']:3d} clients {x['rps']:7.1f} req/s  p50 {x['p50_ms']:6.1f} "
                   f"p99 {x['p99_ms']:6.1f} ms  mean batch {x['mean_batch']:.1f}")
-    print(f"server RSS {r['rss_mib']:.0f} MiB")
+    print(f"server RSS {r['rss_mib']:.0f} MiB ({r.get('rss_of', 'the server')}"
+          + (f"; the supervisor's {r['supervisor_rss_mib']:.0f} MiB"
+             if "supervisor_rss_mib" in r else "") + ")")
     for k, v in r["targets"].items():
         print(f"  {'met' if v['met'] else 'NOT met'}: {k} {v}")
 
