@@ -12,7 +12,7 @@ from prometheus_client import (
     generate_latest,
 )
 
-from .runtime import RuntimeHooks
+from .batching import BatcherHooks
 
 disable_created_metrics()  # no *_created series: they double the output for nothing
 
@@ -21,7 +21,7 @@ LATENCY_BUCKETS = (0.001, 0.0025, 0.005, 0.0075, 0.01, 0.015, 0.025, 0.05, 0.075
 BATCH_BUCKETS = (1, 2, 4, 8, 16, 32, 64, 128, 256)
 
 
-class Metrics(RuntimeHooks):
+class Metrics(BatcherHooks):
     content_type = CONTENT_TYPE_LATEST
 
     def __init__(self) -> None:
@@ -58,7 +58,7 @@ class Metrics(RuntimeHooks):
         self.connections = Gauge("ragdp_http_connections", "Open HTTP connections.",
                                  registry=r)
 
-    # RuntimeHooks
+    # BatcherHooks
     def queue_depth(self, depth: int) -> None:
         self.depth.set(depth)
 

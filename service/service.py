@@ -1,4 +1,4 @@
-"""What both transports call: readiness, the validation path, the runtime and the metrics.
+"""What both transports call: readiness, the validation path, the batcher and the metrics.
 A transport only decodes its wire format into a contract `ActRequest`, awaits
 `PolicyService.act` and encodes the contract `ActResponse` (or maps the `ServiceError`).
 
@@ -21,6 +21,7 @@ from ragdp.threads import set_threads
 from ragdp_wire.contract import ActRequest, ActResponse, PolicyInfo, Retrieval, Timing
 
 from .admin import KnowledgeBaseAdmin
+from .batching import Batcher
 from .config import Settings
 from .engines import EngineBuilder, build
 from .errors import Code, ServiceError
@@ -29,7 +30,6 @@ from .images import ImageLimits
 from .metrics import Metrics
 from .registry import Loader, Registry, bundle_loader, warm_up
 from .requests import prepare
-from .runtime import Runtime
 from .sessions import SessionStore
 
 log = logging.getLogger("service")
@@ -64,7 +64,7 @@ class PolicyService:
         self.admin = KnowledgeBaseAdmin(self.registry, settings.admin_nice)
         # torch's OpenMP thread count is per thread: each inference thread sets its own (left
         # at the default, its torch ops ran on every core against the backend: 3x slower)
-        self.runtime = Runtime(settings.max_batch, settings.max_wait_ms / 1e3,
+        self.batcher = Batcher(settings.max_batch, settings.max_wait_ms / 1e3,
                                settings.queue_size, settings.workers, hooks=self.metrics,
                                thread_init=lambda: set_threads(settings.torch_threads))
         self.sessions = SessionStore(settings.max_sessions, settings.session_ttl_s,
@@ -104,7 +104,7 @@ class PolicyService:
             log.error("loading failed: %s", self.error)
             await self._set_state("failed")
             return
-        self.runtime.start()
+        self.batcher.start()
         await self._set_state("ready")
         log.info("ready: %s%s", ", ".join(self.registry.names()),
                  " (on the eager network while the engines build)"
@@ -147,7 +147,7 @@ class PolicyService:
         the grace period is over) before this returns."""
         if self.state != "failed":
             await self._set_state("stopping")
-        await asyncio.to_thread(self.runtime.close, self.settings.shutdown_grace_s)
+        await asyncio.to_thread(self.batcher.close, self.settings.shutdown_grace_s)
         if self._builder is not None and self._builder.alive:
             await asyncio.to_thread(self._builder.stop, self.settings.shutdown_grace_s)
 
@@ -194,7 +194,7 @@ class PolicyService:
                 if job.reset:
                     self.sessions.drop(session)
                 job.previous = self.sessions.get(session)
-            fut = self.runtime.submit(job)
+            fut = self.batcher.submit(job)
             res = await self._result(fut, job.deadline)
             if session is not None and res.previous is not None:
                 self.sessions.put(session, res.previous)

@@ -43,7 +43,7 @@ def episodes(out: Path) -> dict[int, dict]:
                 for i in r.pop("call_info")]
         for k in VARIABLE:
             r.pop(k)
-        for i in info:      # float tolerance of batched rows (service/runtime.py)
+        for i in info:      # float tolerance of batched rows (service/batching.py)
             if i.get("retrieval"):
                 i["retrieval"]["distance"] = round(i["retrieval"]["distance"], 2)
         out[r["seed"]] = {**r, "call_info": info}

@@ -1,5 +1,5 @@
-"""The shared runtime through both transports: micro-batching (and that it does not change
-results), the bounded queue, deadlines, readiness and the API key."""
+"""The batching queue (service/batching.py) through both transports: micro-batching (and that
+it does not change results), the bounded queue, deadlines, readiness and the API key."""
 
 from __future__ import annotations
 

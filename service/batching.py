@@ -1,5 +1,6 @@
-"""The inference runtime shared by both transports: a bounded queue and worker threads that
-merge concurrent requests sharing (policy, plan) into one batch.
+"""The batching queue shared by both transports: a bounded queue and inference threads that
+merge concurrent requests sharing (policy, plan) into one batch (`Batcher`). Not to be confused
+with ragdp.runtime, the network backends a batch then runs on.
 
 - `submit` never blocks: a full queue raises RESOURCE_EXHAUSTED at once.
 - A worker takes the oldest waiting job and the jobs with the same key, up to `max_batch`.
@@ -37,7 +38,7 @@ from ragdp.warm import Previous
 from .errors import Code, ServiceError
 from .requests import Job
 
-log = logging.getLogger("service.runtime")
+log = logging.getLogger("service.batching")
 
 
 @dataclass
@@ -60,8 +61,8 @@ class _Queued:
     future: Future
 
 
-class RuntimeHooks:
-    """What the runtime reports (the metrics implement it)."""
+class BatcherHooks:
+    """What the batcher reports (the metrics implement it)."""
 
     def queue_depth(self, depth: int) -> None: ...
     def batch(self, policy: str, size: int, seconds: float) -> None: ...
@@ -69,12 +70,12 @@ class RuntimeHooks:
     def failed(self, policy: str, reason: str) -> None: ...
 
 
-class Runtime:
+class Batcher:
     def __init__(self, max_batch: int = 16, max_wait_s: float = 0.002, queue_size: int = 64,
-                 workers: int = 1, hooks: RuntimeHooks | None = None,
+                 workers: int = 1, hooks: BatcherHooks | None = None,
                  thread_init: Callable[[], None] | None = None):
         self.max_batch, self.max_wait_s, self.queue_size = max_batch, max_wait_s, queue_size
-        self.hooks = hooks or RuntimeHooks()
+        self.hooks = hooks or BatcherHooks()
         self._pending: deque[_Queued] = deque()
         self._inflight: dict[tuple, int] = {}           # per key: submitted, not yet answered
         self._peaks: dict[tuple, list] = {}             # per key: [window start, peak, last peak]
