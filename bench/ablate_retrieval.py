@@ -1,9 +1,9 @@
 """Ablations of RAGDP's start: the retrieved chunk replaced by zeros (`--chunk zeros`: the same
 sigmas, solver and seeds, so what remains is the schedule), or by a chunk that carries no
 information about the situation (`--chunk scrambled`: the entry at the same place of the next
-demonstration, time-reversed), and RAGDP-VE's start noise scale (`--start-noise 1`: chunk +
+demonstration, time-reversed), and RAGDP-VE's start noise scale (`--ve-noise-scale 1`: chunk +
 N(0, I), as the Consistency Policy code starts EDM sampling, instead of chunk + sigma_max
-N(0, I)). Every retrieving sampler, ragdp-sde / ragdp-warm / ragdp-auto included (a warm start
+N(0, I)). Every retrieving sampler, ragdp-sde / ragdp-warm included (a warm start
 still uses the session's previous chunk: only what the knowledge base supplies changes).
 
     python -m bench.ablate_retrieval --bundle models/square_ph --task square_ph --policy edm \
@@ -71,15 +71,15 @@ class ScrambledChunks(ZeroChunks):
         return dataclasses.replace(r, chunks=np.where(r.found[..., None, None], chunks, 0.0))
 
 
-def _make(chunk: str, start_noise: float | None, *args) -> InProcessPolicy:
+def _make(chunk: str, ve_noise_scale: float | None, *args) -> InProcessPolicy:
     from ragdp.sampling import make_plan
     p = InProcessPolicy(*args)
     if chunk == "zeros":
         p.policy.kb = ZeroChunks(p.policy.kb)
     elif chunk == "scrambled":
         p.policy.kb = ScrambledChunks(p.policy.kb)
-    if start_noise is not None:
-        p.plan = make_plan(p.policy.noise_model, p.plan.request, start_noise=start_noise)
+    if ve_noise_scale is not None:
+        p.plan = make_plan(p.policy.noise_model, p.plan.request, ve_noise_scale=ve_noise_scale)
     return p
 
 
@@ -94,8 +94,11 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--seed", type=int, default=EVAL_SEED_START)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--chunk", choices=["retrieved", "zeros", "scrambled"], default="zeros")
-    ap.add_argument("--start-noise", type=float, default=None,
-                    help="RAGDP-VE's start noise scale (default sigma_max)")
+    ap.add_argument("--ve-noise-scale", type=float, default=None,
+                    help="RAGDP-VE's start noise scale (default sigma_max; not a request's "
+                         "start_sigma: the schedule still starts at sigma_max)")
+    ap.add_argument("--start-noise", dest="ve_noise_scale", type=float,
+                    help=argparse.SUPPRESS)            # its former name
     ap.add_argument("--out", type=Path, required=True)
     args = ap.parse_args(argv)
     request = sampling_from_args(args)
@@ -104,19 +107,19 @@ def main(argv: list[str] | None = None) -> None:
         raise SystemExit("python -m bench.ablate_retrieval: --sampler must be a retrieving "
                          "(ragdp-*) sampler")
     info = describe(args.bundle, args.policy)
-    factory = functools.partial(_make, args.chunk, args.start_noise, args.bundle,
+    factory = functools.partial(_make, args.chunk, args.ve_noise_scale, args.bundle,
                                 info["policy"], request)
     try:
         summary = evaluate(args.task, args.bundle, info, factory,
                            list(range(args.seed, args.seed + args.episodes)),
                            {**request.as_dict(), "chunk": args.chunk,
-                            "start_noise": args.start_noise},
+                            "ve_noise_scale": args.ve_noise_scale},
                            workers=args.workers, out=args.out, resume=True, progress=False)
     except WorkerSetupError as e:
         raise SystemExit(f"python -m bench.ablate_retrieval: {e}") from None
     print(f"{request.sampler} steps={request.num_steps} r={request.leap_ratio} start_sigma="
           f"{request.start_sigma} chunk {args.chunk} start noise "
-          f"{args.start_noise or 'sigma_max'}: {summary['successes']}/"
+          f"{args.ve_noise_scale or 'sigma_max'}: {summary['successes']}/"
           f"{summary['episodes']} {summary['ci95']}", file=sys.stderr)
     print(json.dumps({k: v for k, v in summary.items() if k != "seeds"}))
 

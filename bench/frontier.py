@@ -23,7 +23,7 @@ from bench.common import write_json
 
 FAMILIES = {"edm-dpmpp": "DPM-Solver++", "edm-ragdp-ve": "RAGDP-VE (paper)",
             "ddpm-dpmpp": "DPM-Solver++", "ddim": "DDIM", "vp": "RAGDP-VP (paper)",
-            "sde": "ragdp-sde", "warm": "ragdp-warm", "auto": "ragdp-auto",
+            "sde": "ragdp-sde", "warm": "ragdp-warm", "auto": "ragdp-auto (removed)",
             "ctm": "CTM (distilled)"}
 """Config-name prefixes and their family in the plot: the EDM frontier
 (bench/grids/frontier.yaml) and the DDPM one (bench/grids/frontier-ddpm.yaml)."""

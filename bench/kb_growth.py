@@ -38,6 +38,7 @@ from pathlib import Path
 
 from bench.common import wait_http
 from envs.episode import wilson_interval
+from envs.runner import read_records, records_path
 from ragdp.atomic import write_json_atomic
 from ragdp.errors import ConfigError, cli
 from ragdp_wire.contract import add_sampling_arguments, sampling_argv, sampling_from_args
@@ -56,16 +57,14 @@ def rollout(args, server: str, phase: str, seed: int) -> dict:
            "--policy", args.policy, *sampling_argv(args.request),
            "--episodes", str(args.episodes), "--seed", str(seed),
            "--num-envs", str(args.num_envs), "--out", str(out), "--no-progress"]
-    if out.with_suffix(".jsonl").exists():
+    if records_path(out).exists():
         cmd.append("--resume")
     run(cmd)
     return json.loads(out.read_text())
 
 
 def outcomes(summary_path: Path) -> dict[int, bool]:
-    recs = [json.loads(line) for line in summary_path.with_suffix(".jsonl").read_text().splitlines()
-            if line.strip()]
-    return {r["seed"]: bool(r["success"]) for r in recs if "seed" in r}
+    return {r.seed: bool(r.success) for r in read_records(records_path(summary_path))}
 
 
 def flips(first: Path, second: Path) -> dict:

@@ -17,6 +17,7 @@ import sys
 from pathlib import Path
 
 from envs.base import EVAL_SEED_START
+from envs.runner import add_max_steps_argument, default_results_dir
 from envs.tasks import task_names
 from ragdp.errors import EpisodesFailed, cli
 from ragdp_wire.contract import add_sampling_arguments, sampling_from_args
@@ -46,8 +47,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--episodes", type=int, default=10)
     ap.add_argument("--seed", type=int, default=EVAL_SEED_START)
     ap.add_argument("--num-envs", type=int, default=2)
-    ap.add_argument("--horizon", type=int, default=None)
-    ap.add_argument("--out", type=Path, default=Path("results/demo"))
+    add_max_steps_argument(ap)
+    ap.add_argument("--out", type=Path, default=None,
+                    help="default: demo/ under $RAGDP_RESULTS, else ~/.local/share/ragdp/results")
     ap.add_argument("--policy", default=None, help="a policy of the task (default: edm)")
     add_sampling_arguments(ap)
     ap.add_argument("--no-progress", action="store_true")
@@ -55,14 +57,15 @@ def main(argv: list[str] | None = None) -> int:
     offered = {p.name: p for p in server_policies(args.server, args.api_key, args.timeout,
                                                    args.retry_budget)}
     configs = resolve_grid(grid_for(args), args.task, offered)
-    rows = run_grid(args.task, configs, args.out, server=args.server, episodes=args.episodes,
-                    seed=args.seed, num_envs=args.num_envs, horizon=args.horizon,
+    out = args.out or default_results_dir() / "demo"
+    rows = run_grid(args.task, configs, out, server=args.server, episodes=args.episodes,
+                    seed=args.seed, num_envs=args.num_envs, max_steps=args.max_steps,
                     api_key=args.api_key, timeout_s=args.timeout, budget_s=args.retry_budget,
                     progress=not args.no_progress)
     print(f"\n{args.task}, {args.episodes} episodes per row from seed {args.seed} "
           f"(the same seeds in every row):\n")
-    print((args.out / "table.md").read_text())
-    print(f"results in {args.out}", file=sys.stderr)
+    print((out / "table.md").read_text())
+    print(f"results in {out}", file=sys.stderr)
     if any(r["errors"] for r in rows):
         raise EpisodesFailed("some episodes ended in errors: rerun to retry them")
     return 0

@@ -7,7 +7,7 @@
 With only --task, the server's default policy for the task runs its default request (listed
 by GET /v1/policies); with --sampler alone, the task's policy that offers it. Environments run
 in parallel worker processes (one client connection each), so concurrent requests reach the
-server and its batching. Every finished episode is appended to OUT.jsonl as it ends; --resume
+server and its batching. Every finished episode is appended to OUT.jsonl.gz as it ends; --resume
 continues an interrupted run without repeating finished seeds (and refuses episodes recorded
 with another policy or configuration); Ctrl-C leaves a valid partial result. A call that
 keeps failing transiently for the whole retry budget (--retry-budget seconds, long enough to
@@ -33,7 +33,14 @@ import numpy as np
 from envs.base import EVAL_SEED_START
 from envs.episode import Chunk, call_seed
 from envs.ray_pool import ray_executor
-from envs.runner import begin_run, read_records, run_episodes, run_summary
+from envs.runner import (
+    add_max_steps_argument,
+    begin_run,
+    read_records,
+    records_path,
+    run_episodes,
+    run_summary,
+)
 from envs.tasks import get_task, task_names
 from ragdp.atomic import write_json_atomic
 from ragdp.errors import ConfigError, EpisodesFailed, cli
@@ -270,7 +277,7 @@ def plan_run(task: str, server: str, request: SamplingRequest, api_key: str | No
 
 def rollout(task: str, server: str, request: SamplingRequest, episodes: int, seed: int,
             num_envs: int, out: Path | None, resume: bool = False, api_key: str | None = None,
-            timeout_s: float = 30.0, budget_s: float = 20.0, horizon: int | None = None,
+            timeout_s: float = 30.0, budget_s: float = 20.0, max_steps: int | None = None,
             progress: bool = True, ray: str | None = None, grow_kb: bool = False,
             policy: str | None = None) -> dict[str, Any]:
     """Run a rollout and return (and write) its summary. KeyboardInterrupt carries the partial
@@ -297,11 +304,11 @@ def rollout(task: str, server: str, request: SamplingRequest, episodes: int, see
     factory = functools.partial(_make_remote, server, api_key, timeout_s, budget_s,
                                 policy.name, request, grow, index)
     seeds = list(range(seed, seed + episodes))
-    jsonl = out.with_suffix(".jsonl") if out else None
+    jsonl = records_path(out) if out else None
     header = {"task": task, "server": server, "policy": policy.name,
               "policy_fingerprint": policy.fingerprint or None,
               **request.as_dict(),
-              "horizon": horizon or get_task(task).horizon,
+              "max_steps": max_steps or get_task(task).max_steps,
               "seeds": [seeds[0], seeds[-1]], "num_envs": num_envs,
               **({"grow_kb": True} if grow_kb else {})}
     if out:
@@ -310,7 +317,8 @@ def rollout(task: str, server: str, request: SamplingRequest, episodes: int, see
     try:
         records = run_episodes(task, seeds, factory, n_obs_steps=policy.n_obs_steps,
                                n_action_steps=policy.n_action_steps, workers=num_envs,
-                               horizon=horizon, jsonl=jsonl, resume=resume, progress=progress,
+                               max_steps=max_steps, record_file=jsonl, resume=resume,
+                               progress=progress,
                                desc=f"{task} {policy.name} {request.sampler}",
                                executor=ray_executor(ray, task, factory) if ray else None)
     except KeyboardInterrupt:
@@ -353,7 +361,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--episodes", type=int, default=50)
     ap.add_argument("--seed", type=int, default=EVAL_SEED_START)
     ap.add_argument("--num-envs", type=int, default=4)
-    ap.add_argument("--horizon", type=int, default=None, help="override the task's horizon")
+    add_max_steps_argument(ap)
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--resume", action="store_true")
     ap.add_argument("--no-progress", action="store_true")
@@ -374,7 +382,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         s = rollout(args.task, args.server, request, args.episodes, args.seed, args.num_envs,
                     out, args.resume, args.api_key, args.timeout, args.retry_budget,
-                    args.horizon, not args.no_progress, args.ray, args.grow_kb, args.policy)
+                    args.max_steps, not args.no_progress, args.ray, args.grow_kb, args.policy)
     except KeyboardInterrupt as e:
         s = e.args[0] if e.args and isinstance(e.args[0], dict) else None
         if s:
@@ -382,7 +390,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"interrupted: partial result in {out} (resume with --resume)", file=sys.stderr)
         raise
     print(format_summary(s), file=sys.stderr)
-    print(f"results: {out} and {out.with_suffix('.jsonl')}", file=sys.stderr)
+    print(f"results: {out} and {records_path(out)}", file=sys.stderr)
     if s["errors"]:
         raise EpisodesFailed(f"{s['errors']} episode(s) ended in errors: rerun with --resume "
                              f"to retry them")

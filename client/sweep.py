@@ -1,7 +1,8 @@
 """Speed/accuracy sweeps: the paper's grid (or your own) against a running server.
 
     python -m client.sweep --task square_ph --grid paper [--episodes 50] [--server URL]
-        [--out results/sweeps/square_ph-paper] [--num-envs 4]
+        [--out DIR] [--num-envs 4]     # default DIR: sweeps/TASK-GRID under $RAGDP_RESULTS,
+                                       # else under ~/.local/share/ragdp/results
     python -m client.sweep --task square_ph --grid my_grid.yaml
 
 The paper grid, per task (policies "<task>-ddpm" and "<task>-edm"):
@@ -29,7 +30,7 @@ from pathlib import Path
 from typing import Any
 
 from envs.base import EVAL_SEED_START
-from envs.runner import check_same_run
+from envs.runner import add_max_steps_argument, check_same_run, default_results_dir
 from envs.tasks import get_task, task_names
 from ragdp.errors import ConfigError, EpisodesFailed, cli
 from ragdp_wire.contract import SAMPLING_FIELDS, PolicyInfo, SamplingRequest
@@ -196,7 +197,7 @@ def write_plots(rows: list[dict], out: Path, task: str) -> None:
 
 
 def run_grid(task: str, configs: list[dict], out: Path, *, server: str, episodes: int,
-             seed: int, num_envs: int, horizon: int | None = None, api_key: str | None = None,
+             seed: int, num_envs: int, max_steps: int | None = None, api_key: str | None = None,
              timeout_s: float = 60.0, budget_s: float = 20.0,
              progress: bool = True, ray: str | None = None) -> list[dict[str, Any]]:
     """Run every configuration (reusing finished rows of the same configuration), then write
@@ -213,7 +214,7 @@ def run_grid(task: str, configs: list[dict], out: Path, *, server: str, episodes
                                         c["policy"], check=False)
             header = {"task": task, "policy": policy.name,
                       "policy_fingerprint": policy.fingerprint or None, **resolved.as_dict(),
-                      "horizon": horizon or get_task(task).horizon, "seeds": [seed]}
+                      "max_steps": max_steps or get_task(task).max_steps, "seeds": [seed]}
             check_same_run(path, prev, header)
             if prev.get("complete") and prev["episodes"] == episodes:
                 results[c["name"]] = prev
@@ -223,7 +224,7 @@ def run_grid(task: str, configs: list[dict], out: Path, *, server: str, episodes
         try:
             results[c["name"]] = rollout(task, server, request, episodes, seed, num_envs, path,
                                          resume=True, api_key=api_key, timeout_s=timeout_s,
-                                         budget_s=budget_s, horizon=horizon, progress=progress,
+                                         budget_s=budget_s, max_steps=max_steps, progress=progress,
                                          ray=ray, policy=c["policy"])
         except KeyboardInterrupt:
             print(f"interrupted in {c['name']}: rerun the same command to resume",
@@ -245,16 +246,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--episodes", type=int, default=50)
     ap.add_argument("--seed", type=int, default=EVAL_SEED_START)
     ap.add_argument("--num-envs", type=int, default=4)
-    ap.add_argument("--horizon", type=int, default=None)
+    add_max_steps_argument(ap)
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
-    out = args.out or Path("results") / "sweeps" / f"{args.task}-{Path(args.grid).stem}"
+    out = args.out or default_results_dir() / "sweeps" / f"{args.task}-{Path(args.grid).stem}"
     offered = {p.name: p for p in server_policies(args.server, args.api_key, args.timeout,
                                                    args.retry_budget)}
     configs = resolve_grid(load_grid(args.grid), args.task, offered)
     rows = run_grid(args.task, configs, out, server=args.server, episodes=args.episodes,
-                    seed=args.seed, num_envs=args.num_envs, horizon=args.horizon,
+                    seed=args.seed, num_envs=args.num_envs, max_steps=args.max_steps,
                     api_key=args.api_key, timeout_s=args.timeout, budget_s=args.retry_budget,
                     progress=not args.no_progress, ray=args.ray)
     print((out / "table.md").read_text())

@@ -37,7 +37,7 @@ class TaskSpec:
     obs_keys: tuple[str, ...]              # fixed order of the flat observation vector
     obs_dims: dict[str, int]               # per key
     action_dim: int
-    horizon: int                           # max control steps per episode
+    max_steps: int                         # control steps an episode may take at most
     control_freq: int                      # Hz
     action_normalization: str = "identity"  # "identity" (delta actions in [-1,1]) or "minmax"
     env_kwargs: dict[str, Any] = field(default_factory=dict, hash=False, compare=False)

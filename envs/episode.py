@@ -4,7 +4,7 @@ different observation-to-actions callables, so their numbers are made the same w
 
 Each control step the loop keeps the last T_o flat observations (the first one repeated at the
 start, as Diffusion Policy's runner does), asks the policy for a chunk, executes its first T_a
-actions, and ends on success or at the task's horizon.
+actions, and ends on success or after the task's max_steps.
 """
 
 from __future__ import annotations
@@ -49,15 +49,28 @@ class EpisodeRecord:
     error: str | None = None                  # set when the episode could not be finished
 
     def to_json(self) -> dict[str, Any]:
-        return asdict(self)
+        """As recorded: times rounded to 0.01 ms (call_ms, every `*_ms` of call_info) and
+        1 ms (wall_s), other floats to 6 significant digits; far below the timing noise, and
+        a record a third of the size of full float reprs."""
+        return _rounded(asdict(self))
+
+
+def _rounded(v: Any, ms: bool = False, key: str = "") -> Any:
+    if isinstance(v, float):
+        return round(v, 3) if key == "wall_s" else round(v, 2) if ms else float(f"{v:.6g}")
+    if isinstance(v, dict):
+        return {k: _rounded(x, ms or k.endswith("_ms"), k) for k, x in v.items()}
+    if isinstance(v, list):
+        return [_rounded(x, ms, key) for x in v]
+    return v
 
 
 def run_episode(env: TaskEnv, seed: int, act: ActFn, n_obs_steps: int, n_action_steps: int,
-                horizon: int | None = None) -> EpisodeRecord:
+                max_steps: int | None = None) -> EpisodeRecord:
     """Run one episode from `seed`. Exceptions raised by `act` propagate to the caller, which
     decides whether to retry or to record an error."""
     spec = env.spec
-    horizon = horizon or spec.horizon
+    max_steps = max_steps or spec.max_steps
     t0 = time.perf_counter()
     if hasattr(act, "begin_episode"):
         act.begin_episode(seed)
@@ -67,7 +80,7 @@ def run_episode(env: TaskEnv, seed: int, act: ActFn, n_obs_steps: int, n_action_
     keep = hasattr(act, "end_episode")
     seen: list[np.ndarray] = []
     done: list[np.ndarray] = []
-    while steps < horizon and not success:
+    while steps < max_steps and not success:
         t = time.perf_counter()
         chunk = act(np.stack(history).astype(np.float32))
         call_ms.append((time.perf_counter() - t) * 1e3)
@@ -85,7 +98,7 @@ def run_episode(env: TaskEnv, seed: int, act: ActFn, n_obs_steps: int, n_action_
             history.append(spec.flatten_obs(result.obs))
             if result.success:
                 success = True
-            if success or steps >= horizon:
+            if success or steps >= max_steps:
                 break
     if keep and done:
         act.end_episode(seed, success, np.stack(seen).astype(np.float32),

@@ -23,7 +23,13 @@ from ragdp_wire.contract import SamplingRequest, add_sampling_arguments, samplin
 
 from .base import EVAL_SEED_START
 from .episode import Chunk, call_seed
-from .runner import begin_run, run_episodes, run_summary
+from .runner import (
+    add_max_steps_argument,
+    begin_run,
+    records_path,
+    run_episodes,
+    run_summary,
+)
 from .tasks import get_task
 from .worker import WorkerSetupError
 
@@ -66,7 +72,7 @@ class InProcessPolicy:
         if r.errors:
             raise RuntimeError(r.errors[0])
         self.previous = r.previous[0] if r.previous else None
-        return Chunk(r.actions[0], {"nfe": r.nfes[0] if r.nfes else r.nfe,
+        return Chunk(r.actions[0], {"nfe": r.nfe,
                                     "start": r.starts[0],
                                     "retrieve_ms": r.retrieve_ms, "denoise_ms": r.denoise_ms})
 
@@ -107,20 +113,21 @@ def describe(bundle: str, policy: str | None, task: str | None = None) -> dict:
 
 
 def evaluate(task: str, bundle: str, info: dict, factory, seeds: list[int], config: dict, *,
-             workers: int, horizon: int | None = None, out: Path | None = None,
+             workers: int, max_steps: int | None = None, out: Path | None = None,
              resume: bool = False, progress: bool = True) -> dict:
     """Run `factory`'s act-function over `seeds` and summarise; `config` describes the run in
-    the summary. With `out`, episodes go to out.jsonl as they end and the summary to out."""
+    the summary. With `out`, episodes go to out.jsonl.gz as they end and the summary to out."""
     header = {"task": task, "bundle": bundle, "policy": info["policy"],
-              "policy_fingerprint": info.get("fingerprint"), **config, "horizon": horizon,
-              "seeds": [seeds[0], seeds[-1]]}
+              "policy_fingerprint": info.get("fingerprint"), **config,
+              "max_steps": max_steps or get_task(task).max_steps, "seeds": [seeds[0], seeds[-1]]}
     existed = out is not None and out.exists()
     if out:
         begin_run(out, header, resume)
     try:
         records = run_episodes(task, seeds, factory, n_obs_steps=info["n_obs_steps"],
                                n_action_steps=info["n_action_steps"], workers=workers,
-                               horizon=horizon, jsonl=out.with_suffix(".jsonl") if out else None,
+                               max_steps=max_steps,
+                               record_file=records_path(out) if out else None,
                                resume=resume, progress=progress,
                                desc=f"{task} {info['policy']}")
     except WorkerSetupError:   # bad settings: no episode ran, leave no summary behind
@@ -145,8 +152,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--episodes", type=int, default=20)
     ap.add_argument("--seed", type=int, default=EVAL_SEED_START)
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--horizon", type=int, default=None, help="override the task's horizon")
-    ap.add_argument("--out", type=Path, default=None, help="summary JSON (+ .jsonl episodes)")
+    add_max_steps_argument(ap)
+    ap.add_argument("--out", type=Path, default=None, help="summary JSON (+ .jsonl.gz episodes)")
     ap.add_argument("--resume", action="store_true")
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
@@ -163,7 +170,7 @@ def main(argv: list[str] | None = None) -> int:
                                 args.backend, index=info["observation_index"])
     summary = evaluate(args.task, args.bundle, info, factory,
                        list(range(args.seed, args.seed + args.episodes)), request.as_dict(),
-                       workers=args.workers, horizon=args.horizon, out=args.out,
+                       workers=args.workers, max_steps=args.max_steps, out=args.out,
                        resume=args.resume, progress=not args.no_progress)
     lo, hi = summary["ci95"]
     rate, ms = summary["success_rate"], summary["latency_per_action_ms"]

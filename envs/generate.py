@@ -72,7 +72,7 @@ def rollout(task: str, attempt: Attempt) -> tuple[dict[str, Any], dict[str, np.n
     steps: dict[str, list[np.ndarray]] = {"states": [], "actions": [], "rewards": [], "dones": []}
     obs_seq: dict[str, list[np.ndarray]] = {k: [] for k in spec.obs_keys}
     success = False
-    for _ in range(spec.horizon):
+    for _ in range(spec.max_steps):
         steps["states"].append(env.get_state())
         for k in spec.obs_keys:
             obs_seq[k].append(np.asarray(obs[k]))

@@ -77,7 +77,7 @@ class PushTTaskEnv:
             "block_pose": np.asarray(raw_info["block_pose"], dtype=np.float64),
             "step": self._steps,
         }
-        done = success or self._steps >= self.spec.horizon
+        done = success or self._steps >= self.spec.max_steps
         return StepResult(self._format_obs(obs), float(reward), done, success, info)
 
     def score(self) -> dict[str, float]:

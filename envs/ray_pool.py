@@ -30,11 +30,11 @@ _RUN: dict[str, Any] = {"id": None}
 
 
 def _episode(run_id: str, task: str, make_act: Callable[[], ActFn], seed: int,
-             n_obs_steps: int, n_action_steps: int, horizon: int | None) -> dict:
+             n_obs_steps: int, n_action_steps: int, max_steps: int | None) -> dict:
     if _RUN["id"] != run_id:          # first episode of this run in this process
         worker.setup(task, make_act)
         _RUN["id"] = run_id
-    return worker.run_one(seed, n_obs_steps, n_action_steps, horizon)
+    return worker.run_one(seed, n_obs_steps, n_action_steps, max_steps)
 
 
 def connect(address: str) -> None:
@@ -58,7 +58,7 @@ def connect(address: str) -> None:
 
 
 class RayExecutor:
-    """`submit(seed, n_obs_steps, n_action_steps, horizon)` -> a Future of the episode's
+    """`submit(seed, n_obs_steps, n_action_steps, max_steps)` -> a Future of the episode's
     record (a dict, as a local worker returns it); an envs.worker.EpisodeExecutor with
     `workers` episodes in flight."""
 

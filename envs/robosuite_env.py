@@ -75,7 +75,7 @@ class RobosuiteTaskEnv:
     """A robosuite task with a fixed low-dim observation layout.
 
     Attributes:
-        spec: the task spec (obs keys/dims, horizon, action dim).
+        spec: the task spec (obs keys/dims, max_steps, action dim).
         raw: the underlying robosuite env, for experts that read privileged state.
     """
 
@@ -144,7 +144,7 @@ class RobosuiteTaskEnv:
         self._success_seen |= success
         for name, check in self._milestones.items():
             self._seen[name] = self._seen[name] or check(self.raw)
-        done = success or self._t >= self.spec.horizon
+        done = success or self._t >= self.spec.max_steps
         return StepResult(obs=self._convert(raw_obs), reward=float(reward), done=done,
                           success=success, info=dict(info, t=self._t))
 

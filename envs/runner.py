@@ -2,37 +2,77 @@
 each worker) and `client.rollout` (policy behind the network).
 
 Each worker builds its environment and its act-function once (from a picklable factory) and
-runs `envs.episode.run_episode` per seed. Finished episodes are appended to a JSON-lines file
-as they end (`RecordSink`), so an interrupted run keeps them, and `resume` skips the seeds
-already finished there (errored ones run again). An episode whose act-function keeps failing
+runs `envs.episode.run_episode` per seed. Finished episodes are appended to a records file
+(X.jsonl.gz beside the summary X.json, `records_path`) as they end (`RecordSink`), so an
+interrupted run keeps them, and `resume` skips the seeds already finished there (errored ones
+run again). An episode whose act-function keeps failing
 is recorded with `error` set, never as a success.
 """
 
 from __future__ import annotations
 
+import argparse
+import gzip
 import json
 import os
+import zlib
 from collections.abc import Callable
 from concurrent.futures import FIRST_COMPLETED, Future, wait
 from pathlib import Path
 
 from tqdm import tqdm
 
-from ragdp.atomic import write_json_atomic, write_text_atomic
+from ragdp.atomic import write_atomic, write_json_atomic
 from ragdp.errors import ConfigError
 from ragdp_wire.contract import SAMPLING_FIELDS
 
 from .episode import ActFn, EpisodeRecord, summarize
 from .worker import EpisodeExecutor, LocalExecutor, WorkerSetupError
 
+RECORDS_SUFFIX = ".jsonl.gz"
+
+
+def records_path(out: Path) -> Path:
+    """Where the per-episode records of the run summarised in `out` (X.json) go: X.jsonl.gz,
+    one gzip member per episode (a torn last member from a crash is ignored on reading)."""
+    return out.with_suffix(RECORDS_SUFFIX)
+
+
+def default_results_dir() -> Path:
+    """Where the tools write when no --out is given: $RAGDP_RESULTS, else ragdp/ under
+    $XDG_DATA_HOME (~/.local/share): outside the source tree."""
+    if os.environ.get("RAGDP_RESULTS"):
+        return Path(os.environ["RAGDP_RESULTS"])
+    base = os.environ.get("XDG_DATA_HOME") or Path.home() / ".local" / "share"
+    return Path(base) / "ragdp" / "results"
+
+
+def read_lines(path: Path) -> list[str]:
+    """The JSON lines of a records file: gzip members (X.jsonl.gz), or plain text for the
+    X.jsonl files of runs written before 2026-12-20; a torn tail is dropped."""
+    if path.suffix != ".gz":
+        return path.read_text().splitlines() if path.exists() else []
+    if not path.exists():
+        legacy = path.with_suffix("")              # X.jsonl
+        return legacy.read_text().splitlines() if legacy.exists() else []
+    data, text = path.read_bytes(), []
+    while data:
+        d = zlib.decompressobj(wbits=31)
+        try:
+            text.append(d.decompress(data))
+        except zlib.error:
+            break
+        if not d.eof:                             # the last member was cut short
+            break
+        data = d.unused_data
+    return b"".join(text).decode(errors="replace").splitlines()
+
 
 def read_records(path: Path) -> list[EpisodeRecord]:
-    """Episodes in a JSON-lines file, the last record of each seed (a resumed run re-runs
-    errored episodes); a torn last line from a crash is ignored."""
-    if not path.exists():
-        return []
+    """Episodes in a records file (records_path), the last record of each seed (a resumed run
+    re-runs errored episodes); a torn last record from a crash is ignored."""
     by_seed: dict[int, EpisodeRecord] = {}
-    for line in path.read_text().splitlines():
+    for line in read_lines(path):
         try:
             rec = EpisodeRecord(**json.loads(line))
         except (json.JSONDecodeError, TypeError):
@@ -41,8 +81,12 @@ def read_records(path: Path) -> list[EpisodeRecord]:
     return list(by_seed.values())
 
 
+def _member(rec: EpisodeRecord) -> bytes:
+    return gzip.compress((json.dumps(rec.to_json()) + "\n").encode(), mtime=0)
+
+
 class RecordSink:
-    """Appends episode records to a JSON-lines file, each one fsynced as it ends.
+    """Appends episode records to a records file, each one a gzip member fsynced as it ends.
 
     The file is opened per record and its (inode, size) checked against what this run last
     wrote: when something replaced or truncated it under the run (an editor, a `git checkout`
@@ -66,8 +110,8 @@ class RecordSink:
         if self._stat() != self._written:
             self.sync()
             return
-        with open(self.path, "a") as f:
-            f.write(json.dumps(rec.to_json()) + "\n")
+        with open(self.path, "ab") as f:
+            f.write(_member(rec))
             f.flush()
             os.fsync(f.fileno())
         self._written = self._stat()
@@ -77,14 +121,14 @@ class RecordSink:
         if self._stat() == self._written and self._written is not None:
             return
         merged = {r.seed: r for r in read_records(self.path)} | self.records
-        write_text_atomic(self.path, "".join(json.dumps(r.to_json()) + "\n"
-                                             for r in merged.values()))
+        write_atomic(self.path, b"".join(_member(r) for r in merged.values()))
         self._written = self._stat()
 
 
 def run_episodes(task: str, seeds: list[int], make_act: Callable[[], ActFn], *,
                  n_obs_steps: int, n_action_steps: int, workers: int = 1,
-                 horizon: int | None = None, jsonl: Path | None = None, resume: bool = False,
+                 max_steps: int | None = None, record_file: Path | None = None,
+                 resume: bool = False,
                  progress: bool = True, desc: str = "episodes",
                  executor: Callable[[int], EpisodeExecutor] | None = None
                  ) -> list[EpisodeRecord]:
@@ -93,17 +137,18 @@ def run_episodes(task: str, seeds: list[int], make_act: Callable[[], ActFn], *,
     in what `executor(workers)` makes (envs.ray_pool.ray_executor: Ray tasks on a cluster).
     KeyboardInterrupt stops new episodes, keeps the finished ones, and re-raises."""
     done: list[EpisodeRecord] = []
-    if jsonl is not None:
-        jsonl.parent.mkdir(parents=True, exist_ok=True)
+    if record_file is not None:
+        record_file.parent.mkdir(parents=True, exist_ok=True)
         if resume:   # finished episodes are kept; errored ones run again
-            done = [r for r in read_records(jsonl) if r.seed in set(seeds) and r.error is None]
-        elif jsonl.exists():
-            jsonl.unlink()
+            done = [r for r in read_records(record_file)
+                    if r.seed in set(seeds) and r.error is None]
+        elif record_file.exists():
+            record_file.unlink()
     finished = {r.seed for r in done}
     todo = [s for s in seeds if s not in finished]
     bar = tqdm(total=len(seeds), initial=len(finished), desc=desc, disable=not progress,
                dynamic_ncols=True)
-    sink = RecordSink(jsonl, done) if jsonl is not None else None
+    sink = RecordSink(record_file, done) if record_file is not None else None
     n = max(1, min(workers, len(todo) or 1))
     pool = executor(n) if executor is not None else LocalExecutor(n, task, make_act)
     pending: set[Future] = set()
@@ -111,7 +156,7 @@ def run_episodes(task: str, seeds: list[int], make_act: Callable[[], ActFn], *,
     try:
         while queue or pending:
             while queue and len(pending) < pool.in_flight:
-                pending.add(pool.submit(queue.pop(0), n_obs_steps, n_action_steps, horizon))
+                pending.add(pool.submit(queue.pop(0), n_obs_steps, n_action_steps, max_steps))
             finished_now, pending = wait(pending, return_when=FIRST_COMPLETED)
             for fut in finished_now:
                 result = fut.result()
@@ -145,13 +190,24 @@ class ResumeMismatch(ConfigError):
 
 
 # What makes two runs' episodes the same experiment; a summary's header records them all.
-RUN_KEYS = ("task", "policy", *SAMPLING_FIELDS, "horizon")
+RUN_KEYS = ("task", "policy", *SAMPLING_FIELDS, "max_steps")
+
+
+def add_max_steps_argument(ap: argparse.ArgumentParser) -> None:
+    """`--max-steps`: the episode cap of every episode tool (`--horizon`, its former name, is
+    still read; the chunk length is the policy's horizon)."""
+    ap.add_argument("--max-steps", type=int, default=None,
+                    help="end an episode after this many control steps (default: the task's)")
+    ap.add_argument("--horizon", dest="max_steps", type=int, help=argparse.SUPPRESS)
 
 
 def check_same_run(path: Path, prev: dict, header: dict) -> None:
     """Raise ResumeMismatch when the summary `prev` (read from `path`) was recorded with
     another policy fingerprint or configuration (RUN_KEYS, the first seed) than `header`.
-    A value an older summary did not record (missing or null) is not compared."""
+    A value an older summary did not record (missing or null) is not compared; an older
+    summary's `horizon` is its max_steps (the episode cap's former name)."""
+    if "max_steps" not in prev and "horizon" in prev:
+        prev = {**prev, "max_steps": prev["horizon"]}
     old, new = prev.get("policy_fingerprint"), header.get("policy_fingerprint")
     if old and new and old != new:
         raise ResumeMismatch(
@@ -175,7 +231,7 @@ def begin_run(out: Path, header: dict, resume: bool) -> None:
     """Before a run's episodes: refuse to resume episodes that another policy or
     configuration produced (`check_same_run`), then write out's summary at once, so that even
     a killed run's episodes say which policy made them."""
-    jsonl = out.with_suffix(".jsonl")
+    jsonl = records_path(out)
     if resume and out.exists():
         try:
             prev = json.loads(out.read_text())

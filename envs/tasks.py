@@ -26,11 +26,11 @@ _ROBOSUITE_KWARGS: dict[str, Any] = dict(
     use_object_obs=True, hard_reset=False)
 
 
-def _robosuite_spec(name: str, env_name: str, object_dim: int, horizon: int) -> TaskSpec:
+def _robosuite_spec(name: str, env_name: str, object_dim: int, max_steps: int) -> TaskSpec:
     return TaskSpec(
         name=name, env_name=env_name, env_type=1,
         obs_keys=("object", *_ROBOT_DIMS), obs_dims={"object": object_dim, **_ROBOT_DIMS},
-        action_dim=7, horizon=horizon, control_freq=20, action_normalization="identity",
+        action_dim=7, max_steps=max_steps, control_freq=20, action_normalization="identity",
         env_kwargs=dict(_ROBOSUITE_KWARGS),
         lerobot_features={LEROBOT_STATE: tuple(_ROBOT_DIMS), LEROBOT_ENV: ("object",)})
 
@@ -43,7 +43,7 @@ TASKS: Mapping[str, TaskSpec] = MappingProxyType({
         name="pusht", env_name="gym_pusht/PushT-v0", env_type=2,
         obs_keys=("agent_pos", "environment_state"),
         obs_dims={"agent_pos": 2, "environment_state": 16},
-        action_dim=2, horizon=300, control_freq=10, action_normalization="minmax",
+        action_dim=2, max_steps=300, control_freq=10, action_normalization="minmax",
         env_kwargs={"obs_type": "environment_state_agent_pos"},
         lerobot_features={LEROBOT_STATE: ("agent_pos",), LEROBOT_ENV: ("environment_state",)}),
 })

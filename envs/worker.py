@@ -3,7 +3,7 @@ act-function, built once), and the executors that run episodes in such processes
 
 `LocalExecutor` runs them in local worker processes; `envs.ray_pool.RayExecutor` as Ray tasks
 on a cluster. Both run `run_one`, so a seed gives the same episode either way, and both offer
-`submit(seed, n_obs_steps, n_action_steps, horizon) -> Future[dict]`, `terminate()` and
+`submit(seed, n_obs_steps, n_action_steps, max_steps) -> Future[dict]`, `terminate()` and
 `shutdown()` (`EpisodeExecutor`): `envs.runner.run_episodes` takes one."""
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ class EpisodeExecutor(Protocol):
     in_flight: int          # how many episodes to keep submitted at once
 
     def submit(self, seed: int, n_obs_steps: int, n_action_steps: int,
-               horizon: int | None) -> Future: ...
+               max_steps: int | None) -> Future: ...
 
     def terminate(self) -> None:
         """Stop the episodes still running or waiting (Ctrl-C, a setup error)."""
@@ -52,13 +52,13 @@ def setup(task: str, make_act: Callable[[], ActFn]) -> None:
         _STATE["setup_error"] = f"{type(e).__name__}: {e}".strip()[:2000]
 
 
-def run_one(seed: int, n_obs_steps: int, n_action_steps: int, horizon: int | None) -> dict:
+def run_one(seed: int, n_obs_steps: int, n_action_steps: int, max_steps: int | None) -> dict:
     """One episode in this worker: its record as JSON, or {"setup_error": why}."""
     if "setup_error" in _STATE:
         return {"setup_error": _STATE["setup_error"]}
     try:
         rec = run_episode(_STATE["env"], seed, _STATE["act"], n_obs_steps, n_action_steps,
-                          horizon)
+                          max_steps)
     except Exception as e:  # noqa: BLE001 - recorded, not swallowed
         rec = EpisodeRecord(seed=seed, success=False, length=0, score={}, calls=0, call_ms=[],
                             call_info=[], wall_s=0.0,
@@ -84,12 +84,12 @@ class LocalExecutor:
                                          initializer=_init_local, initargs=(task, make_act))
 
     def submit(self, seed: int, n_obs_steps: int, n_action_steps: int,
-               horizon: int | None) -> Future:
-        return self._pool.submit(run_one, seed, n_obs_steps, n_action_steps, horizon)
+               max_steps: int | None) -> Future:
+        return self._pool.submit(run_one, seed, n_obs_steps, n_action_steps, max_steps)
 
     def terminate(self) -> None:
         """Stop the running episodes too: the workers ignore SIGINT, so the interpreter's exit
-        would otherwise wait for each to finish its episode (minutes on a long horizon)."""
+        would otherwise wait for each to finish its episode (minutes on a long episode)."""
         self._pool.shutdown(wait=False, cancel_futures=True)
         for proc in set(mp.active_children()) - self._before:
             proc.terminate()

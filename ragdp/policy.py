@@ -43,7 +43,7 @@ from .sampling import (
 )
 from .unet import ConditionalUnet1D
 from .vision import FrameFeatures, ImagePrevious
-from .warm import Previous, agreement, cross_demo_limits, guess, jump_limit
+from .warm import Previous, guess, jump_limit
 
 
 class ObservationError(ConfigError):
@@ -67,7 +67,6 @@ class ActResult:
     starts: list[str]              # per row: "prior", "retrieved", "retrieved-only" or "warm"
     errors: dict[int, str]         # rows that have no answer, with the reason
     previous: list[Previous] | None = None   # per row, what a warm start of its next call uses
-    nfes: list[int] | None = None  # per row (ragdp-auto rows differ); `nfe` is the largest
 
 
 class Policy:
@@ -107,7 +106,6 @@ class Policy:
         # statistics of the knowledge base, each kept with the knowledge base it came from (a
         # swap_knowledge_base while a batch runs must not mix the old and the new)
         self._jump: tuple[KnowledgeBase, float] | None = None
-        self._limits: tuple[KnowledgeBase, tuple[float, float]] | None = None
 
     def use_backend(self, kind: str = "auto", cache_dir: str | Path | None = None,
                     **options) -> dict:
@@ -331,15 +329,10 @@ class Policy:
                                       "observation, and this leap ratio returns the retrieved "
                                       "chunk itself; use a smaller leap_ratio")
                 starts[i] = "prior"
-            easy = np.zeros(B, bool)
             if plan.warm and previous is not None:
                 T_a = self.horizons.n_action_steps
-                limits = self._auto_limits(kb) if plan.tiers else None
                 for i, prev in enumerate(previous):
                     if prev is not None and self._continues(prev, keys[i], kb):
-                        if limits is not None:
-                            easy[i] = (agreement(prev.chunk, start[i], T_a) <= limits[1]
-                                       and r.distances[i, 0] <= limits[0])
                         start[i] = guess(prev.chunk, start[i], T_a)
                         found[i], starts[i] = True, "warm"
             retrieved = torch.as_tensor(start, device=self.device)
@@ -349,19 +342,7 @@ class Policy:
             if pixels is not None else None
         cond = self._condition(obs, pixels, frames)
         found_t = None if found is None else torch.as_tensor(found)
-        if plan.tiers:                  # ragdp-auto: each row on its tier's plan
-            x = np.empty((B, self.horizons.horizon, self.action_dim), np.float32)
-            nfes = [0] * B
-            for tier, sub in zip((easy, ~easy), plan.tiers):
-                rows = np.flatnonzero(tier)
-                if len(rows):
-                    x[rows], n = self._denoise(sub, cond[rows], [seeds[i] for i in rows],
-                                               retrieved[rows], found_t[rows])
-                    for i in rows:
-                        nfes[i] = n
-        else:
-            x, n = self._denoise(plan, cond, seeds, retrieved, found_t)
-            nfes = [n] * B
+        x, nfe = self._denoise(plan, cond, seeds, retrieved, found_t)
         chunks = self.action_norm.unnormalize(x)
         t2 = time.perf_counter()
         if keys is None:
@@ -372,9 +353,8 @@ class Policy:
         else:
             nexts = None if keys is None else [Previous(x[i], keys[i]) for i in range(B)]
         return ActResult(actions=chunks[:, self.horizons.window.action_slice], chunks=chunks,
-                         nfe=max(nfes), retrieve_ms=(t1 - t0) * 1e3, denoise_ms=(t2 - t1) * 1e3,
-                         retrieval=retrieval, starts=starts, errors=errors, previous=nexts,
-                         nfes=nfes)
+                         nfe=nfe, retrieve_ms=(t1 - t0) * 1e3, denoise_ms=(t2 - t1) * 1e3,
+                         retrieval=retrieval, starts=starts, errors=errors, previous=nexts)
 
     def _denoise(self, plan: SamplingPlan, cond: torch.Tensor, seeds: list[int],
                  retrieved: torch.Tensor | None, found: torch.Tensor | None
@@ -385,27 +365,6 @@ class Policy:
         out = run_plan(plan, self.noise_model, self.noise_model.denoiser(net, cond), noise,
                        retrieved, found)
         return out.x.float().cpu().numpy(), out.nfe
-
-    @property
-    def agreement_limit(self) -> float:
-        """ragdp-auto: how well a warm start must agree with its retrieved chunk to take one
-        step (ragdp.warm.cross_demo_limits)."""
-        return self._auto_limits(self.kb)[1]
-
-    @property
-    def distance_limit(self) -> float:
-        """ragdp-auto: how close to the knowledge base a query must be to take one step."""
-        return self._auto_limits(self.kb)[0]
-
-    def _auto_limits(self, kb: KnowledgeBase) -> tuple[float, float]:
-        if self._limits is None or self._limits[0] is not kb:
-            self._limits = (kb, cross_demo_limits(kb.keys, kb.values, kb.origins, kb.search,
-                                                  self.horizons.n_action_steps))
-        return self._limits[1]
-
-    def continues(self, previous: Previous, key: np.ndarray) -> bool:
-        """Whether a window (embedded `key`) continues the episode of `previous`."""
-        return self._continues(previous, key, self.kb)
 
     def _continues(self, previous: Previous, key: np.ndarray, kb: KnowledgeBase | None) -> bool:
         return bool(np.linalg.norm(key - previous.key) <= self._jump_limit(kb))

@@ -29,9 +29,9 @@ fractional timesteps between the trained ones, as k-diffusion wraps a discrete m
   chunk shifted by the T_a executed steps, its missing last T_a steps taken from the retrieved
   chunk (`ragdp.warm`). A row without a usable previous chunk (first call, reset, a jump in the
   observation) starts like `ragdp-sde`.
-- `ragdp-auto` (EDM models only): adaptive compute over ragdp-warm: a row whose warm start
-  agrees with its retrieved chunk, close to the knowledge base, gets 1 step from start_sigma;
-  any other row `num_steps` steps from a higher sigma (`ragdp.policy.Policy.tier`).
+
+(`ragdp-auto`, adaptive compute over ragdp-warm, was measured and removed: it did not pay,
+docs/results.md.)
 """
 
 from __future__ import annotations
@@ -55,11 +55,10 @@ from .solvers import SOLVERS, Callback, Denoiser, SolverResult
 class SamplerInfo:
     solver: str                 # key of solvers.SOLVERS
     models: frozenset[str]      # noise-model kinds it is valid for
-    stochastic: bool = False
 
 
 BASE_SAMPLERS: dict[str, SamplerInfo] = {
-    "ddpm": SamplerInfo("ancestral", frozenset({"vp"}), stochastic=True),
+    "ddpm": SamplerInfo("ancestral", frozenset({"vp"})),
     "ddim": SamplerInfo("euler", frozenset({"vp"})),
     "dpmpp": SamplerInfo("dpmpp_2m", frozenset({"vp", "ve"})),
     "euler": SamplerInfo("euler", frozenset({"ve"})),
@@ -71,10 +70,9 @@ RAGDP_SAMPLERS: dict[str, frozenset[str]] = {
     "ragdp-ve": frozenset({"vp", "ve"}),
     "ragdp-sde": frozenset({"vp", "ve"}),
     "ragdp-warm": frozenset({"vp", "ve"}),
-    "ragdp-auto": frozenset({"ve"}),
 }
 # samplers that start part-way down the noise range: their defaults and their bounds
-PARTIAL_SAMPLERS = ("ragdp-sde", "ragdp-warm", "ragdp-auto")
+PARTIAL_SAMPLERS = ("ragdp-sde", "ragdp-warm")
 # (num_steps, start_sigma) of ragdp-sde / ragdp-warm per noise-model kind, measured on
 # development seeds, never on the evaluation seeds (docs/results.md): on EDM models 2 steps
 # from sigma 2 hold the base's success on square_ph and pusht; on DDPM models 2 steps from
@@ -83,8 +81,6 @@ PARTIAL_SAMPLERS = ("ragdp-sde", "ragdp-warm", "ragdp-auto")
 PARTIAL_DEFAULTS: dict[str, tuple[int, float]] = {"ve": (2, 2.0), "vp": (2, 0.5)}
 DEFAULT_PARTIAL_STEPS, DEFAULT_START_SIGMA = PARTIAL_DEFAULTS["ve"]
 PARTIAL_BASE = "dpmpp"   # the default solver of a partial run (at <= 2 steps it is DDIM)
-AUTO_EASY_SIGMA = 0.5
-AUTO_HARD_STEPS, AUTO_HARD_SIGMA = 2, 2.0    # ragdp-auto's hard rows (num_steps, sigma floor)
 MAX_RETRIEVAL_K = 64
 SAMPLER_NAMES = (*BASE_SAMPLERS, *RAGDP_SAMPLERS)
 _EPS = 1e-9  # so that (1 - 0.9) * 100 counts as 10 steps, not 9
@@ -115,7 +111,6 @@ class SamplingPlan:
     start_sigma: float           # sigma of the start sample's noise
     retrieval_k: int = 1         # neighbours averaged into the start chunk
     warm: bool = False           # start from the session's previous chunk where there is one
-    tiers: tuple = ()            # ragdp-auto: (easy plan, hard plan), chosen per row
 
     @property
     def needs_retrieval(self) -> bool:
@@ -136,8 +131,6 @@ class SamplingPlan:
     def noise_draws(self) -> int:
         """Standard-normal samples `run_plan` draws: the start, and an ancestral solver's fresh
         noise before every step but the last."""
-        if self.tiers:
-            return max(t.noise_draws for t in self.tiers)
         if self.start == "retrieved-only":
             return 0
         n = len(self.sigmas) - 1
@@ -145,9 +138,7 @@ class SamplingPlan:
 
     @property
     def expected_nfe(self) -> int:
-        """Network evaluations of a row (ragdp-auto: of its costliest tier)."""
-        if self.tiers:
-            return max(t.expected_nfe for t in self.tiers)
+        """Network evaluations of a row."""
         n = len(self.sigmas) - 1
         if self.start == "retrieved-only":
             return 0
@@ -179,11 +170,11 @@ def check_request(model: NoiseModel, request: SamplingRequest) -> SamplingReques
 
 
 def make_plan(model: NoiseModel, request: SamplingRequest | None = None, *,
-              start_noise: float | None = None, **settings) -> SamplingPlan:
+              ve_noise_scale: float | None = None, **settings) -> SamplingPlan:
     """Validate a request (`request` and/or its fields as keywords) against `model` and
     resolve it: first the contract's bounds (SamplingRequest.check), then what this model
     allows. Defaults come from the model config: its native step count, and its default base
-    sampler for RAGDP. `start_noise` (an ablation's, not a request's) overrides RAGDP-VE's
+    sampler for RAGDP. `ve_noise_scale` (an ablation's, not a request's) overrides RAGDP-VE's
     start noise scale (default sigma_max, as in Algorithm 2). `start_sigma` and `retrieval_k`
     belong to ragdp-sde / ragdp-warm (k also to every retrieving sampler)."""
     request = check_request(model, sampling_request(request, **settings))
@@ -242,7 +233,7 @@ def make_plan(model: NoiseModel, request: SamplingRequest | None = None, *,
         return SamplingPlan(sampler, base, T, r, full[-1:], "retrieved-only", 0.0, k)
     idx = torch.round(torch.linspace(0, T, n + 1, dtype=torch.float64)).long()
     sigmas = full[idx]
-    scale = float(sigmas[0]) if start_noise is None else float(start_noise)
+    scale = float(sigmas[0]) if ve_noise_scale is None else float(ve_noise_scale)
     return SamplingPlan(sampler, base, T, r, sigmas, "retrieved", scale, k)
 
 
@@ -253,13 +244,11 @@ def _partial_plan(model: NoiseModel, sampler: str, num_steps: int | None,
     any noise model (a DDPM model through its sigma view, `VPNoiseModel.schedule_from`)."""
     if leap_ratio not in (None, 0, 0.0):
         raise SamplingError(f"{sampler!r} starts at start_sigma, not at a leap ratio")
-    auto = sampler == "ragdp-auto"
     steps, sigma = PARTIAL_DEFAULTS.get(model.kind, PARTIAL_DEFAULTS["ve"])
     lo, hi = model.sigma_min, model.sigma_max
-    n = (AUTO_HARD_STEPS if auto else steps) if num_steps is None else int(num_steps)
+    n = steps if num_steps is None else int(num_steps)
     # a default start beyond a model's range (a short linear-beta DDPM) starts at its top
-    s = (AUTO_EASY_SIGMA if auto else min(sigma, hi)) if start_sigma is None \
-        else float(start_sigma)
+    s = min(sigma, hi) if start_sigma is None else float(start_sigma)
     if not (lo < s <= hi) or math.isnan(s):
         raise SamplingError(f"start_sigma must be in ({lo:.4g}, {hi:.4g}] for this "
                             f"{model.kind.upper()} model, got {start_sigma}")
@@ -268,12 +257,6 @@ def _partial_plan(model: NoiseModel, sampler: str, num_steps: int | None,
     if base not in valid:
         raise SamplingError(f"base sampler {base!r} is not valid for {sampler!r} on a "
                             f"{model.kind.upper()} model; valid: {', '.join(valid)}")
-    if auto:
-        easy = _partial_plan(model, "ragdp-warm", 1, None, base, s, k)
-        hard = _partial_plan(model, "ragdp-warm", n, None, base,
-                             min(hi, max(s, AUTO_HARD_SIGMA)), k)
-        return SamplingPlan(sampler, base, n, 0.0, hard.sigmas, "retrieved", s, k, warm=True,
-                            tiers=(easy, hard))
     sigmas = model.schedule_from(n, s)
     return SamplingPlan(sampler, base, n, 0.0, sigmas, "retrieved", s, k,
                         warm=sampler == "ragdp-warm")

@@ -102,8 +102,8 @@ class SamplingRequest:
                                   else getattr(self, n) for n in SAMPLING_FIELDS})
 
 
-SAMPLING_FIELDS = ("sampler", "num_steps", "leap_ratio", "base", "start_sigma", "retrieval_k")
-"""SamplingRequest's fields, in order (checked against the dataclass below)."""
+SAMPLING_FIELDS = tuple(f.name for f in dataclasses.fields(SamplingRequest))
+"""SamplingRequest's fields, in order: the one list, read off the dataclass."""
 
 
 def bound_problem(f: dataclasses.Field, value: Any) -> str | None:
@@ -399,6 +399,3 @@ MESSAGES: dict[str, type] = {
     "Retrieval": Retrieval, "SamplerDefaults": SamplerDefaults, "PolicyInfo": PolicyInfo,
     "ListPoliciesResponse": PolicyList,
 }
-
-
-assert SAMPLING_FIELDS == tuple(f.name for f in dataclasses.fields(SamplingRequest))

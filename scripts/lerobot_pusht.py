@@ -37,12 +37,12 @@ name and renamed. Progress: one line every --log-every steps (loss, steps/s, ETA
 **rollout.** Per episode: `env.reset(seed)`, `policy.reset()`, then per control step the
 observation (the task's keys as LeRobot features, by `TaskSpec.lerobot_features`) through the
 preprocessor, `policy.select_action`, the postprocessor, `env.step`, until success or the
-task's horizon. Before each call that draws a new chunk, `torch.manual_seed(call_seed(seed,
+task's max_steps. Before each call that draws a new chunk, `torch.manual_seed(call_seed(seed,
 chunk))` (envs.episode's per-call seed, as ragdp's rollout sends). Timed per chunk: the
 `select_action` call that drew the chunk (`call_ms`, the time the table compares), and the
 whole control step with the pre- and post-processors (`call_info[i]["step_ms"]`). The
 summary has the fields of envs.episode.summarize (success, Wilson interval, `call_latency_ms`
-= time per chunk); episodes go to OUT.jsonl as they end; --resume continues.
+= time per chunk); episodes go to OUT.jsonl.gz as they end; --resume continues.
 """
 
 from __future__ import annotations
@@ -288,7 +288,7 @@ def rollout(args) -> dict:
     from lerobot.processor.pipeline import PolicyProcessorPipeline
 
     from envs.episode import EpisodeRecord, call_seed
-    from envs.runner import begin_run, read_records, run_summary
+    from envs.runner import RecordSink, begin_run, read_records, records_path, run_summary
     from envs.tasks import get_task, make_env
     from ragdp.atomic import write_json_atomic
 
@@ -305,14 +305,14 @@ def rollout(args) -> dict:
         ckpt, "policy_postprocessor.json", to_transition=policy_action_to_transition,
         to_output=transition_to_policy_action)
     spec = get_task(TASK)
-    horizon = args.horizon or spec.horizon
+    max_steps = args.max_steps or spec.max_steps
     cfg = policy.config
     nfe = cfg.num_inference_steps or cfg.num_train_timesteps
     seeds = list(range(args.seed, args.seed + args.episodes))
     out = Path(args.out) if args.out else None
     header = {"task": TASK, "runner": "lerobot select_action", "checkpoint": str(ckpt),
               "scheduler": cfg.noise_scheduler_type, "num_inference_steps": nfe,
-              "horizon": horizon, "seeds": [seeds[0], seeds[-1]], "threads": args.threads,
+              "max_steps": max_steps, "seeds": [seeds[0], seeds[-1]], "threads": args.threads,
               "torch": torch.__version__, "lerobot": __import__("lerobot").__version__,
               "checkpoint_sha256": _sha256(ckpt / "model.safetensors")}
     records: list[EpisodeRecord] = []
@@ -326,19 +326,19 @@ def rollout(args) -> dict:
                      "write to another --out")
     if out:
         begin_run(out, header, args.resume)
-        records = read_records(out.with_suffix(".jsonl")) if args.resume else []
+        records = read_records(records_path(out)) if args.resume else []
         if not args.resume:
-            out.with_suffix(".jsonl").write_text("")
+            records_path(out).unlink(missing_ok=True)
+        sink = RecordSink(records_path(out), records)
     done = {r.seed for r in records}
     env = make_env(TASK)
     for seed in seeds:
         if seed in done:
             continue
-        rec = _episode(env, spec, policy, pre, post, seed, nfe, horizon, torch, call_seed)
+        rec = _episode(env, spec, policy, pre, post, seed, nfe, max_steps, torch, call_seed)
         records.append(rec)
         if out:
-            with open(out.with_suffix(".jsonl"), "a") as f:
-                f.write(json.dumps(rec.to_json()) + "\n")
+            sink.add(rec)
         wins = sum(r.success for r in records)
         _log(f"seed {seed}: {'success' if rec.success else 'failure'} in {rec.length} steps, "
              f"{np.median(rec.call_ms):.0f} ms/chunk; {wins}/{len(records)}")
@@ -372,7 +372,7 @@ def _load_policy(cls, ckpt: Path, overrides: dict):
     return cls.from_pretrained(tmp).eval()
 
 
-def _episode(env, spec, policy, pre, post, seed, nfe, horizon, torch, call_seed):
+def _episode(env, spec, policy, pre, post, seed, nfe, max_steps, torch, call_seed):
     from envs.episode import EpisodeRecord
 
     t0 = time.perf_counter()
@@ -380,7 +380,7 @@ def _episode(env, spec, policy, pre, post, seed, nfe, horizon, torch, call_seed)
     policy.reset()
     steps, success, chunk, call_ms, call_info = 0, False, 0, [], []
     with torch.inference_mode():
-        while steps < horizon and not success:
+        while steps < max_steps and not success:
             t = time.perf_counter()
             batch = {f: torch.from_numpy(np.concatenate(
                 [np.asarray(obs[k], dtype=np.float32).reshape(-1) for k in keys]))
@@ -417,7 +417,8 @@ RUNS = (("ragdp", "ragdp server, default request, over HTTP (client.rollout)"),
 def _infos(jsonl: Path) -> list[dict]:
     """Every chunk's call_info of a run's episodes (the last record of each seed)."""
     by_seed = {}
-    for line in jsonl.read_text().splitlines() if jsonl.exists() else []:
+    from envs.runner import read_lines
+    for line in read_lines(jsonl):
         try:
             rec = json.loads(line)
         except json.JSONDecodeError:
@@ -439,7 +440,7 @@ def table(args) -> dict:
         r = runs[key]
         ms = r["call_latency_ms"]
         nfe = r.get("nfe_per_call") or r.get("num_inference_steps")
-        step_ms = [i["step_ms"] for i in _infos(results / f"{key}.jsonl") if "step_ms" in i]
+        step_ms = [i["step_ms"] for i in _infos(results / f"{key}.jsonl.gz") if "step_ms" in i]
         rows.append({"run": key, "what": label, "successes": r["successes"],
                      "episodes": r["episodes"], "errors": r["errors"],
                      "success_rate": r["success_rate"], "ci95": r["ci95"],
@@ -522,7 +523,8 @@ def main() -> None:
     r.add_argument("--scheduler", choices=["DDPM", "DDIM"], default=None)
     r.add_argument("--num-inference-steps", type=int, default=None)
     r.add_argument("--threads", type=int, default=1)
-    r.add_argument("--horizon", type=int, default=None, help="override the task's horizon")
+    r.add_argument("--max-steps", type=int, default=None,
+                   help="end an episode after this many control steps (default: the task's)")
     r.add_argument("--out", default=None)
     r.add_argument("--resume", action="store_true")
     tb = sub.add_parser("table")

@@ -15,6 +15,8 @@ import pytest
 from procs import interruptible
 from test_service_support import free_port
 
+from envs.runner import read_lines, records_path
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -68,7 +70,7 @@ def test_rollout_over_each_transport_writes_summary_and_episodes(server, tmp_pat
     out = tmp_path / "r.json"
     url = server.http if transport == "http" else server.grpc
     rollout("--task", "square_ph", "--server", url, "--policy", "square_ph-edm", "--sampler",
-            "ragdp-ve", "--leap-ratio", 0.75, "--episodes", 3, "--num-envs", 2, "--horizon", 24,
+            "ragdp-ve", "--leap-ratio", 0.75, "--episodes", 3, "--num-envs", 2, "--max-steps", 24,
             "--out", out)
     s = json.loads(out.read_text())
     assert (s["episodes"], s["errors"], s["complete"]) == (3, 0, True)
@@ -76,14 +78,14 @@ def test_rollout_over_each_transport_writes_summary_and_episodes(server, tmp_pat
     assert s["success_rate"] == s["successes"] / 3
     lo, hi = s["ci95"]
     assert 0 <= lo <= s["success_rate"] <= hi <= 1
-    records = [json.loads(x) for x in out.with_suffix(".jsonl").read_text().splitlines()]
+    records = [json.loads(x) for x in read_lines(records_path(out))]
     calls = [ms for r in records for ms in r["call_ms"]]
     server_ms = [i["timing_ms"]["total"] for r in records for i in r["call_info"]]
     assert s["call_latency_ms"]["p50"] == pytest.approx(float(np.percentile(calls, 50)))
     assert s["server_compute_ms"]["p99"] == pytest.approx(float(np.percentile(server_ms, 99)))
     assert all(c >= t for c, t in zip(calls, server_ms))   # a round trip contains the server
     assert set(s["milestones"]) == {"nut_grasped"} and 0 <= s["milestones"]["nut_grasped"] <= 1
-    lines = [json.loads(x) for x in out.with_suffix(".jsonl").read_text().splitlines()]
+    lines = [json.loads(x) for x in read_lines(records_path(out))]
     assert sorted(r["seed"] for r in lines) == [100000, 100001, 100002]
     for r in lines:
         assert r["length"] == 24 and r["calls"] == 3 and len(r["call_ms"]) == 3
@@ -96,9 +98,9 @@ def test_rollout_is_reproducible_for_the_same_seeds(server, tmp_path):
         out = tmp_path / f"{name}.json"
         rollout("--task", "square_ph", "--server", server.http, "--policy", "square_ph-ddpm",
                 "--sampler", "ddpm", "--num-steps", 10, "--episodes", 2, "--num-envs", envs,
-                "--horizon", 16, "--out", out)
+                "--max-steps", 16, "--out", out)
         return {r["seed"]: r["score"]
-                for r in map(json.loads, out.with_suffix(".jsonl").read_text().splitlines())}
+                for r in map(json.loads, read_lines(records_path(out)))}
     assert run("a", 1) == run("b", 2)
 
 
@@ -106,24 +108,24 @@ def test_resume_refuses_episodes_of_another_policy(server, tmp_path):
     out = tmp_path / "f.json"
     args = ["--task", "square_ph", "--server", server.http, "--policy", "square_ph-edm",
             "--sampler", "dpmpp", "--num-steps", 2, "--episodes", 2, "--num-envs", 1,
-            "--horizon", 8, "--out", out]
+            "--max-steps", 8, "--out", out]
     rollout(*args)
     s = json.loads(out.read_text())
     assert len(s["policy_fingerprint"]) == 64
-    episodes = out.with_suffix(".jsonl").read_text()
+    episodes = records_path(out).read_bytes()
     # as if another bundle (other weights) had made these episodes
     out.write_text(json.dumps({**s, "policy_fingerprint": "f" * 64}))
     r = rollout(*args, "--resume", check=False)
     assert r.returncode == 2 and "fingerprint ffffffffffff" in r.stderr
-    assert out.with_suffix(".jsonl").read_text() == episodes      # nothing lost
+    assert records_path(out).read_bytes() == episodes      # nothing lost
     out.write_text(json.dumps(s))                                  # the same policy: resumes
     rollout(*args, "--episodes", 3, "--resume")
     assert json.loads(out.read_text())["episodes"] == 3
-    assert (s["sampler"], s["num_steps"], s["leap_ratio"], s["base"], s["horizon"]) == \
+    assert (s["sampler"], s["num_steps"], s["leap_ratio"], s["base"], s["max_steps"]) == \
         ("dpmpp", 2, 0.0, "dpmpp", 8)
     # another configuration is never merged into these episodes
     for change, words in ((["--num-steps", 4], "num_steps 2 -> 4"),
-                          (["--horizon", 9], "horizon 8 -> 9"),
+                          (["--max-steps", 9], "max_steps 8 -> 9"),
                           (["--seed", 5], "first seed 100000 -> 5"),
                           (["--sampler", "euler"], "sampler 'dpmpp' -> 'euler'")):
         r = rollout(*args, *change, "--resume", check=False)
@@ -135,7 +137,7 @@ def test_bad_request_fails_fast_with_a_message(server, tmp_path):
     r = rollout("--task", "square_ph", "--server", server.http, "--policy", "square_ph-ddpm",
                 "--sampler", "heun", "--episodes", 1, "--out", tmp_path / "x.json", check=False)
     assert r.returncode == 2 and "sampler 'heun' is not offered by square_ph-ddpm" in r.stderr
-    assert not (tmp_path / "x.jsonl").exists()
+    assert not records_path(tmp_path / "x.json").exists()
     r = rollout("--task", "square_ph", "--server", server.http, "--policy", "nope", check=False)
     assert r.returncode == 2 and "no policy 'nope'" in r.stderr
     r = rollout("--task", "pusht", "--server", server.http, "--policy", "square_ph-ddpm",
@@ -150,7 +152,7 @@ def test_bad_request_fails_fast_with_a_message(server, tmp_path):
     assert "python -m client.rollout --task square_ph --policy square_ph-edm" in r.stderr
     # --sampler alone picks the one policy that offers it
     r = rollout("--task", "square_ph", "--server", server.http, "--sampler", "heun",
-                "--num-steps", 2, "--episodes", 1, "--horizon", 8, "--num-envs", 1,
+                "--num-steps", 2, "--episodes", 1, "--max-steps", 8, "--num-envs", 1,
                 "--out", tmp_path / "h.json", check=False)
     assert r.returncode == 0, r.stderr
     assert json.loads((tmp_path / "h.json").read_text())["policy"] == "square_ph-edm"
@@ -161,24 +163,24 @@ def test_server_killed_mid_run_records_errors_then_resume_completes(tiny_bundle,
     out = tmp_path / "k.json"
     args = ["--task", "square_ph", "--server", srv.http, "--policy", "square_ph-edm",
             "--sampler", "dpmpp", "--num-steps", 2, "--episodes", 4, "--num-envs", 1,
-            "--horizon", 120, "--timeout", 2, "--retry-budget", 1, "--out", out]
+            "--max-steps", 120, "--timeout", 2, "--retry-budget", 1, "--out", out]
     proc = subprocess.Popen([sys.executable, "-m", "client.rollout", "--no-progress",
                              *map(str, args)],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             preexec_fn=interruptible)
-    jsonl = out.with_suffix(".jsonl")
+    jsonl = records_path(out)
     deadline = time.time() + 300
-    while time.time() < deadline and not (jsonl.exists() and jsonl.read_text().count("\n") >= 1):
+    while time.time() < deadline and not read_lines(jsonl):
         time.sleep(0.2)
     srv.kill()
     proc.communicate(timeout=300)
     s = json.loads(out.read_text())
     assert s["episodes"] >= 1 and s["errors"] >= 1 and s["episodes"] + s["errors"] == 4
     assert s["complete"] is False
-    errored = [r for r in map(json.loads, jsonl.read_text().splitlines()) if r["error"]]
+    errored = [r for r in map(json.loads, read_lines(jsonl)) if r["error"]]
     assert all(("Connect" in r["error"] or "UNAVAILABLE" in r["error"] or "Timeout" in r["error"])
                and not r["success"] for r in errored)
-    finished_before = {r["seed"] for r in map(json.loads, jsonl.read_text().splitlines())
+    finished_before = {r["seed"] for r in map(json.loads, read_lines(jsonl))
                        if not r["error"]}
     srv = ServerProcess(tiny_bundle, srv.http_port, srv.grpc_port)
     try:
@@ -187,17 +189,17 @@ def test_server_killed_mid_run_records_errors_then_resume_completes(tiny_bundle,
         srv.kill()
     s = json.loads(out.read_text())
     assert (s["episodes"], s["errors"], s["complete"]) == (4, 0, True)
-    lines = [json.loads(x) for x in jsonl.read_text().splitlines()]
+    lines = [json.loads(x) for x in read_lines(jsonl)]
     rerun = [r["seed"] for r in lines if r["seed"] in finished_before]
     assert len(rerun) == len(finished_before)        # finished seeds were not repeated
 
 
-def _start_rollout(server, out: Path, episodes: int, num_envs: int, horizon: int):
+def _start_rollout(server, out: Path, episodes: int, num_envs: int, max_steps: int):
     """A background `client.rollout` (tiny DDIM-3 policy) that takes SIGINT."""
     return subprocess.Popen([sys.executable, "-m", "client.rollout", "--no-progress", "--task",
                              "square_ph", "--server", server.http, "--policy", "square_ph-ddpm",
                              "--sampler", "ddim", "--num-steps", "3", "--episodes", str(episodes),
-                             "--num-envs", str(num_envs), "--horizon", str(horizon),
+                             "--num-envs", str(num_envs), "--max-steps", str(max_steps),
                              "--out", str(out)],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             preexec_fn=interruptible)
@@ -205,17 +207,17 @@ def _start_rollout(server, out: Path, episodes: int, num_envs: int, horizon: int
 
 def test_ctrl_c_leaves_a_valid_partial_result(server, tmp_path):
     out = tmp_path / "c.json"
-    proc = _start_rollout(server, out, episodes=500, num_envs=1, horizon=64)
-    jsonl = out.with_suffix(".jsonl")
+    proc = _start_rollout(server, out, episodes=500, num_envs=1, max_steps=64)
+    jsonl = records_path(out)
     deadline = time.time() + 300
-    while time.time() < deadline and not (jsonl.exists() and jsonl.read_text().count("\n") >= 1):
+    while time.time() < deadline and not read_lines(jsonl):
         time.sleep(0.2)
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, err
     s = json.loads(out.read_text())
     assert s["complete"] is False and 1 <= s["episodes"] < 500
-    assert s["episodes"] == len(jsonl.read_text().splitlines())
+    assert s["episodes"] == len(read_lines(jsonl))
 
 
 def _act_requests(http: str) -> float:
@@ -230,7 +232,7 @@ def test_interrupt_of_the_client_alone_stops_running_episodes(server, tmp_path):
     minutes."""
     out = tmp_path / "i.json"
     before = _act_requests(server.http)
-    proc = _start_rollout(server, out, episodes=2, num_envs=2, horizon=50000)
+    proc = _start_rollout(server, out, episodes=2, num_envs=2, max_steps=50000)
     deadline = time.time() + 300
     while time.time() < deadline and _act_requests(server.http) < before + 20:
         time.sleep(0.5)
@@ -261,7 +263,7 @@ def test_sweep_runs_a_custom_grid_resumes_and_writes_table_and_plots(server, tmp
     out = tmp_path / "sweep"
     args = [sys.executable, "-m", "client.sweep", "--no-progress", "--task", "square_ph",
             "--grid", grid, "--server", server.http, "--episodes", 2, "--num-envs", 2,
-            "--horizon", 16, "--out", out]
+            "--max-steps", 16, "--out", out]
     subprocess.run(list(map(str, args)), cwd=ROOT, check=True, capture_output=True, timeout=600)
     rows = {r["config"]: r for r in __import__("csv").DictReader(open(out / "table.csv"))}
     assert set(rows) == {"base", "fast", "rag"}
@@ -280,10 +282,10 @@ def test_sweep_runs_a_custom_grid_resumes_and_writes_table_and_plots(server, tmp
                            timeout=600)
     assert other.returncode == 2 and "fingerprint eeeeeeeeeeee" in other.stderr
     assert json.loads(fast.read_text())["episodes"] == 2
-    # nor one of another configuration (seeds, horizon, steps): refused with a message
+    # nor one of another configuration (seeds, max_steps, steps): refused with a message
     fast.write_text(json.dumps(recorded))
     for flag, value, words in (("--seed", 7, "first seed 100000 -> 7"),
-                               ("--horizon", 17, "horizon 16 -> 17")):
+                               ("--max-steps", 17, "max_steps 16 -> 17")):
         changed = list(map(str, args))
         if flag in changed:
             changed[changed.index(flag) + 1] = str(value)
@@ -307,7 +309,7 @@ def test_only_task_runs_the_bundles_declared_default(tiny_bundle, tmp_path):
     try:
         out = tmp_path / "d.json"
         r = rollout("--task", "square_ph", "--server", srv.http, "--episodes", 1,
-                    "--num-envs", 1, "--horizon", 8, "--out", out, check=False)
+                    "--num-envs", 1, "--max-steps", 8, "--out", out, check=False)
         assert r.returncode == 0, r.stderr
         s = json.loads(out.read_text())
         assert (s["policy"], s["sampler"], s["leap_ratio"], s["nfe_per_call"]) == \

@@ -25,7 +25,7 @@ def env():
 
 def test_registry():
     assert task_names() == ["pusht", "square_mh", "square_ph", "toolhang_ph"]
-    assert get_task("square_mh").horizon == 500 and get_task("toolhang_ph").obs_dim == 53
+    assert get_task("square_mh").max_steps == 500 and get_task("toolhang_ph").obs_dim == 53
     assert get_task("pusht").action_normalization == "minmax"
     with pytest.raises(KeyError, match="valid tasks: pusht, square_mh, square_ph, toolhang_ph"):
         get_task("square")

@@ -2,6 +2,7 @@
 and an end-to-end alignment check (executing retrieved expert chunks on the demos' own seeds
 reproduces their success)."""
 
+import gzip
 import json
 import subprocess
 import sys
@@ -10,7 +11,7 @@ from pathlib import Path
 import h5py
 
 from envs.episode import EpisodeRecord, summarize, wilson_interval
-from envs.runner import RecordSink, read_records
+from envs.runner import RecordSink, read_lines, read_records, records_path
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -47,9 +48,9 @@ def test_executing_retrieved_chunks_on_demo_seeds_succeeds(tiny_bundle, square_d
 def test_evaluator_writes_summary_and_episode_lines_and_resumes(tiny_bundle, tmp_path):
     out = tmp_path / "ev.json"
     args = ["--bundle", tiny_bundle, "--task", "square_ph", "--policy", "edm", "--sampler",
-            "dpmpp", "--num-steps", 3, "--horizon", 16, "--workers", 2, "--out", out]
+            "dpmpp", "--num-steps", 3, "--max-steps", 16, "--workers", 2, "--out", out]
     s = _evaluate(*args, "--episodes", 2)
-    lines = [json.loads(x) for x in out.with_suffix(".jsonl").read_text().splitlines()]
+    lines = [json.loads(x) for x in read_lines(records_path(out))]
     assert sorted(r["seed"] for r in lines) == [100000, 100001]
     assert all(r["length"] == 16 and r["calls"] == 2 for r in lines)   # T_a = 8
     assert s["episodes"] == 2 and s["errors"] == 0 and s["nfe_per_call"] == 3
@@ -57,14 +58,14 @@ def test_evaluator_writes_summary_and_episode_lines_and_resumes(tiny_bundle, tmp
     from ragdp.bundle import load_bundle
     assert s["policy_fingerprint"] == load_bundle(tiny_bundle).policies["edm"].fingerprint
     s = _evaluate(*args, "--episodes", 3, "--resume")
-    lines = [json.loads(x) for x in out.with_suffix(".jsonl").read_text().splitlines()]
+    lines = [json.loads(x) for x in read_lines(records_path(out))]
     assert sorted(r["seed"] for r in lines) == [100000, 100001, 100002]   # only one new
     assert s["episodes"] == 3
     # episodes of another policy (the DDPM one) are not continued with this one
     other = _evaluate_fails(*[("ddpm" if a == "edm" else a) for a in args], "--episodes", 4,
                             "--resume")
     assert other.returncode == 2 and "fingerprint" in other.stderr.splitlines()[-1]
-    assert len(out.with_suffix(".jsonl").read_text().splitlines()) == 3
+    assert len(read_lines(records_path(out))) == 3
 
 
 def _rec(seed, success=True):
@@ -73,17 +74,17 @@ def _rec(seed, success=True):
 
 
 def test_record_sink_keeps_every_episode_when_the_file_is_replaced_under_the_run(tmp_path):
-    path = tmp_path / "row.jsonl"
+    path = tmp_path / "row.jsonl.gz"
     sink = RecordSink(path, [])
     sink.add(_rec(1))
-    stale = path.read_text()                      # what a checkout would put back
+    stale = path.read_bytes()                     # what a checkout would put back
     sink.add(_rec(2))
     tmp = tmp_path / "other"
-    tmp.write_text(stale)
+    tmp.write_bytes(stale)
     tmp.replace(path)                             # new inode, one record
     sink.add(_rec(3, success=False))
     assert sorted(r.seed for r in read_records(path)) == [1, 2, 3]
-    path.write_text("")                           # truncated in place, same inode
+    path.write_bytes(b"")                         # truncated in place, same inode
     sink.add(_rec(4))
     assert sorted(r.seed for r in read_records(path)) == [1, 2, 3, 4]
     path.unlink()                                 # removed after the last episode
@@ -93,15 +94,38 @@ def test_record_sink_keeps_every_episode_when_the_file_is_replaced_under_the_run
 
 
 def test_record_sink_appends_and_keeps_what_another_writer_added(tmp_path):
-    path = tmp_path / "row.jsonl"
+    path = tmp_path / "row.jsonl.gz"
     sink = RecordSink(path, [])
     sink.add(_rec(1))
-    lines = path.read_text().splitlines()
+    lines = read_lines(path)
     assert len(lines) == 1 and json.loads(lines[0])["seed"] == 1
-    with open(path, "a") as f:                    # an unrelated record appended by someone else
-        f.write(json.dumps(_rec(9).to_json()) + "\n")
+    with open(path, "ab") as f:                   # an unrelated record appended by someone else
+        f.write(gzip.compress((json.dumps(_rec(9).to_json()) + "\n").encode()))
     sink.add(_rec(2))
     assert sorted(r.seed for r in read_records(path)) == [1, 2, 9]
+    assert gzip.decompress(path.read_bytes()).decode().count("\n") == 3   # plain gzip readers
+
+
+def test_records_are_compressed_rounded_and_survive_a_torn_tail(tmp_path):
+    path = tmp_path / "row.jsonl.gz"
+    rec = EpisodeRecord(seed=5, success=True, length=3, score={"coverage": 0.123456789}, calls=1,
+                        call_ms=[12.3456789], wall_s=1.23456789,
+                        call_info=[{"nfe": 2, "timing_ms": {"total": 3.33333333},
+                                    "retrieval": {"distance": 0.1234567891, "step": 3}}])
+    sink = RecordSink(path, [])
+    sink.add(rec)
+    sink.add(_rec(6))
+    (back, other) = sorted(read_records(path), key=lambda r: r.seed)
+    assert back.call_ms == [12.35] and back.wall_s == 1.235 and other.seed == 6
+    assert back.call_info[0]["timing_ms"]["total"] == 3.33
+    assert back.call_info[0]["retrieval"] == {"distance": 0.123457, "step": 3}
+    assert back.score == {"coverage": 0.123457}
+    whole = path.read_bytes()
+    path.write_bytes(whole[:-7])                  # a crash in the middle of the last record
+    assert [r.seed for r in read_records(path)] == [5]
+    path.unlink()                                 # a run recorded before: plain X.jsonl
+    (tmp_path / "row.jsonl").write_text(json.dumps(_rec(7).to_json()) + "\n")
+    assert [r.seed for r in read_records(path)] == [7]
 
 
 def test_summary_counts_errors_apart_and_wilson_matches_closed_form():

@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 from test_service_support import KEYS, running
 
+from envs.runner import read_lines, records_path
 from ragdp.bundle import load_bundle
 from ragdp.digest import MANIFEST
 from ragdp.kb.__main__ import build
@@ -228,7 +229,7 @@ def test_a_rollout_grows_the_knowledge_base_with_its_successful_episodes(tmp_pat
                     grow_kb=True)
         s = rollout("square_ph", srv.http_url, Request(), 2, 100002, 1, tmp_path / "r.json",
                     progress=False, grow_kb=True)             # the default: ragdp-warm, 2 NFE
-        recs = [json.loads(line) for line in (tmp_path / "r.jsonl").read_text().splitlines()]
+        recs = [json.loads(line) for line in read_lines(records_path(tmp_path / "r.json"))]
         won = [r for r in recs if r["success"]]
         assert won, "no episode succeeded: nothing to add"
         after = listing(cl)[EDM]

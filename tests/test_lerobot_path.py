@@ -175,7 +175,7 @@ def test_a_converted_policy_rolls_out_on_pusht_as_written(dataset, tmp_path):
     assert p.task == "pusht" and p.observation.keys == KEYS and p.spec.defaults.sampler == \
         "ragdp-warm" and len(p.kb) > 0
     ev = run("envs.evaluate", "--bundle", str(bundle), "--task", "pusht", "--episodes", "1",
-             "--horizon", "16", "--workers", "1", "--no-progress", "--backend", "eager")
+             "--max-steps", "16", "--workers", "1", "--no-progress", "--backend", "eager")
     assert ev.returncode == 0, ev.stderr
     assert json.loads(ev.stdout)["episodes"] == 1
     wrong = run("envs.evaluate", "--bundle", str(bundle), "--task", "square_ph", "--episodes",
@@ -185,7 +185,7 @@ def test_a_converted_policy_rolls_out_on_pusht_as_written(dataset, tmp_path):
     try:
         out = tmp_path / "rollout.json"
         ro = run("client.rollout", "--task", "pusht", "--server", server.http, "--episodes",
-                 "1", "--horizon", "16", "--num-envs", "1", "--no-progress", "--out", str(out))
+                 "1", "--max-steps", "16", "--num-envs", "1", "--no-progress", "--out", str(out))
         assert ro.returncode == 0, ro.stderr
         s = json.loads(out.read_text())
         assert s["episodes"] == 1 and s["errors"] == 0 and s["sampler"] == "ragdp-warm"

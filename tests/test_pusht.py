@@ -77,8 +77,8 @@ def test_step_reward_success_and_score(env):
 def test_episode_ends_at_horizon(env):
     env.reset(7)
     hold = np.array(env.raw.agent.position)
-    results = [env.step(hold) for _ in range(env.spec.horizon)]
-    assert [r.done for r in results].index(True) == env.spec.horizon - 1
+    results = [env.step(hold) for _ in range(env.spec.max_steps)]
+    assert [r.done for r in results].index(True) == env.spec.max_steps - 1
     assert env.score()["success"] == 0.0
 
 
@@ -125,7 +125,7 @@ def test_expert_succeeds(env, seed):
     expert = PushTExpert(env, np.random.default_rng(0))
     result = run_episode(env, expert, seed)
     assert result.success, result
-    assert result.steps < env.spec.horizon
+    assert result.steps < env.spec.max_steps
 
 
 def test_expert_is_deterministic(env):

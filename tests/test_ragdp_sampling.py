@@ -101,7 +101,7 @@ def test_heun_base_counts_two_evaluations_per_step_but_the_last():
 
 @pytest.mark.parametrize("model,kw,match", [
     (VP, dict(sampler="heun"), "not valid for a VP model"),
-    (VP, dict(sampler="ragdp-auto"), "not valid for a VP model"),
+    (VP, dict(sampler="ragdp-auto"), "unknown sampler 'ragdp-auto'"),
     (VE, dict(sampler="ddpm"), "not valid for a VE model"),
     (VP, dict(sampler="nope"), "unknown sampler 'nope'"),
     (VP, dict(sampler="ddpm", num_steps=101), r"num_steps must be in \[1, 100\]"),

@@ -14,6 +14,8 @@ from pathlib import Path
 import pytest
 from test_client import ServerProcess
 
+from envs.runner import read_lines, records_path
+
 ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.skipif(importlib.util.find_spec("ray") is None,
                                 reason="Ray is not installed (pip install './[ray]')")
@@ -35,7 +37,7 @@ def run(module: str, *args) -> subprocess.CompletedProcess:
 
 
 def episodes(out: Path) -> dict[int, dict]:
-    recs = [json.loads(x) for x in out.with_suffix(".jsonl").read_text().splitlines()]
+    recs = [json.loads(x) for x in read_lines(records_path(out))]
     out = {}
     for r in recs:
         info = [{k: v for k, v in i.items() if k not in ("timing_ms", "request_id",
@@ -51,7 +53,7 @@ def episodes(out: Path) -> dict[int, dict]:
 
 
 def test_rollout_on_ray_gives_the_same_episodes_as_local_workers(server, tmp_path):
-    base = ["--task", "square_ph", "--server", server.http, "--num-envs", 2, "--horizon", 40]
+    base = ["--task", "square_ph", "--server", server.http, "--num-envs", 2, "--max-steps", 40]
     args = [*base, "--episodes", 4]
     run("client.rollout", *args, "--out", tmp_path / "local.json")
     r = run("client.rollout", *args, "--out", tmp_path / "ray.json", "--ray", "local")
@@ -78,7 +80,7 @@ def test_sweep_on_ray_writes_the_same_table(server, tmp_path):
     grid.write_text(json.dumps([{"name": "edm-dpmpp-2", "policy": "edm", "sampler": "dpmpp",
                                  "num_steps": 2}]))
     args = ["--task", "square_ph", "--server", server.http, "--grid", grid, "--episodes", 2,
-            "--num-envs", 2, "--horizon", 16]
+            "--num-envs", 2, "--max-steps", 16]
     run("client.sweep", *args, "--out", tmp_path / "local")
     run("client.sweep", *args, "--out", tmp_path / "ray", "--ray", "local")
     def table(d: str) -> list[dict]:

@@ -102,7 +102,9 @@ def test_the_retry_budget_outlasts_a_server_restart(tiny_bundle, square_demos):
     for t in threads:
         t.start()
     try:
-        time.sleep(1.0)
+        deadline = time.time() + 60                   # every client answered before the crash
+        while len(answers) < 3 * len(policies) and time.time() < deadline:
+            time.sleep(0.05)
         srv.kill()                                    # a crash, then a restart on the same ports
         srv = ServerProcess(tiny_bundle, srv.http_port, srv.grpc_port)
         n = len(answers)

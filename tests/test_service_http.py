@@ -35,7 +35,7 @@ def test_policies_listing(client):
     assert edm["model"] == "ve" and edm["policy"] == "edm" and edm["task"] == "square_ph"
     assert edm["observation_keys"] == KEYS and edm["obs_dim"] == 23 and edm["action_dim"] == 7
     assert set(edm["samplers"]) == {"euler", "heun", "dpmpp", "ragdp-vp", "ragdp-ve", "ragdp-sde",
-                                   "ragdp-warm", "ragdp-auto"}
+                                   "ragdp-warm"}
     assert set(by_name[DDPM]["samplers"]) == {"ddpm", "ddim", "dpmpp", "ragdp-vp", "ragdp-ve",
                                               "ragdp-sde", "ragdp-warm"}
     assert len(edm["fingerprint"]) == 64 and edm["fingerprint"] != by_name[DDPM]["fingerprint"]
@@ -44,9 +44,9 @@ def test_policies_listing(client):
 @pytest.mark.parametrize("policy,sampler", [
     (DDPM, "ddpm"), (DDPM, "ddim"), (DDPM, "dpmpp"), (DDPM, "ragdp-vp"),
     (EDM, "euler"), (EDM, "heun"), (EDM, "dpmpp"), (EDM, "ragdp-vp"), (EDM, "ragdp-ve"),
-    (EDM, "ragdp-sde"), (EDM, "ragdp-warm"), (EDM, "ragdp-auto")])
+    (EDM, "ragdp-sde"), (EDM, "ragdp-warm")])
 def test_act_every_sampler_both_forms(client, window, policy, sampler):
-    partial = sampler in ("ragdp-sde", "ragdp-warm", "ragdp-auto")
+    partial = sampler in ("ragdp-sde", "ragdp-warm")
     steps = 2 if partial else 10
     common = {"policy": policy, "sampler": sampler, "num_steps": steps, "seed": 7}
     if partial:

@@ -30,7 +30,7 @@ def _episode(env, seed: int, max_steps: int | None = None):
     obs = env.reset(seed)
     expert.reset(seed)
     actions, success = [], False
-    for _ in range(max_steps or spec.horizon):
+    for _ in range(max_steps or spec.max_steps):
         a = expert.act(obs)
         actions.append(np.array(a, copy=True))
         res = env.step(a)
@@ -49,7 +49,7 @@ def test_expert_solves_toolhang_on_most_seeds(env):
     wins = []
     for seed in seeds:
         success, actions, expert, score = _episode(env, seed)
-        assert actions.shape[1] == 7 and len(actions) <= get_task("toolhang_ph").horizon
+        assert actions.shape[1] == 7 and len(actions) <= get_task("toolhang_ph").max_steps
         assert np.all(np.abs(actions) <= 1.0)
         assert np.all(np.isin(actions[:, 6], (-1.0, 1.0)))  # gripper fully open or closed
         if success:  # every milestone was passed on the way

@@ -167,7 +167,7 @@ def test_merged_bundle_serves_both_policies_from_one_knowledge_base(tiny_bundle,
     assert sorted(b.policies) == ["ddpm", "edm"]
     assert b.policies["ddpm"].kb is b.policies["edm"].kb
     assert b.policies["edm"].samplers == ["dpmpp", "euler", "heun", "ragdp-vp", "ragdp-ve",
-                                          "ragdp-sde", "ragdp-warm", "ragdp-auto"]
+                                          "ragdp-sde", "ragdp-warm"]
     assert b.policies["ddpm"].samplers == ["ddpm", "ddim", "dpmpp", "ragdp-vp", "ragdp-ve",
                                            "ragdp-sde", "ragdp-warm"]
     from ragdp.bundle import merge_bundles

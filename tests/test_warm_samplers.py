@@ -92,7 +92,7 @@ def test_the_partial_schedule_of_a_ddpm_model_stays_in_its_trained_range():
     short = VPNoiseModel(VPConfig(beta_schedule="linear", beta_end=0.002))
     assert short.sigma_max < PARTIAL_DEFAULTS["vp"][1]
     assert make_plan(short, sampler="ragdp-sde").start_sigma == short.sigma_max
-    with pytest.raises(SamplingError, match="not valid for a VP model"):
+    with pytest.raises(SamplingError, match="unknown sampler 'ragdp-auto'"):   # removed
         make_plan(model, sampler="ragdp-auto")
 
 
@@ -273,28 +273,3 @@ def test_a_grpc_stream_is_a_session_and_act_takes_one(tiny_bundle, wins):
             t.close()
 
 
-def test_auto_gives_familiar_rows_one_step_and_the_others_more(tiny_bundle):
-    """ragdp-auto: a row whose warm start agrees with its retrieved chunk, at a knowledge-base
-    window, takes the 1-step tier; a row without a previous chunk the costlier one; each row
-    equals its tier's plan run alone (EDM models only)."""
-    edm = load_bundle(tiny_bundle).policies["edm"]
-    kb = edm.kb
-    raw = kb.embed.unnormalize(kb.keys[[10, 40]].reshape(2, edm.horizons.n_obs_steps, -1))
-    obs = np.asarray(raw, np.float32)
-    if edm.quat is not None:              # the keys are of canonicalised windows already
-        assert np.allclose(edm.quat.apply(obs), obs, atol=1e-5)
-    plan = edm.plan(sampler="ragdp-auto", start_sigma=0.5)
-    easy, hard = plan.tiers
-    assert (easy.expected_nfe, hard.expected_nfe, plan.expected_nfe) == (1, 2, 2)
-    r = kb.retrieve(obs)
-    T_a = edm.horizons.n_action_steps
-    # a previous chunk whose unexecuted tail is exactly the retrieved chunk's head
-    prev_chunk = np.concatenate([np.zeros((T_a, edm.action_dim), np.float32),
-                                 r.chunks[0, 0][:edm.horizons.horizon - T_a]])
-    previous = [Previous(prev_chunk, r.keys[0]), None]
-    res = edm.act(obs, plan, [3, 4], previous=previous)
-    assert res.nfes == [1, 2] and res.starts == ["warm", "retrieved"]
-    alone_easy = edm.act(obs[:1], easy, [3], previous=previous[:1])
-    alone_hard = edm.act(obs[1:], hard, [4])
-    np.testing.assert_allclose(res.chunks[0], alone_easy.chunks[0], atol=1e-5)
-    np.testing.assert_allclose(res.chunks[1], alone_hard.chunks[0], atol=1e-5)

@@ -608,7 +608,7 @@ def run_episode(env: PushTTaskEnv, expert: PushTExpert, seed: int) -> EpisodeRes
     start, start_cpu = time.perf_counter(), time.process_time()
     obs = env.reset(seed)
     expert.reset(seed)
-    for _ in range(env.spec.horizon):
+    for _ in range(env.spec.max_steps):
         result = env.step(expert.act(obs))
         obs = result.obs
         if result.done:
@@ -622,7 +622,7 @@ def summarize(results: list[EpisodeResult]) -> str:
     n = len(results)
     wins = sum(r.success for r in results)
     low, high = wilson_interval(wins, n)
-    steps = np.array([r.steps for r in results])  # a failure counts the full horizon
+    steps = np.array([r.steps for r in results])  # a failure counts max_steps
     seconds = np.array([r.seconds for r in results])
     cpu = np.array([r.cpu_seconds for r in results])
     failed = [r.seed for r in results if not r.success]

@@ -479,13 +479,13 @@ class ToolHangExpert:
 
 
 # ---------------------------------------------------------------------- measurement entry point
-def run_episode(env: Any, expert: ToolHangExpert, seed: int, horizon: int,
+def run_episode(env: Any, expert: ToolHangExpert, seed: int, max_steps: int,
                 verbose: bool = False) -> dict[str, Any]:
     obs = env.reset(seed)
     expert.reset(seed)
     success, t = False, 0
     last = None
-    for t in range(1, horizon + 1):
+    for t in range(1, max_steps + 1):
         action = expert.act(obs)
         res = env.step(action)
         obs, success = res.obs, res.success
@@ -503,7 +503,7 @@ def run_episode(env: Any, expert: ToolHangExpert, seed: int, horizon: int,
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", default="1000:1040", help="e.g. 1000:1040 or 1,2,5")
-    ap.add_argument("--horizon", type=int, default=700)
+    ap.add_argument("--max-steps", type=int, default=700)
     ap.add_argument("--verbose", action="store_true")
     args = ap.parse_args(argv)
     from envs.tasks import make_env
@@ -515,7 +515,7 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.time()
     for seed in seeds:
         expert = ToolHangExpert(env, np.random.default_rng(seed))
-        r = run_episode(env, expert, seed, args.horizon, args.verbose)
+        r = run_episode(env, expert, seed, args.max_steps, args.verbose)
         results.append(r)
         if not r["success"]:
             # a failure is charged to the first task stage whose outcome is missing
