@@ -11,6 +11,7 @@ its knowledge base is keyed by the state observations alone.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -190,9 +191,10 @@ class Policy:
             leaps = ("ragdp-vp", "ragdp-ve")
             num_steps = d.num_steps if sampler == d.sampler or (
                 sampler in leaps and d.sampler in leaps) else self.noise_model.cfg.default_steps
-        filled = SamplingRequest(sampler=sampler, num_steps=num_steps, leap_ratio=leap_ratio,
-                                 base=request.base, start_sigma=start_sigma,
-                                 retrieval_k=retrieval_k)
+        # the defaults this policy fills; every other setting passes through as asked
+        filled = dataclasses.replace(request, sampler=sampler, num_steps=num_steps,
+                                     leap_ratio=leap_ratio, start_sigma=start_sigma,
+                                     retrieval_k=retrieval_k)
         key = filled.key()
         plan = self._plans.get(key)
         if plan is None:                        # plans are immutable: one per request kind
