@@ -117,7 +117,7 @@ class PolicyServicer(pb_grpc.PolicyServiceServicer):
             log.exception("request %s: unhandled %s", rid, type(e).__name__)
             self.service.refused("grpc", Code.INTERNAL, req)
             await abort(context, Code.INTERNAL, f"internal error ({type(e).__name__}); "
-                              f"request {rid} is in the server log", rid)
+                        f"request {rid} is in the server log", rid)
         raise AssertionError("unreachable: abort raises")
 
     async def Act(self, request: pb.ActRequest, context) -> pb.ActResponse:
