@@ -59,11 +59,12 @@ def read_lines(path: Path) -> list[str]:
     while data:
         d = zlib.decompressobj(wbits=31)
         try:
-            text.append(d.decompress(data))
+            member = d.decompress(data)
         except zlib.error:
             break
         if not d.eof:                             # the last member was cut short
             break
+        text.append(member)
         data = d.unused_data
     return b"".join(text).decode(errors="replace").splitlines()
 

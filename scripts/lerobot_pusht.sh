@@ -19,6 +19,10 @@
 #            50 episodes each from seed 100000, interleaved in blocks of 25 on this machine;
 #            one table (bench/results/lerobot-pusht.json; the runs' summaries beside it in
 #            bench/results/lerobot-pusht/)
+#   timing   the same three, 4 episodes each in blocks of 2 (TIMING_EPISODES, TIMING_BLOCK), for
+#            the time per chunk on a machine with nothing else running: a loaded machine
+#            (other jobs, tests) slows a server and its client more than one process
+#            (bench/results/lerobot-pusht-timing.json)
 #
 # Settings: RUN (runs/lerobot-pusht), STEPS (12000), DEV_EPISODES (20), EPISODES (50),
 # HTTP_PORT / GRPC_PORT (19600 / 19651). One torch thread everywhere.
@@ -63,8 +67,10 @@ convert() {
         --filter train
 }
 
-compare() {
-    mkdir -p "$RESULTS" logs
+compare() {   # [RESULTS_DIR EPISODES BLOCK TABLE SUMMARIES]
+    local results=${1:-$RESULTS} episodes=${2:-$EPISODES} block=${3:-25}
+    local table=${4:-bench/results/lerobot-pusht.json} summaries=${5:-bench/results/lerobot-pusht}
+    mkdir -p "$results" logs
     $PY -m service --bundle "$BUNDLE" --http-port "$HTTP_PORT" --grpc-port "$GRPC_PORT" \
         > logs/lerobot-pusht-server.log 2>&1 &
     SERVER_PID=$!
@@ -81,21 +87,28 @@ for _ in range(240):
 sys.exit("the server did not become ready (logs/lerobot-pusht-server.log)")
 EOF
     local n
-    for n in $(seq 25 25 "$EPISODES"); do       # interleaved: each runs seeds 100000..+n
+    for n in $(seq "$block" "$block" "$episodes"); do   # interleaved: each runs seeds 100000..+n
         $PY -m client.rollout --task pusht --server "http://127.0.0.1:$HTTP_PORT" \
             --episodes "$n" --seed 100000 --num-envs 1 --no-progress --resume \
-            --out "$RESULTS/ragdp.json"
+            --out "$results/ragdp.json"
         $LR scripts/lerobot_pusht.py rollout --checkpoint "$CKPT" --seed 100000 \
-            --episodes "$n" --resume --out "$RESULTS/lerobot-ddpm100.json"
+            --episodes "$n" --resume --out "$results/lerobot-ddpm100.json"
         $LR scripts/lerobot_pusht.py rollout --checkpoint "$CKPT" --seed 100000 \
             --episodes "$n" --scheduler DDIM --num-inference-steps 10 --resume \
-            --out "$RESULTS/lerobot-ddim10.json"
+            --out "$results/lerobot-ddim10.json"
     done
-    $LR scripts/lerobot_pusht.py table --results "$RESULTS" --out bench/results/lerobot-pusht.json \
+    $LR scripts/lerobot_pusht.py table --results "$results" --out "$table" \
         --note "load average $(cut -d' ' -f1-3 /proc/loadavg) at the end"
-    mkdir -p bench/results/lerobot-pusht      # the runs' summaries (no per-episode records)
-    cp "$RESULTS"/ragdp.json "$RESULTS"/lerobot-ddpm100.json "$RESULTS"/lerobot-ddim10.json \
-        bench/results/lerobot-pusht/
+    mkdir -p "$summaries"                      # the runs' summaries (no per-episode records)
+    cp "$results"/ragdp.json "$results"/lerobot-ddpm100.json "$results"/lerobot-ddim10.json \
+        "$summaries/"
+    kill "$SERVER_PID" 2>/dev/null || true; wait "$SERVER_PID" 2>/dev/null || true
+}
+
+timing() {
+    rm -rf "$RUN/timing"
+    compare "$RUN/timing" "${TIMING_EPISODES:-4}" "${TIMING_BLOCK:-2}" \
+        bench/results/lerobot-pusht-timing.json bench/results/lerobot-pusht/timing
 }
 
 if [ $# -eq 0 ]; then
@@ -103,8 +116,9 @@ if [ $# -eq 0 ]; then
 else
     for stage in "$@"; do
         case $stage in
-            venv|data|train|dev|convert|compare) "$stage" ;;
-            *) echo "unknown stage $stage (venv data train dev convert compare)" >&2; exit 2 ;;
+            venv|data|train|dev|convert|compare|timing) "$stage" ;;
+            *) echo "unknown stage $stage (venv data train dev convert compare timing)" >&2
+               exit 2 ;;
         esac
     done
 fi
