@@ -27,7 +27,8 @@ from ragdp.unet import ConditionalUnet1D, preset_config
 MODELS = Path(__file__).resolve().parent.parent / "models"
 BUNDLES = ("square_ph", "pusht")
 TOL = 1e-4
-PACKAGES = {"onnxruntime": "onnxruntime", "openvino": "openvino"}
+PACKAGES = {"onnxruntime": "onnxruntime", "openvino": "openvino",
+            "openvino_matmul": "openvino"}
 
 
 def _needs(kind: str) -> None:
@@ -36,7 +37,7 @@ def _needs(kind: str) -> None:
         pytest.skip(f"{pkg} is not installed (pip install 'ragdp[fast]')")
 
 
-KINDS = ["torch", "onnxruntime", "openvino",
+KINDS = ["torch", "onnxruntime", "openvino", "openvino_matmul",
          pytest.param("compile", marks=pytest.mark.slow)]
 
 
@@ -107,7 +108,7 @@ def test_backend_equals_eager_on_shipped_policies(policies, cache, bundle, name,
         torch.testing.assert_close(out_again, out_same, rtol=0, atol=0)
 
 
-@pytest.mark.parametrize("kind", ["torch", "onnxruntime", "openvino"])
+@pytest.mark.parametrize("kind", ["torch", "onnxruntime", "openvino", "openvino_matmul"])
 def test_a_whole_sampling_run_through_a_backend_equals_eager(policies, cache, kind):
     """noise_model.denoiser(backend.bind(cond), cond): how Policy.act runs a backend."""
     _needs(kind)
@@ -142,7 +143,7 @@ def test_film_split_is_exact_and_leaves_the_weights_alone(policies):
     assert list(net.state_dict()) == keys
 
 
-@pytest.mark.parametrize("kind", ["torch", "onnxruntime", "openvino"])
+@pytest.mark.parametrize("kind", ["torch", "onnxruntime", "openvino", "openvino_matmul"])
 @pytest.mark.parametrize("variant", ["ctm_student", "bias_only_film"])
 def test_backends_cover_the_network_options(kind, variant, tmp_path):
     """A CTM student's second step input (target) and FiLM without scale."""
@@ -166,6 +167,17 @@ def test_backends_cover_the_network_options(kind, variant, tmp_path):
     if variant == "ctm_student":
         with pytest.raises(ValueError, match="needs a target step"):
             backend(x, step, cond)
+
+
+def test_openvino_matmul_compiles_the_matmul_form_in_f32(policies, cache):
+    """`openvino_matmul`: the same engine on the trunk's matrix-product form (FullyConnected
+    kernels), f32 unless asked; `openvino` keeps the convolutions. Both equal eager (above)."""
+    _needs("openvino")
+    mm = _backend(policies, cache, "square_ph", "edm", "openvino_matmul")
+    conv = _backend(policies, cache, "square_ph", "edm", "openvino")
+    assert (mm.kind, mm.precision, mm.describe()["form"]) == ("openvino_matmul", "f32", "matmul")
+    assert mm.config["INFERENCE_PRECISION_HINT"] == "f32"
+    assert (conv.kind, conv.describe()["form"]) == ("openvino", "conv")
 
 
 def test_openvino_pads_to_its_buckets_and_chunks_large_batches(policies, cache):
@@ -319,11 +331,11 @@ def test_auto_picks_per_bucket_and_stores_its_table(policies, tmp_path):
                         buckets=buckets)
     d = auto.describe()
     assert auto.kind == "auto" and sorted(auto.table) == list(buckets)
-    assert set(auto.table.values()) <= set(auto.engines) <= {"openvino", "onnxruntime",
-                                                             "torch", "eager"}
+    assert set(auto.table.values()) <= set(auto.engines) <= {
+        "openvino", "openvino_matmul", "onnxruntime", "torch", "eager"}
     assert not d["from_cache"] and set(d["best_ms"]) == {"1", "4", "16"}
-    for kind in ("onnxruntime", "openvino"):
-        if importlib.util.find_spec(kind) is None:
+    for kind in ("onnxruntime", "openvino", "openvino_matmul"):
+        if importlib.util.find_spec(PACKAGES[kind]) is None:
             assert kind in d["skipped"]
     for batch in (1, 3, 16, 21):
         sample, step, cond = _inputs(policy, batch)

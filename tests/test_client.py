@@ -158,6 +158,7 @@ def test_bad_request_fails_fast_with_a_message(server, tmp_path):
     assert json.loads((tmp_path / "h.json").read_text())["policy"] == "square_ph-edm"
 
 
+@pytest.mark.slow
 def test_server_killed_mid_run_records_errors_then_resume_completes(tiny_bundle, tmp_path):
     srv = ServerProcess(tiny_bundle)
     out = tmp_path / "k.json"
@@ -253,6 +254,7 @@ def test_client_package_never_imports_torch():
                    env={**os.environ, "MUJOCO_GL": "disable"})
 
 
+@pytest.mark.slow
 def test_sweep_runs_a_custom_grid_resumes_and_writes_table_and_plots(server, tmp_path):
     grid = tmp_path / "grid.yaml"
     grid.write_text(

@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 import h5py
+import pytest
 
 from envs.episode import EpisodeRecord, summarize, wilson_interval
 from envs.runner import RecordSink, read_lines, read_records, records_path
@@ -28,6 +29,7 @@ def _evaluate_fails(*args):
                           timeout=600)
 
 
+@pytest.mark.slow
 def test_executing_retrieved_chunks_on_demo_seeds_succeeds(tiny_bundle, square_demos, tmp_path):
     with h5py.File(square_demos) as f:
         seeds = sorted(int(f[f"data/{n.decode()}"].attrs["seed"]) for n in f["mask/train"][:])
@@ -45,6 +47,7 @@ def test_executing_retrieved_chunks_on_demo_seeds_succeeds(tiny_bundle, square_d
     assert wins >= len(seeds) - 1, (wins, seeds)
 
 
+@pytest.mark.slow
 def test_evaluator_writes_summary_and_episode_lines_and_resumes(tiny_bundle, tmp_path):
     out = tmp_path / "ev.json"
     args = ["--bundle", tiny_bundle, "--task", "square_ph", "--policy", "edm", "--sampler",

@@ -73,6 +73,7 @@ def test_admin_calls_are_off_without_an_admin_key(bundle, new_demo):
         assert "RAGDP_ADMIN_KEY" in r.json()["detail"]
 
 
+@pytest.mark.slow
 def test_demonstrations_join_the_served_index_and_the_bundle(bundle, new_demo):
     before_disk = json.loads((bundle / MANIFEST).read_text())
     with running(bundle, admin_key=ADMIN, max_body_bytes=4096) as srv, \
@@ -150,6 +151,7 @@ def test_bad_demonstrations_are_refused_with_where(bundle, new_demo):
         assert listing(cl)[EDM]["knowledge_base_entries"] == n      # nothing changed
 
 
+@pytest.mark.slow
 def test_requests_during_the_swap_all_succeed(bundle, new_demo):
     obs = window_of(new_demo)
     errors, answers = [], []

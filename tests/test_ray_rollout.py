@@ -52,6 +52,7 @@ def episodes(out: Path) -> dict[int, dict]:
     return out
 
 
+@pytest.mark.slow
 def test_rollout_on_ray_gives_the_same_episodes_as_local_workers(server, tmp_path):
     base = ["--task", "square_ph", "--server", server.http, "--num-envs", 2, "--max-steps", 40]
     args = [*base, "--episodes", 4]
@@ -75,6 +76,7 @@ def test_rollout_on_ray_gives_the_same_episodes_as_local_workers(server, tmp_pat
     assert {s: resumed[s] for s in local} == local
 
 
+@pytest.mark.slow
 def test_sweep_on_ray_writes_the_same_table(server, tmp_path):
     grid = tmp_path / "grid.json"
     grid.write_text(json.dumps([{"name": "edm-dpmpp-2", "policy": "edm", "sampler": "dpmpp",
