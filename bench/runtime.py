@@ -49,8 +49,8 @@ from ragdp.policy import Policy
 from ragdp.runtime import make_backend
 from ragdp.threads import set_threads
 
-DEFAULT_BACKENDS = ("eager", "torch", "compile", "onnxruntime", "openvino", "openvino-bf16",
-                    "auto")
+DEFAULT_BACKENDS = ("eager", "torch", "compile", "onnxruntime", "openvino", "openvino_matmul",
+                    "openvino-bf16", "auto")
 TARGET_FLOOR_RATIO = 4.0
 TARGET_BATCH_GAIN = 6.0
 

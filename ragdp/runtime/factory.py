@@ -13,8 +13,9 @@ from .eager import EagerBackend, TorchFilmBackend
 
 log = logging.getLogger("ragdp.runtime")
 
-KINDS = ("auto", "eager", "torch", "compile", "onnxruntime", "openvino", "cudagraph")
-AUTO_CANDIDATES = ("openvino", "onnxruntime", "torch", "eager")
+KINDS = ("auto", "eager", "torch", "compile", "onnxruntime", "openvino", "openvino_matmul",
+         "cudagraph")
+AUTO_CANDIDATES = ("openvino", "openvino_matmul", "onnxruntime", "torch", "eager")
 CUDA_CANDIDATES = ("cudagraph", "torch", "eager")     # auto's, for a network on a GPU
 # the largest |backend - eager| accepted by the build-time check, relative to max(1, |eager|)
 CHECK_TOLERANCE = {"f32": 1e-4, "bf16": 0.25, "int8": 0.25, "f16": 0.05}
@@ -35,9 +36,10 @@ def _build(kind: str, net: ConditionalUnet1D, horizon: int, cache_dir, fingerpri
     if kind == "cudagraph":
         from .cudagraph import CudaGraphBackend
         return CudaGraphBackend(net, horizon, precision, buckets)
-    if kind == "openvino":
-        from .ov import OpenVINOBackend
-        return OpenVINOBackend(net, horizon, cache_dir, fingerprint, precision, threads, buckets)
+    if kind in ("openvino", "openvino_matmul"):
+        from .ov import OpenVINOBackend, OpenVINOMatMulBackend
+        cls = OpenVINOBackend if kind == "openvino" else OpenVINOMatMulBackend
+        return cls(net, horizon, cache_dir, fingerprint, precision, threads, buckets)
     raise BackendError(f"unknown backend {kind!r}; choose one of {', '.join(KINDS)}")
 
 
@@ -115,6 +117,9 @@ def _make_auto(args, candidates, strict, remeasure, check) -> Backend:
     net, horizon, cache_dir, fingerprint, precision, threads, buckets = args
     engines: dict[str, Backend] = {}
     skipped: dict[str, str] = {}
+    if precision == "int8":        # OpenVINO's int8 engine runs the matmul form already
+        candidates = tuple(k for k in candidates if k != "openvino_matmul") \
+            if "openvino" in candidates else candidates
     for kind in candidates:
         try:
             engine = _build(kind, *args)

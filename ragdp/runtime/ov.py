@@ -10,6 +10,14 @@ Precisions: `f32` (the default); `bf16` (opt-in: the inference precision hint, s
 arithmetic are bf16 where the CPU has bf16 instructions, AVX512_BF16 or AMX; elsewhere OpenVINO
 runs f32); `int8` (opt-in: int8 weights, f32 activations, on the trunk's matmul form:
 ragdp/runtime/compress.py).
+
+Two forms of the graph, two engines: `openvino` compiles the network's convolutions (the
+`matmul` form for int8), `openvino_matmul` the matmul form (ragdp/runtime/matmul.py) in every
+precision, where OpenVINO runs FullyConnected kernels over pre-packed weight matrices instead of
+convolutions. Which is faster depends on the network and the batch: on LeRobot's default-size
+U-Net (512/1024/2048) the matrix products take about half the convolutions' time at batch 4
+and 16 and at most as long at batch 1 (bench.runtime_large, docs/core.md), on the small
+presets the convolutions hold their own; `auto` builds both and picks per batch bucket.
 """
 
 from __future__ import annotations
@@ -54,6 +62,7 @@ class _Bucket:
 
 class OpenVINOBackend(FilmBackend):
     kind = "openvino"
+    form: str | None = None                 # the graph compiled; None: conv (matmul for int8)
 
     def __init__(self, net: ConditionalUnet1D, horizon: int, cache_dir: str | Path | None = None,
                  fingerprint: str | None = None, precision: str = "f32",
@@ -67,7 +76,7 @@ class OpenVINOBackend(FilmBackend):
         super().__init__(net)
         self.precision = check_precision(precision, ("f32", "bf16", "int8"), self.kind)
         self.horizon, self.buckets = horizon, tuple(sorted(set(buckets)))
-        self.form = "matmul" if self.precision == "int8" else "conv"
+        self.form = self.form or ("matmul" if self.precision == "int8" else "conv")
         self.file = trunk_onnx(net, self.split, horizon, cache_dir, fingerprint, form=self.form)
         self.version = ov.__version__
         self.config = {"INFERENCE_NUM_THREADS": threads or torch.get_num_threads(),
@@ -127,3 +136,11 @@ class OpenVINOBackend(FilmBackend):
     def describe(self) -> dict:
         return {**super().describe(), "openvino": self.version, "onnx": str(self.file.path),
                 "from_cache": self.file.cached, "buckets": list(self.buckets), "form": self.form}
+
+
+class OpenVINOMatMulBackend(OpenVINOBackend):
+    """OpenVINO on the trunk's matmul form in every precision (f32 included): FullyConnected
+    kernels over pre-packed weight matrices instead of convolutions."""
+
+    kind = "openvino_matmul"
+    form = "matmul"
