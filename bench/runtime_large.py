@@ -2,7 +2,8 @@
 (down_dims 512/1024/2048) and an image policy's ResNet-18 encoder, in one run.
 
     python -m bench.runtime_large [--dir /tmp/img] [--rounds 5] [--batches 1 4 16] \
-        [--out bench/results/runtime_large.json] [--lerobot-python .venv-lerobot/bin/python]
+        [--threads 1] [--out bench/results/runtime_large.json] \
+        [--lerobot-python .venv-lerobot/bin/python]
 
 DIR holds a converted default-size LeRobot image policy (Push-T features: state 2, one 3x96x96
 camera cropped to 84x84, ResNet-18 with GroupNorm, U-Net 512/1024/2048; random weights, which
@@ -10,13 +11,21 @@ timing does not depend on): DIR/ckpt is made by `scripts/lerobot_image_policy.py
 --checkpoint-only` in LeRobot's venv and DIR/bundle by `python -m ragdp.convert lerobot
 --checkpoint DIR/ckpt --out DIR/bundle --data tests/fixtures/lerobot/pusht_v3 --task
 pusht_image` (a knowledge base: its default request is ragdp-warm at 2 network evaluations);
-both are made here when missing and the LeRobot venv exists.
+both are made here when missing and the LeRobot venv exists, and the bundle is converted again
+from DIR/ckpt when its stored default request is not the converter's current one
+(ragdp.sampling.PARTIAL_DEFAULTS["vp"]), so that the request timed is today's default.
 
-Measured in this one process, one thread (torch, OpenVINO, ONNX Runtime), interleaved in
-rounds so that the load of a shared machine falls on everything alike:
+Measured in this one process on `--threads` intra-op threads (default 1, what the server runs:
+service.config torch_threads; torch, OpenVINO and ONNX Runtime alike, and LeRobot's peer on the
+same count), interleaved in rounds so that the load of a shared machine falls on everything
+alike. Every timed call records its wall time and the process's CPU time: on a machine shared
+with other busy processes the wall time includes the spells the process waits for a core, the
+CPU time does not (a memory-bound read stalls on the CPU, so its CPU time still counts the
+memory's time); the targets are judged on wall time, the CPU-time ratios say how much of a miss
+is time-slicing:
 
-- memory bandwidth: a streaming read (torch.sum, one thread) of a 1 GiB buffer, far larger
-  than the last-level cache, sampled between the forwards; and a 512 x 512 SGEMM (GFLOP/s);
+- memory bandwidth: a streaming read (torch.sum, on the same threads) of a 1 GiB buffer, far
+  larger than the last-level cache, sampled between the forwards; and a 512 x 512 SGEMM;
 - each backend's U-Net forward at each batch size (the trunk after the FiLM split, as a sampler
   calls it), f32 and the opt-in bf16 / int8 forms, against its weight-streaming floor: the
   bytes of weights one forward reads in that form (ragdp.runtime.compress.weight_bytes) over
@@ -60,8 +69,8 @@ from ragdp.runtime.compress import weight_bytes
 from ragdp.threads import set_threads
 
 ROOT = Path(__file__).resolve().parents[1]
-F32 = ("openvino", "onnxruntime", "torch", "eager")
-COMPRESSED = ("openvino-bf16", "openvino-int8", "onnxruntime-int8")
+F32 = ("openvino", "openvino_matmul", "onnxruntime", "torch", "eager")
+COMPRESSED = ("openvino-bf16", "openvino_matmul-bf16", "openvino-int8", "onnxruntime-int8")
 TARGET_FLOOR_RATIO = 1.5
 TARGET_LEROBOT_SPEEDUP = 20.0
 
@@ -78,35 +87,45 @@ class Probe:
         self.buf = torch.ones(int(gib * 2**30) // 4)
         self.a, self.b, self.c = torch.randn(512, 512), torch.randn(512, 512), torch.empty(512, 512)
         self.bw: list[float] = []
+        self.bw_cpu: list[float] = []     # the same reads over their CPU time
         self.gflops: list[float] = []
         self.sample()                     # first touch, not recorded
         self.bw.clear()
+        self.bw_cpu.clear()
         self.gflops.clear()
 
     def sample(self) -> None:
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         self.buf.sum()
-        self.bw.append(self.buf.numel() * 4 / (time.perf_counter() - t) / 1e9)
+        nbytes = self.buf.numel() * 4
+        self.bw.append(nbytes / (time.perf_counter() - t) / 1e9)
+        self.bw_cpu.append(nbytes / max(time.process_time() - c, 1e-6) / 1e9)
         t = time.perf_counter()
         torch.mm(self.a, self.b, out=self.c)
         self.gflops.append(2 * 512**3 / (time.perf_counter() - t) / 1e9)
 
     def summary(self) -> dict:
         return {"bandwidth_gbs": statistics.median(self.bw), "bandwidth_gbs_max": max(self.bw),
+                "bandwidth_gbs_cpu_time": statistics.median(self.bw_cpu),
                 "bandwidth_samples": len(self.bw), "sgemm_gflops": statistics.median(self.gflops)}
 
 
-def interleaved(fns: dict, rounds: int, probe: Probe) -> dict[str, list[float]]:
-    """ms per call of every function over `rounds` rounds (after one untimed round), a probe
-    sample before each function's call."""
+def interleaved(fns: dict, rounds: int, probe: Probe, cpu: dict | None = None
+                ) -> dict[str, list[float]]:
+    """ms per call (wall) of every function over `rounds` rounds (after one untimed round), a
+    probe sample before each function's call; the calls' CPU-time ms go to `cpu` if given."""
     times = {k: [] for k in fns}
+    if cpu is not None:
+        cpu.update({k: [] for k in fns})
     for r in range(rounds + 1):
         for k, fn in fns.items():
             probe.sample()
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.process_time()
             fn()
             if r:
                 times[k].append((time.perf_counter() - t) * 1e3)
+                if cpu is not None:
+                    cpu[k].append((time.process_time() - c) * 1e3)
     return times
 
 
@@ -135,15 +154,16 @@ def build(p, name: str, batches, cache: Path) -> object | None:
 def forward_rows(p, backends: dict, batches, rounds: int, probe: Probe) -> list[dict]:
     """Every backend at every batch size, interleaved; floors from this group's bandwidth."""
     first = len(probe.bw)
-    fns = {}
+    fns, cpu = {}, {}
     for name, be in backends.items():
         for B in batches:
             sample, step, cond = _inputs(p, B)
             ctx = be.prepare(cond)
             fns[(name, B)] = (lambda be=be, s=sample, st=step, c=ctx: be.forward(s, st, c))
     with torch.inference_mode():
-        times = interleaved(fns, rounds, probe)
+        times = interleaved(fns, rounds, probe, cpu)
     bw = statistics.median(probe.bw[first:])
+    bw_cpu = statistics.median(probe.bw_cpu[first:])
     rows = []
     for (name, B), ts in times.items():
         kind, _, precision = name.partition("-")
@@ -151,10 +171,13 @@ def forward_rows(p, backends: dict, batches, rounds: int, probe: Probe) -> list[
         nbytes = weight_bytes(p.net, precision, kind)
         floor = nbytes / bw / 1e6
         ms = statistics.median(ts)
+        cpu_ms, cpu_floor = statistics.median(cpu[(name, B)]), nbytes / bw_cpu / 1e6
         rows.append({"backend": name, "precision": precision, "batch": B, "median_ms": ms,
                      "min_ms": min(ts), "weight_bytes": nbytes, "bandwidth_gbs": bw,
                      "floor_ms": floor, "ratio_to_floor": ms / floor,
-                     "min_ratio_to_floor": min(ts) / floor})
+                     "min_ratio_to_floor": min(ts) / floor,
+                     "cpu_median_ms": cpu_ms, "bandwidth_gbs_cpu_time": bw_cpu,
+                     "cpu_floor_ms": cpu_floor, "cpu_ratio_to_floor": cpu_ms / cpu_floor})
     return rows
 
 
@@ -209,27 +232,47 @@ def shipped_errors(cache: Path) -> dict:
 def act_ms(p, plan, obs, stream, rounds: int) -> dict:
     """Policy.act at batch 1 as a session calls it (each call gets the previous call's result:
     its warm start and its frames' features); `stream(i)` gives call i's camera windows."""
-    times = []
+    times, cpu = [], []
     prev = None
     for i in range(rounds + 2):                  # two calls untimed
         imgs = stream(i)
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         r = p.act(obs, plan, [i], previous=[prev], images=imgs)
         if i >= 2:
             times.append((time.perf_counter() - t) * 1e3)
+            cpu.append((time.process_time() - c) * 1e3)
         prev = r.previous[0] if r.previous else None
     return {"median_ms": statistics.median(times), "min_ms": min(times), "calls": len(times),
-            "ms": times}
+            "ms": times, "cpu_median_ms": statistics.median(cpu)}
+
+
+def current_default(bundle: Path) -> bool:
+    """Whether the bundle's stored default request is what the converter writes today
+    (ragdp-warm at ragdp.sampling.PARTIAL_DEFAULTS["vp"]); a bundle converted before those
+    values changed is converted again."""
+    from ragdp.sampling import PARTIAL_DEFAULTS
+    try:
+        pol = json.loads((bundle / "bundle.json").read_text())["policies"][0]
+        d = pol["defaults"]
+    except (OSError, ValueError, KeyError, IndexError):
+        return False
+    steps, sigma = PARTIAL_DEFAULTS["vp"]
+    return d.get("sampler") == "ragdp-warm" and d.get("num_steps") == steps \
+        and d.get("start_sigma") is not None and abs(d["start_sigma"] - sigma) < 1e-9
 
 
 def ensure_policy(directory: Path, lerobot_python: Path) -> Path | None:
     bundle = directory / "bundle"
     from ragdp.digest import MANIFEST
+    ckpt = directory / "ckpt" / "model.safetensors"
     if (bundle / MANIFEST).is_file():
-        return bundle
-    if not lerobot_python.exists():
-        return None
-    if not (directory / "ckpt" / "model.safetensors").is_file():
+        if current_default(bundle) or not ckpt.is_file():   # (no checkpoint: as it is)
+            return bundle
+        print(f"{bundle}: its default request predates ragdp.sampling.PARTIAL_DEFAULTS['vp']; "
+              "converting it again", file=sys.stderr)
+    if not ckpt.is_file():
+        if not lerobot_python.exists():
+            return None
         subprocess.run([str(lerobot_python), str(ROOT / "scripts/lerobot_image_policy.py"),
                         str(directory), "--checkpoint-only"], check=True)
     subprocess.run([sys.executable, "-m", "ragdp.convert", "lerobot", "--checkpoint",
@@ -239,13 +282,85 @@ def ensure_policy(directory: Path, lerobot_python: Path) -> Path | None:
     return bundle
 
 
-def lerobot_peer(py: Path, ckpt: Path, steps: int, calls: int) -> dict:
+class LeRobotPeer:
+    """LeRobot's select_action in its own venv's process (bench/lerobot_image_peer.py --serve),
+    one timed call per `call()`, so that its calls interleave with ours."""
+
+    def __init__(self, py: Path, ckpt: Path, steps: int, threads: int):
+        self.proc = subprocess.Popen(
+            [str(py), str(ROOT / "bench/lerobot_image_peer.py"), "--checkpoint", str(ckpt),
+             "--scheduler", "DDIM", "--steps", str(steps), "--threads", str(threads),
+             "--serve"], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+        self._reply("ready")
+
+    def _reply(self, key: str) -> dict:
+        """The next JSON line holding `key` (LeRobot may print other lines on stdout)."""
+        while line := self.proc.stdout.readline():
+            try:
+                x = json.loads(line)
+            except ValueError:
+                continue
+            if isinstance(x, dict) and key in x:
+                return x
+        raise RuntimeError(f"the LeRobot peer exited ({self.proc.wait()})")
+
+    def call(self) -> dict:
+        self.proc.stdin.write("call\n")
+        self.proc.stdin.flush()
+        return self._reply("ms")
+
+    def close(self) -> dict:
+        """The peer's summary (versions, load time, every call's ms)."""
+        self.proc.stdin.close()
+        out = self._reply("median_ms_per_chunk")
+        self.proc.wait(timeout=60)
+        return out
+
+
+def start_peer(py: Path, ckpt: Path, steps: int, threads: int):
+    """A LeRobotPeer, or the reason there is none."""
+    if not py.exists():
+        return None, f"{py} not found: create it with bash scripts/lerobot_venv.sh"
+    try:
+        return LeRobotPeer(py, ckpt, steps, threads), None
+    except (OSError, ValueError, RuntimeError) as e:
+        return None, f"the LeRobot peer failed: {type(e).__name__}: {e}"
+
+
+def headline(p, plan, obs, streams: dict, peer, rounds: int) -> tuple[dict, dict]:
+    """The default request on a session per stream, and LeRobot's select_action, interleaved
+    call by call (two untimed calls per session first): {label: act_ms-like row}, peer's
+    {ms, cpu_ms} lists."""
+    prev = {k: None for k in streams}
+    times = {k: [] for k in streams}
+    cpu = {k: [] for k in streams}
+    peer_ms, peer_cpu = [], []
+    for i in range(rounds + 2):
+        for k, stream in streams.items():
+            t, c = time.perf_counter(), time.process_time()
+            r = p.act(obs, plan, [i], previous=[prev[k]], images=stream(i))
+            if i >= 2:
+                times[k].append((time.perf_counter() - t) * 1e3)
+                cpu[k].append((time.process_time() - c) * 1e3)
+            prev[k] = r.previous[0] if r.previous else None
+        if peer is not None and i >= 2:
+            x = peer.call()
+            peer_ms.append(x["ms"])
+            peer_cpu.append(x["cpu_ms"])
+    rows = {k: {"median_ms": statistics.median(v), "min_ms": min(v), "calls": len(v), "ms": v,
+                "cpu_median_ms": statistics.median(cpu[k]), "interleaved_with_lerobot":
+                peer is not None} for k, v in times.items()}
+    return rows, {"ms": peer_ms, "cpu_ms": peer_cpu}
+
+
+def lerobot_peer(py: Path, ckpt: Path, steps: int, calls: int, threads: int) -> dict:
+    """LeRobot's calls on their own (not interleaved): --skip call with the LeRobot run kept."""
     if not py.exists():
         return {"skipped": f"{py} not found: create it with bash scripts/lerobot_venv.sh"}
     try:
         r = subprocess.run([str(py), str(ROOT / "bench/lerobot_image_peer.py"), "--checkpoint",
                             str(ckpt), "--scheduler", "DDIM", "--steps", str(steps), "--calls",
-                            str(calls), "--threads", "1"], capture_output=True, text=True,
+                            str(calls), "--threads", str(threads)], capture_output=True, text=True,
                            timeout=1800, check=True)
         return json.loads(r.stdout.strip().splitlines()[-1])
     except (subprocess.SubprocessError, OSError, ValueError) as e:
@@ -258,6 +373,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--dir", type=Path, default=Path(tempfile.gettempdir()) / "ragdp-img")
     ap.add_argument("--batches", type=int, nargs="+", default=[1, 4, 16])
     ap.add_argument("--rounds", type=int, default=5)
+    ap.add_argument("--threads", type=int, default=1,
+                    help="intra-op threads of every engine here and of LeRobot's peer")
     ap.add_argument("--cache-dir", type=Path, default=None)
     ap.add_argument("--out", type=Path, default=Path("bench/results/runtime_large.json"))
     ap.add_argument("--lerobot-python", type=Path, default=ROOT / ".venv-lerobot/bin/python")
@@ -265,8 +382,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--skip", nargs="*", default=[],
                     help="sections to leave out: compressed errors encoder call lerobot")
     args = ap.parse_args(argv)
-    set_threads(1)
-    results: dict = {"machine": machine(), "load_avg_start": os.getloadavg(),
+    set_threads(args.threads)
+    results: dict = {"machine": machine(), "threads": args.threads,
+                     "load_avg_start": os.getloadavg(),
                      "command": "python -m bench.runtime_large " + " ".join(argv or sys.argv[1:])}
     bundle = ensure_policy(args.dir, args.lerobot_python)
     if bundle is None:
@@ -288,7 +406,7 @@ def main(argv: list[str] | None = None) -> int:
 
     # -- f32 engines, interleaved; auto from them (what the server runs) ---------------------
     f32 = {n: b for n in F32 if (b := build(p, n, batches, cache)) is not None}
-    key = {"fingerprint": p.fingerprint, "precision": "f32", "threads": 1}
+    key = {"fingerprint": p.fingerprint, "precision": "f32", "threads": args.threads}
     t = time.perf_counter()
     auto = build_auto({k: v for k, v in f32.items()}, tuple(batches), p.horizons.horizon, cache,
                       key, remeasure=True)
@@ -338,8 +456,8 @@ def main(argv: list[str] | None = None) -> int:
         obs = np.asarray(p.kb.embed.unnormalize(p.kb.keys[:1].reshape(1, T, -1)), np.float32)
         rng = np.random.default_rng(0)
         key_img = next(iter(p.images))
-        frames = rng.integers(0, 256, ((args.rounds + 3) * T, *p.images[key_img].shape),
-                              np.uint8)
+        frames = rng.integers(0, 256, ((max(args.rounds, args.lerobot_calls) + 3) * T,
+                                       *p.images[key_img].shape), np.uint8)
         new = lambda i: {key_img: frames[None, i * T:(i + 1) * T]}  # noqa: E731
         step = lambda i: {key_img: frames[None, i:i + T]}  # noqa: E731
         plan = p.plan()
@@ -347,7 +465,21 @@ def main(argv: list[str] | None = None) -> int:
         p.backend = auto
         p.encoder.use_engines("auto", cache_dir=cache, fingerprint=p.fingerprint,
                               buckets=(1, T, 4 * T, 16 * T))
-        for label, be in {"auto (f32)": auto, **comp}.items():
+        peer, why = (None, "left out (--skip lerobot)") if "lerobot" in args.skip else \
+            start_peer(args.lerobot_python, args.dir / "ckpt", 10, args.threads)
+        rows, peer_times = headline(p, plan, obs, {"frames new": new, "older frame cached": step},
+                                    peer, args.rounds if peer is None
+                                    else max(args.rounds, args.lerobot_calls))
+        for k, v in rows.items():
+            calls[f"default, auto (f32), {k}"] = v
+        if peer is not None:
+            results["lerobot"] = {**peer.close(), "interleaved": True,
+                                  "median_ms_per_chunk": statistics.median(peer_times["ms"]),
+                                  "cpu_median_ms_per_chunk":
+                                      statistics.median(peer_times["cpu_ms"])}
+        elif "lerobot" not in args.skip:
+            results["lerobot"] = {"skipped": why}
+        for label, be in comp.items():
             p.backend = be
             calls[f"default, {label}, frames new"] = act_ms(p, plan, obs, new, args.rounds)
             calls[f"default, {label}, older frame cached"] = act_ms(p, plan, obs, step,
@@ -362,10 +494,10 @@ def main(argv: list[str] | None = None) -> int:
         del comp
         gc.collect()
 
-    # -- LeRobot's select_action, same checkpoint --------------------------------------------
-    if "lerobot" not in args.skip:
+    # -- LeRobot's select_action, same checkpoint (interleaved above with the calls) ------------
+    if "lerobot" not in args.skip and "lerobot" not in results:
         results["lerobot"] = lerobot_peer(args.lerobot_python, args.dir / "ckpt", 10,
-                                          args.lerobot_calls)
+                                          args.lerobot_calls, args.threads)
     results["probe"] = probe.summary()
     results["load_avg_end"] = os.getloadavg()
     results["targets"] = targets(results)
@@ -383,7 +515,10 @@ def targets(r: dict) -> dict:
         out["f32_batch1_best"] = {"backend": best["backend"], "ms": best["median_ms"],
                                   "floor_ms": best["floor_ms"],
                                   "ratio_to_floor": best["ratio_to_floor"],
-                                  "target_met": best["ratio_to_floor"] <= TARGET_FLOOR_RATIO}
+                                  "target": TARGET_FLOOR_RATIO,
+                                  "target_met": best["ratio_to_floor"] <= TARGET_FLOOR_RATIO,
+                                  "cpu_ratio_to_floor": best.get("cpu_ratio_to_floor")}
+        out["f32_batch1_ratio_per_backend"] = {x["backend"]: x["ratio_to_floor"] for x in b1}
     le, calls = r.get("lerobot", {}), r.get("calls", {})
     if "median_ms_per_chunk" in le and calls:
         ours = calls["default, auto (f32), frames new"]["median_ms"]
@@ -391,7 +526,18 @@ def targets(r: dict) -> dict:
         out["lerobot_ddim10_ms"] = le["median_ms_per_chunk"]
         out["speedup_default_f32"] = le["median_ms_per_chunk"] / ours
         out["speedup_default_f32_older_frame_cached"] = le["median_ms_per_chunk"] / cached
+        if "cpu_median_ms_per_chunk" in le and "cpu_median_ms" in calls[
+                "default, auto (f32), frames new"]:
+            out["speedup_default_f32_cpu_time"] = le["cpu_median_ms_per_chunk"] / calls[
+                "default, auto (f32), frames new"]["cpu_median_ms"]
+            out["speedup_default_f32_older_frame_cached_cpu_time"] = \
+                le["cpu_median_ms_per_chunk"] / calls[
+                    "default, auto (f32), older frame cached"]["cpu_median_ms"]
+        out["lerobot_interleaved"] = bool(le.get("interleaved"))
+        out["speedup_target"] = TARGET_LEROBOT_SPEEDUP
         out["speedup_target_met"] = out["speedup_default_f32"] >= TARGET_LEROBOT_SPEEDUP
+        out["threads"] = {"ragdp": r.get("threads"), "lerobot": le.get("threads")}
+        out["default_request"] = r.get("default_request")
     return out
 
 
