@@ -38,8 +38,9 @@ is time-slicing:
   (auto: U-Net and encoder), with both frames new (a robot that executes T_a >= T_o actions
   between calls) and with the older frame's features reused (a robot that calls every step),
   and on eager torch; ragdp's own DDIM-10 on eager for the same network;
-- LeRobot's `select_action` at DDIM-10 on the same checkpoint (bench/lerobot_image_peer.py in
-  LeRobot's venv, same thread count), when the venv exists.
+- LeRobot's `select_action` at DDIM-10 on the same checkpoint (bench/lerobot_image_peer.py
+  --serve in LeRobot's venv, same thread count), when the venv exists: its calls interleaved
+  one by one with the f32 default request's (max(--rounds, --lerobot-calls) each).
 
 Prints a table and writes JSON (with the CPU model, ISA and load averages).
 """
