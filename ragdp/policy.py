@@ -111,16 +111,18 @@ class Policy:
     def use_backend(self, kind: str = "auto", cache_dir: str | Path | None = None,
                     **options) -> dict:
         """Run the network on `kind` (ragdp.runtime: eager, torch, compile, onnxruntime,
-        openvino, auto), built once now (exports cached in `cache_dir`) and checked against
-        eager; a backend that cannot be built falls back to eager with one log line. Returns
-        the backend's description."""
+        openvino, openvino_matmul, auto), built once now (exports cached in `cache_dir`) and
+        checked against eager; a backend that cannot be built falls back to eager with one
+        log line. Returns the backend's description."""
         from .runtime import make_backend
         self.backend = make_backend(self.net, kind, horizon=self.horizons.horizon,
                                     cache_dir=cache_dir, fingerprint=self.fingerprint or None,
                                     **options)
         described = self.backend.describe()
         if self.encoder is not None:        # the camera encoders' engines (ragdp.vision)
-            engine = kind if kind in ("auto", "openvino", "onnxruntime") \
+            # the encoder has no matmul form: its convolutions are 2-D, so OpenVINO's own
+            engine = {"openvino_matmul": "openvino"}.get(kind, kind)
+            engine = engine if engine in ("auto", "openvino", "onnxruntime") \
                 and self.device.type == "cpu" else "torch"
             T = self.horizons.n_obs_steps
             frames = sorted({1, T, *(b * T for b in options.get("buckets", (1, 4, 16)))})

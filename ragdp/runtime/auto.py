@@ -135,9 +135,44 @@ def machine_key() -> dict:
     return {"cpu": cpu, "cores": os.cpu_count(), "torch_threads": torch.get_num_threads()}
 
 
-def _table_path(cache_dir: Path, key: dict) -> Path:
+def table_path(cache_dir: str | Path | None, key: dict, prefix: str = "auto") -> Path | None:
+    """Where the measured table for `key` is kept (None: no cache)."""
+    if cache_dir is None:
+        return None
     digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:20]
-    return cache_dir / f"auto-{digest}.json"
+    return Path(cache_dir) / f"{prefix}-{digest}.json"
+
+
+def load_table(path: Path | None, key: dict, engines, buckets=None
+               ) -> tuple[dict[int, str], dict[int, dict]] | None:
+    """(table, timings) stored at `path` for `key`, when every engine it names is at hand
+    (and, given `buckets`, it covers exactly those); else None."""
+    if path is None or not path.is_file():
+        return None
+    try:
+        stored = json.loads(path.read_text())
+        table = {int(b): k for b, k in stored["table"].items()}
+        if stored.get("key") != key or not set(table.values()) <= set(engines) or (
+                buckets is not None and sorted(table) != sorted(buckets)):
+            return None
+        return table, {int(b): t for b, t in stored.get("best_ms", {}).items()}
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
+def store_table(path: Path | None, key: dict, table: dict, timings: dict, what: str) -> None:
+    """Keep a measured table for the next start (a failure to write is logged, not raised)."""
+    if path is None:
+        return
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.{os.getpid()}")
+        tmp.write_text(json.dumps({"key": key, "table": {str(b): k for b, k in table.items()},
+                                   "best_ms": {str(b): t for b, t in timings.items()}},
+                                  indent=1))
+        os.replace(tmp, path)
+    except OSError as e:
+        log.info("auto: could not store the %s table in %s (%s)", what, path.parent, e)
 
 
 def build_auto(engines: dict[str, Backend], buckets: tuple[int, ...], horizon: int,
@@ -151,27 +186,11 @@ def build_auto(engines: dict[str, Backend], buckets: tuple[int, ...], horizon: i
            "buckets": list(buckets), "horizon": horizon,
            "engines": {k: {kk: vv for kk, vv in e.describe().items()
                            if kk not in ("onnx", "from_cache")} for k, e in engines.items()}}
-    path = _table_path(Path(cache_dir), key) if cache_dir is not None else None
-    if path is not None and path.is_file() and not remeasure:
-        try:
-            stored = json.loads(path.read_text())
-            table = {int(b): k for b, k in stored["table"].items()}
-            if stored.get("key") == key and set(table.values()) <= set(engines) \
-                    and sorted(table) == sorted(buckets):
-                timings = {int(b): t for b, t in stored.get("best_ms", {}).items()}
-                return AutoBackend(engines, table, timings, from_cache=True)
-        except (OSError, ValueError, KeyError, TypeError):
-            pass
+    path = table_path(cache_dir, key)
+    stored = None if remeasure else load_table(path, key, engines, buckets)
+    if stored is not None:
+        return AutoBackend(engines, *stored, from_cache=True)
     timings = measure(engines, buckets, horizon, rounds=rounds)
     table = {b: choose(t, list(engines)) for b, t in timings.items()}
-    if path is not None:
-        try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_name(f".{path.name}.{os.getpid()}")
-            tmp.write_text(json.dumps({"key": key, "table": {str(b): k for b, k in table.items()},
-                                       "best_ms": {str(b): t for b, t in timings.items()}},
-                                      indent=1))
-            os.replace(tmp, path)
-        except OSError as e:
-            log.info("auto: could not store the backend table in %s (%s)", path.parent, e)
+    store_table(path, key, table, timings, "backend")
     return AutoBackend(engines, table, timings)

@@ -16,7 +16,6 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-import os
 import threading
 import time
 import warnings
@@ -26,7 +25,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from .auto import PREFER_MARGIN, machine_key
+from .auto import PREFER_MARGIN, load_table, machine_key, store_table, table_path
 from .base import BackendError, BackendUnavailable, bucket_for, chunks_in_buckets
 from .export import OPSET, cached_onnx
 
@@ -271,29 +270,13 @@ def _versions() -> dict:
 
 
 def _auto(engines, buckets, cache_dir, key, remeasure) -> AutoEncoder:
-    digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:20]
-    path = Path(cache_dir) / f"encoder-auto-{digest}.json" if cache_dir is not None else None
-    if path is not None and path.is_file() and not remeasure:
-        try:
-            stored = json.loads(path.read_text())
-            table = {int(b): k for b, k in stored["table"].items()}
-            if stored.get("key") == key and set(table.values()) <= set(engines):
-                timings = {int(b): t for b, t in stored.get("best_ms", {}).items()}
-                return AutoEncoder(engines, table, timings, True)
-        except (OSError, ValueError, KeyError, TypeError):
-            pass
+    path = table_path(cache_dir, key, prefix="encoder-auto")
+    stored = None if remeasure else load_table(path, key, engines)
+    if stored is not None:
+        return AutoEncoder(engines, *stored, True)
     timings = _measure(engines, buckets)
     order = list(engines)
     table = {b: next(k for k in order if t[k] <= PREFER_MARGIN * min(t.values()))
              for b, t in timings.items()}
-    if path is not None:
-        try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_name(f".{path.name}.{os.getpid()}")
-            tmp.write_text(json.dumps({"key": key, "table": {str(b): k for b, k in table.items()},
-                                       "best_ms": {str(b): t for b, t in timings.items()}},
-                                      indent=1))
-            os.replace(tmp, path)
-        except OSError as e:
-            log.info("auto: could not store the encoder table in %s (%s)", path.parent, e)
+    store_table(path, key, table, timings, "encoder")
     return AutoEncoder(engines, table, timings, False)
