@@ -366,6 +366,7 @@ def test_other_noise_models_call_backends_like_networks():
                                        net(x, torch.tensor(3.0), other), rtol=0, atol=TOL)
 
 
+@pytest.mark.slow
 def test_bench_runtime_writes_its_table(tmp_path):
     """python -m bench.runtime, shortened: floor, FLOPs and a row per backend and batch."""
     out = tmp_path / "runtime.json"

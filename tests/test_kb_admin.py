@@ -119,6 +119,7 @@ def test_demonstrations_join_the_served_index_and_the_bundle(bundle, new_demo):
     assert src["mode"] == "extend" and src["via"] == "admin" and src["source"] == "robot 7, shift 3"
 
 
+@pytest.mark.slow
 def test_bad_demonstrations_are_refused_with_where(bundle, new_demo):
     with running(bundle, admin_key=ADMIN) as srv, \
             httpx.Client(base_url=srv.http_url, timeout=60, headers={"x-admin-key": ADMIN}) as cl:
