@@ -414,17 +414,10 @@ RUNS = (("ragdp", "ragdp server, default request, over HTTP (client.rollout)"),
         ("lerobot-ddim10", "LeRobot select_action, DDIM-10"))
 
 
-def _infos(jsonl: Path) -> list[dict]:
+def _infos(records: Path) -> list[dict]:
     """Every chunk's call_info of a run's episodes (the last record of each seed)."""
-    by_seed = {}
-    from envs.runner import read_lines
-    for line in read_lines(jsonl):
-        try:
-            rec = json.loads(line)
-        except json.JSONDecodeError:
-            continue
-        by_seed[rec["seed"]] = rec
-    return [i for r in by_seed.values() if r.get("error") is None for i in r["call_info"]]
+    from envs.runner import read_records
+    return [i for r in read_records(records) if r.error is None for i in r.call_info]
 
 
 def table(args) -> dict:
