@@ -68,7 +68,16 @@ def test_act_flat_and_keyed_match_http(server, grpc_stub, wins):
     np.testing.assert_allclose(h["actions"], actions, atol=1e-6)
     plain = grpc_stub.Act(pb.ActRequest(policy=DDPM, flat=array_to_tensor(flat(w)),
                                         sampler="ddim", num_steps=4), timeout=10)
-    assert not plain.HasField("retrieval") and plain.nfe == 4 and plain.seed >= 0
+    assert not plain.HasField("retrieval") and plain.nfe == 4
+    # the seed the server drew is the one it sampled with: sent back, it gives the same actions
+    # (and another seed other actions)
+    again = [grpc_stub.Act(pb.ActRequest(policy=DDPM, flat=array_to_tensor(flat(w)),
+                                         sampler="ddim", num_steps=4, seed=s), timeout=10)
+             for s in (plain.seed, (plain.seed + 1) % 2**64)]
+    np.testing.assert_array_equal(tensor_to_array(again[0].actions, "a"),
+                                  tensor_to_array(plain.actions, "a"))
+    assert not np.allclose(tensor_to_array(again[1].actions, "a"),
+                           tensor_to_array(plain.actions, "a"))
 
 
 def test_stream_act_session(grpc_stub, wins):
