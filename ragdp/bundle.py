@@ -38,6 +38,7 @@ from .digest import (
     KB_DIR,
     MANIFEST,
     DigestError,
+    check_digests,
     fingerprint,
     read_raw_manifest,
     seal,
@@ -222,7 +223,7 @@ def read_manifest(path: str | Path) -> Manifest:
     mpath = path / MANIFEST
     try:
         raw = read_raw_manifest(path)
-    except (FileNotFoundError, DigestError) as e:
+    except FileNotFoundError as e:      # a DigestError stays one (ragdp.digest)
         raise BundleError(str(e)) from None
     if raw.get("format") != FORMAT:
         raise BundleError(f"{mpath}: not a ragdp bundle (format {raw.get('format')!r}, "
@@ -238,13 +239,7 @@ def read_manifest(path: str | Path) -> Manifest:
 
 
 def verify_files(path: Path, manifest: Manifest) -> None:
-    for name, digest in manifest.files.items():
-        f = path / name
-        if not f.is_file():
-            raise BundleError(f"bundle file {f} is missing")
-        if sha256_file(f) != digest:
-            raise BundleError(f"bundle file {f} does not match its sha256 in {MANIFEST}: "
-                              f"corrupted or replaced")
+    check_digests(path, manifest.files, MANIFEST, "bundle")
     for spec in manifest.policies:
         if spec.weights not in manifest.files:
             raise BundleError(f"{path / MANIFEST}: policy {spec.name!r} weights "
@@ -261,6 +256,8 @@ def load_bundle(path: str | Path, device: str | torch.device = "cpu",
     if manifest.has_kb:
         try:
             kb = KnowledgeBase.load(path / KB_DIR)
+        except DigestError:
+            raise
         except (OSError, ValueError, KeyError) as e:
             raise BundleError(f"{path / KB_DIR}: {e}") from None
     obs_norm = Normalizer.from_dict(manifest.normalizers["obs"])

@@ -25,7 +25,9 @@ KB_DIR = "kb"
 
 
 class DigestError(ConfigError):
-    """A file does not match its recorded digest (or has none); the message says which."""
+    """A file does not match its recorded digest, has none, or is missing though a digest is
+    recorded for it; the message says which. The one error of every digest check (a bundle's
+    manifest and files, a knowledge base's files)."""
 
 
 def sha256_file(path: str | Path) -> str:
@@ -34,6 +36,20 @@ def sha256_file(path: str | Path) -> str:
         for block in iter(lambda: f.read(1 << 20), b""):
             h.update(block)
     return h.hexdigest()
+
+
+def check_digests(directory: Path, files: dict[str, str], listed_in: str, what: str) -> None:
+    """Every file `files` names (name -> sha256 hex) is in `directory` with that digest; else a
+    DigestError naming the first that is missing or differs. The one check behind a bundle's
+    files (bundle.json) and a knowledge base's (kb.json)."""
+    for name, digest in files.items():
+        path = directory / name
+        if not path.is_file():
+            raise DigestError(f"{what} file {path} is missing (listed with its sha256 in "
+                              f"{listed_in})")
+        if sha256_file(path) != digest:
+            raise DigestError(f"{what} file {path} does not match its sha256 in {listed_in}: "
+                              f"corrupted or replaced")
 
 
 def write_manifest(directory: Path, text: str) -> None:

@@ -26,7 +26,7 @@ from pydantic import ValidationError
 
 from ragdp.bundle import BundleError, Manifest, read_manifest
 from ragdp.dataset import DemoSet
-from ragdp.digest import KB_DIR
+from ragdp.digest import KB_DIR, DigestError
 from ragdp.errors import ConfigError
 from ragdp.kb.grow import DemoNameTaken, check_demos, check_loaded, grow_bundle, kb_files
 from ragdp.kb.store import KnowledgeBase
@@ -116,7 +116,7 @@ def run(body: bytes, job: dict) -> dict:
     try:
         manifest = read_manifest(bundle)        # the one read: every step below takes it
         check_loaded(bundle, manifest, job["loaded"].get(bundle))
-    except BundleError as e:
+    except (BundleError, DigestError) as e:
         raise ServiceError(Code.CONFLICT, f"{bundle}: {e}") from None
     if not manifest.has_kb:
         raise invalid(f"the bundle {bundle} has no knowledge base to grow")
@@ -127,7 +127,7 @@ def run(body: bytes, job: dict) -> dict:
     try:
         kb = KnowledgeBase.load(Path(bundle) / KB_DIR)
         new, after = grow_bundle(bundle, manifest, kb, demos, source)
-    except (BundleError, DemoNameTaken, OSError) as e:
+    except (BundleError, DigestError, DemoNameTaken, OSError) as e:
         raise ServiceError(Code.CONFLICT, f"{bundle}: {e}") from None
     except ConfigError as e:
         raise invalid(str(e)) from None

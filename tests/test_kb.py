@@ -5,6 +5,7 @@ import json
 import numpy as np
 import pytest
 
+from ragdp.digest import DigestError
 from ragdp.kb import KnowledgeBase, embed_windows
 from ragdp.normalize import Normalizer
 
@@ -92,8 +93,13 @@ def test_corrupted_or_foreign_files_are_refused(tmp_path):
     blob = bytearray((tmp_path / "kb.faiss").read_bytes())
     blob[100] ^= 0xFF
     (tmp_path / "kb.faiss").write_bytes(bytes(blob))
-    with pytest.raises(ValueError, match="kb.faiss does not match its sha256"):
+    with pytest.raises(DigestError, match="kb.faiss does not match its sha256"):
         KnowledgeBase.load(tmp_path)
+    saved = (tmp_path / "kb.faiss").read_bytes()
+    (tmp_path / "kb.faiss").unlink()
+    with pytest.raises(DigestError, match="kb.faiss is missing"):
+        KnowledgeBase.load(tmp_path)
+    (tmp_path / "kb.faiss").write_bytes(saved)
     meta = json.loads((tmp_path / "kb.json").read_text())
     meta["format"] = "ragdp.kb/99"
     (tmp_path / "kb.json").write_text(json.dumps(meta))

@@ -12,7 +12,7 @@ import torch
 
 from ragdp.bundle import BundleError, load_bundle
 from ragdp.dataset import load_training_data
-from ragdp.digest import seal
+from ragdp.digest import DigestError, seal
 from ragdp.policy import ObservationError
 from ragdp.train import TrainConfig, ema_decay, lr_at, train
 
@@ -84,8 +84,14 @@ def test_corrupted_weights_and_future_versions_are_refused(trained, tmp_path):
     w = bytearray((bad / "ddpm.safetensors").read_bytes())
     w[-10] ^= 0x55
     (bad / "ddpm.safetensors").write_bytes(bytes(w))
-    with pytest.raises(BundleError, match="ddpm.safetensors does not match its sha256"):
+    with pytest.raises(DigestError, match="ddpm.safetensors does not match its sha256"):
         load_bundle(bad)
+    # a knowledge base file off its digest fails the same check, with the same error type
+    kb_bad = tmp_path / "kb_bad"
+    shutil.copytree(trained["ddpm"], kb_bad)
+    (kb_bad / "kb" / "kb.safetensors").write_bytes(b"not the arrays")
+    with pytest.raises(DigestError, match="kb.safetensors does not match its sha256"):
+        load_bundle(kb_bad)
     future = tmp_path / "future"
     shutil.copytree(trained["ddpm"], future)
     m = json.loads((future / "bundle.json").read_text())
@@ -106,13 +112,13 @@ def test_an_edited_manifest_is_refused_until_sealed(trained, tmp_path):
     m = json.loads((b / "bundle.json").read_text())
     m["policies"][0]["noise"]["clip_sample"] = not m["policies"][0]["noise"]["clip_sample"]
     (b / "bundle.json").write_text(json.dumps(m, indent=1))
-    with pytest.raises(BundleError, match="bundle.json does not match its digest"):
+    with pytest.raises(DigestError, match="bundle.json does not match its digest"):
         load_bundle(b)
     r = subprocess.run([sys.executable, "-m", "service", "--bundle", str(b)], cwd=ROOT,
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "does not match its digest" in r.stderr
     (b / "bundle.json.sha256").unlink()
-    with pytest.raises(BundleError, match="bundle.json.sha256 is missing"):
+    with pytest.raises(DigestError, match="bundle.json.sha256 is missing"):
         load_bundle(b)
     r = subprocess.run([sys.executable, "-m", "ragdp.bundle", "seal", str(b)], cwd=ROOT,
                        capture_output=True, text=True, timeout=120)

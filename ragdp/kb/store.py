@@ -25,7 +25,7 @@ import numpy as np
 from safetensors.numpy import save_file
 
 from ..atomic import write_atomic
-from ..digest import sha256_file
+from ..digest import check_digests, sha256_file
 from ..normalize import Normalizer
 
 FORMAT = "ragdp.kb/1"
@@ -219,13 +219,7 @@ class KnowledgeBase:
         if meta.get("format") != FORMAT:
             raise ValueError(f"{meta_path}: unsupported knowledge base format "
                              f"{meta.get('format')!r} (this code reads {FORMAT!r})")
-        for name, digest in meta["files"].items():
-            path = directory / name
-            if not path.exists():
-                raise FileNotFoundError(f"knowledge base file {path} is missing")
-            if sha256_file(path) != digest:
-                raise ValueError(f"knowledge base file {path} does not match its sha256 in "
-                                 f"kb.json: corrupted or replaced")
+        check_digests(directory, meta["files"], "kb.json", "knowledge base")
         arrays = read_arrays(directory / "kb.safetensors")
         kb = cls.__new__(cls)
         kb.keys, kb.values, kb.origins = arrays["keys"], arrays["values"], arrays["origins"]
