@@ -3,6 +3,7 @@
     python -m client.rollout --task square_ph [--server http://127.0.0.1:8000 | grpc://127.0.0.1:50051]
         [--policy NAME] [--sampler ragdp-ve] [--leap-ratio 0.75] [--num-steps 40] [--base dpmpp]
         [--episodes 50] [--seed 100000] [--num-envs 4] [--out results/NAME.json] [--resume]
+        [--video DIR [--video-episodes 4] [--video-size 256x256]]
 
 With only --task, the server's default policy for the task runs its default request (listed
 by GET /v1/policies); with --sampler alone, the task's policy that offers it. Environments run
@@ -12,6 +13,13 @@ continues an interrupted run without repeating finished seeds (and refuses episo
 with another policy or configuration); Ctrl-C leaves a valid partial result. A call that
 keeps failing transiently for the whole retry budget (--retry-budget seconds, long enough to
 outlast a server restart) ends its episode as an error, counted apart, never as a success.
+
+--video DIR writes an MP4 of each of the run's first --video-episodes episodes (envs/video.py:
+seed, outcome, policy and request in the file name; step, NFE and call latency on the frame);
+only those episodes render. An image policy (`image_shapes` in the listing) gets the task's
+cameras at its frame size (TaskSpec.cameras: Push-T's `pixels` as `observation.image`, the
+robosuite tasks' `agentview_image` and `robot0_eye_in_hand_image`), sent as uint8 frames over
+HTTP and gRPC alike. Robosuite renders offscreen with MUJOCO_GL=egl (set when unset).
 
 Exit status: 0 all episodes finished; 1 some ended in errors (--resume retries them);
 2 a configuration the server would reject, or no server; 130 interrupted.
@@ -42,6 +50,8 @@ from envs.runner import (
     run_summary,
 )
 from envs.tasks import get_task, task_names
+from envs.video import add_video_arguments, request_tag, video_config, videos_of
+from envs.worker import EpisodeEnv
 from ragdp.atomic import write_json_atomic
 from ragdp.errors import ConfigError, EpisodesFailed, cli
 from ragdp_client import (
@@ -98,14 +108,17 @@ class GrowKB:
 
 class RemoteAct:
     """An act-function over the network; per-call seeds derive from the episode seed. `index`
-    (observation_index) puts the task's flat observation into the policy's order."""
+    (observation_index) puts the task's flat observation into the policy's order; `cameras`
+    ({the policy's image key: the task's camera key}, image policies) names the frames."""
 
     def __init__(self, server: str, api_key: str | None, timeout_s: float, budget_s: float,
                  policy: str, request: SamplingRequest, grow: GrowKB | None = None,
-                 index: tuple[int, ...] | None = None):
+                 index: tuple[int, ...] | None = None,
+                 cameras: dict[str, str] | None = None):
         self.transport = connect(server, api_key, timeout_s, RetryPolicy(budget_s=budget_s))
         self.policy, self.request, self.grow = policy, request, grow
         self.index = None if index is None else np.asarray(index)
+        self.cameras = dict(cameras or {})
         self.episode_seed, self.calls = 0, 0
         self.session = ""
 
@@ -114,10 +127,12 @@ class RemoteAct:
         self.episode_seed, self.calls = seed, 0
         self.session = f"rollout-{uuid.uuid4().hex[:12]}-{seed}"
 
-    def __call__(self, obs) -> Chunk:
+    def __call__(self, obs, images: dict[str, np.ndarray] | None = None) -> Chunk:
         if self.index is not None:
             obs = obs[..., self.index]
-        r = self.transport.act(ActRequest(observation=obs, policy=self.policy,
+        frames = ({key: images[camera] for key, camera in self.cameras.items()}
+                  if self.cameras else None)
+        r = self.transport.act(ActRequest(observation=obs, images=frames, policy=self.policy,
                                           seed=call_seed(self.episode_seed, self.calls),
                                           session=self.session, reset=self.calls == 0,
                                           **self.request.as_dict()))
@@ -164,18 +179,41 @@ def choose_policy(policies: list[PolicyInfo], task: str, name: str | None,
 def observation_index(policy: PolicyInfo, task: str) -> tuple[int, ...] | None:
     """Where the policy's flat observation is in the task's (None: the same order): a policy
     observes the task's own keys, or LeRobot's feature names for them (TaskSpec.lerobot_features,
-    e.g. a converted LeRobot policy's observation.state and observation.environment_state)."""
+    e.g. a converted LeRobot policy's observation.state and observation.environment_state); an
+    image policy may observe a part of them (it sees the rest through its cameras)."""
     try:
         index = get_task(task).observation_index(list(policy.observation_keys),
-                                                 dict(policy.observation_dims))
+                                                 dict(policy.observation_dims),
+                                                 partial=bool(policy.image_shapes))
     except ValueError as e:
         raise ConfigError(f"policy {policy.name!r} {e}") from None
     return None if index is None else tuple(int(i) for i in index)
 
 
+def policy_cameras(policy: PolicyInfo, task: str) -> tuple[dict[str, str], EpisodeEnv]:
+    """An image policy's cameras: {its image key: the task's camera key}, and the env they
+    need (each camera at the policy's frame size); a ConfigError naming what the task renders
+    when the policy needs a camera the task does not render."""
+    if not policy.image_shapes:
+        return {}, EpisodeEnv()
+    spec = get_task(task)
+    try:
+        cameras = spec.camera_keys(list(policy.image_shapes))
+    except ValueError as e:
+        raise ConfigError(f"policy {policy.name!r} {e}") from None
+    sizes = {}
+    for key, shape in policy.image_shapes.items():
+        if len(shape) != 3 or int(shape[0]) != 3:
+            raise ConfigError(f"policy {policy.name!r} takes {key} frames of shape {shape}; "
+                              f"task {task!r} renders RGB frames, (3, H, W)")
+        sizes[cameras[key]] = (int(shape[1]), int(shape[2]))
+    return cameras, EpisodeEnv(cameras=tuple(sizes.items()))
+
+
 def check_compatible(policy: PolicyInfo, task: str) -> None:
     spec = get_task(task)
     observation_index(policy, task)
+    policy_cameras(policy, task)
     if policy.action_dim != spec.action_dim:
         raise ConfigError(f"policy {policy.name!r} outputs {policy.action_dim}-d actions; "
                           f"task {task!r} takes {spec.action_dim}")
@@ -279,11 +317,14 @@ def rollout(task: str, server: str, request: SamplingRequest, episodes: int, see
             num_envs: int, out: Path | None, resume: bool = False, api_key: str | None = None,
             timeout_s: float = 30.0, budget_s: float = 20.0, max_steps: int | None = None,
             progress: bool = True, ray: str | None = None, grow_kb: bool = False,
-            policy: str | None = None) -> dict[str, Any]:
+            policy: str | None = None, video: str | Path | None = None,
+            video_episodes: int = 4, video_size: tuple[int, int] | None = None
+            ) -> dict[str, Any]:
     """Run a rollout and return (and write) its summary. KeyboardInterrupt carries the partial
     summary in its args. `grow_kb`: every successful episode is added to the server's
     knowledge base as it ends (the admin call; RAGDP_ADMIN_KEY), so later episodes retrieve
-    from it."""
+    from it. `video`: a directory for MP4s of the first `video_episodes` episodes
+    (envs/video.py), listed in the summary's `videos`."""
     policy, request = plan_run(task, server, request, api_key, timeout_s, budget_s, policy)
     grow = None
     if grow_kb:
@@ -301,9 +342,17 @@ def rollout(task: str, server: str, request: SamplingRequest, episodes: int, see
         grow = GrowKB(server, key, policy.name, task, tuple(policy.observation_keys),
                       tuple(int(policy.observation_dims[k]) for k in policy.observation_keys),
                       index)
+    cameras, env = policy_cameras(policy, task)
     factory = functools.partial(_make_remote, server, api_key, timeout_s, budget_s,
-                                policy.name, request, grow, index)
+                                policy.name, request, grow, index, cameras)
     seeds = list(range(seed, seed + episodes))
+    if video is not None:
+        try:
+            env = dataclasses.replace(env, video=video_config(
+                task, video, seeds, video_episodes, request_tag(policy.name, request.as_dict()),
+                video_size, get_task(task).control_freq))
+        except ValueError as e:
+            raise ConfigError(str(e)) from None
     jsonl = records_path(out) if out else None
     header = {"task": task, "server": server, "policy": policy.name,
               "policy_fingerprint": policy.fingerprint or None,
@@ -320,11 +369,14 @@ def rollout(task: str, server: str, request: SamplingRequest, episodes: int, see
                                max_steps=max_steps, record_file=jsonl, resume=resume,
                                progress=progress,
                                desc=f"{task} {policy.name} {request.sampler}",
-                               executor=ray_executor(ray, task, factory) if ray else None)
+                               executor=ray_executor(ray, task, factory, env) if ray else None,
+                               env=env)
     except KeyboardInterrupt:
         interrupted = True
         records = read_records(jsonl) if jsonl else []
     summary = run_summary(header, records, episodes, interrupted)
+    if env.video is not None:
+        summary["videos"] = videos_of(env.video)
     if grow_kb:                 # what the run grew the policy into
         after = next((p for p in server_policies(server, api_key, timeout_s)
                       if p.name == policy.name), None)
@@ -368,6 +420,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--grow-kb", action="store_true",
                     help="add every successful episode to the server's knowledge base as it "
                          "ends (its admin call: RAGDP_ADMIN_KEY; HTTP; not resumable)")
+    add_video_arguments(ap)
     args = ap.parse_args(argv)
     try:
         request = sampling_from_args(args)
@@ -382,7 +435,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         s = rollout(args.task, args.server, request, args.episodes, args.seed, args.num_envs,
                     out, args.resume, args.api_key, args.timeout, args.retry_budget,
-                    args.max_steps, not args.no_progress, args.ray, args.grow_kb, args.policy)
+                    args.max_steps, not args.no_progress, args.ray, args.grow_kb, args.policy,
+                    args.video, args.video_episodes, args.video_size)
     except KeyboardInterrupt as e:
         s = e.args[0] if e.args and isinstance(e.args[0], dict) else None
         if s:
@@ -391,6 +445,8 @@ def main(argv: list[str] | None = None) -> int:
         raise
     print(format_summary(s), file=sys.stderr)
     print(f"results: {out} and {records_path(out)}", file=sys.stderr)
+    if s.get("videos") is not None:
+        print(f"videos: {len(s['videos'])} in {args.video}", file=sys.stderr)
     if s["errors"]:
         raise EpisodesFailed(f"{s['errors']} episode(s) ended in errors: rerun with --resume "
                              f"to retry them")

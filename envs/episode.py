@@ -5,6 +5,11 @@ different observation-to-actions callables, so their numbers are made the same w
 Each control step the loop keeps the last T_o flat observations (the first one repeated at the
 start, as Diffusion Policy's runner does), asks the policy for a chunk, executes its first T_a
 actions, and ends on success or after the task's max_steps.
+
+An env built with cameras (`make_env(cameras=...)`, for image policies) also keeps the last T_o
+frames of each camera and calls `act(window, images={camera key: (T_o, C, H, W) uint8})`; with
+a `video` (envs.video.EpisodeVideo) the loop adds the scene after the reset and after every
+step, with the step's record for the overlay.
 """
 
 from __future__ import annotations
@@ -28,7 +33,8 @@ class Chunk:
 
 
 ActFn = Callable[[np.ndarray], Chunk]
-"""(observation window (T_o, obs_dim) float32) -> the next actions to execute. An act-function
+"""(observation window (T_o, obs_dim) float32) -> the next actions to execute; on an env with
+cameras also `images=` {the task's camera key: (T_o, C, H, W) uint8}. An act-function
 may also define `begin_episode(seed)`, called before each episode (e.g. to derive per-call
 sampling seeds from the episode seed, so results do not depend on which worker ran it), and
 `end_episode(seed, success, observations, actions)`, called after it with the episode's flat
@@ -66,23 +72,35 @@ def _rounded(v: Any, ms: bool = False, key: str = "") -> Any:
 
 
 def run_episode(env: TaskEnv, seed: int, act: ActFn, n_obs_steps: int, n_action_steps: int,
-                max_steps: int | None = None) -> EpisodeRecord:
+                max_steps: int | None = None, video: Any = None) -> EpisodeRecord:
     """Run one episode from `seed`. Exceptions raised by `act` propagate to the caller, which
-    decides whether to retry or to record an error."""
+    decides whether to retry or to record an error. `video` (an envs.video.EpisodeVideo, or
+    anything with `add(frame, fields)`) gets `env.render_video()` after the reset and after
+    each step."""
     spec = env.spec
     max_steps = max_steps or spec.max_steps
     t0 = time.perf_counter()
     if hasattr(act, "begin_episode"):
         act.begin_episode(seed)
-    first = spec.flatten_obs(env.reset(seed))
+    obs = env.reset(seed)
+    first = spec.flatten_obs(obs)
     history: deque[np.ndarray] = deque([first] * n_obs_steps, maxlen=n_obs_steps)
+    cameras = tuple(getattr(env, "cameras", ()))
+    frames = {k: deque([obs[k]] * n_obs_steps, maxlen=n_obs_steps) for k in cameras}
+    if video is not None:
+        video.add(env.render_video(), {"step": 0})
     steps, success, call_ms, call_info = 0, False, [], []
     keep = hasattr(act, "end_episode")
     seen: list[np.ndarray] = []
     done: list[np.ndarray] = []
     while steps < max_steps and not success:
+        window = np.stack(history).astype(np.float32)
         t = time.perf_counter()
-        chunk = act(np.stack(history).astype(np.float32))
+        if cameras:
+            chunk = act(window, images={k: np.stack(f).transpose(0, 3, 1, 2)
+                                        for k, f in frames.items()})
+        else:
+            chunk = act(window)
         call_ms.append((time.perf_counter() - t) * 1e3)
         call_info.append(chunk.info)
         actions = np.asarray(chunk.actions, dtype=np.float64)
@@ -96,6 +114,11 @@ def run_episode(env: TaskEnv, seed: int, act: ActFn, n_obs_steps: int, n_action_
             result = env.step(a)
             steps += 1
             history.append(spec.flatten_obs(result.obs))
+            for k in cameras:
+                frames[k].append(result.obs[k])
+            if video is not None:       # the step's record: its number, its call's info
+                video.add(env.render_video(), {"step": steps, **chunk.info,
+                                               "call_ms": call_ms[-1]})
             if result.success:
                 success = True
             if success or steps >= max_steps:

@@ -9,6 +9,12 @@ Simulator state (`get_state`, `reset_to_state`), float64, 10 values:
     [agent_x, agent_y, block_x, block_y, block_angle,
      agent_vx, agent_vy, block_vx, block_vy, block_angular_velocity]
 
+Cameras (`cameras={"pixels": (H, W)}`, image policies): each observation also holds `pixels`,
+(H, W, 3) uint8, the frame gym-pusht's `pixels_agent_pos` observation gives (its `_render()` at
+observation_width x observation_height: the 512 x 512 pygame drawing resized by OpenCV), beside
+the keypoints. `video_size` ((H, W)): `render_video()` gives gym-pusht's visualisation (the
+same drawing with the commanded target marked) at that size. Neither is drawn unless asked.
+
 The first five are gym-pusht's own "state" layout (block position = the body origin, angle in
 radians, not wrapped). A 5-value legacy state is accepted too and restored with zero velocities.
 Unlike gym-pusht's `reset(options={"reset_to_state": ...})`, the restore sets the block's angle
@@ -31,6 +37,7 @@ import gym_pusht  # noqa: F401  (registers gym_pusht/PushT-v0)
 import gymnasium as gym
 
 OBS_TYPE = "environment_state_agent_pos"
+PIXELS = "pixels"
 ACTION_LOW, ACTION_HIGH = 0.0, 512.0
 STATE_DIM = 10
 LEGACY_STATE_DIM = 5
@@ -39,9 +46,20 @@ LEGACY_STATE_DIM = 5
 class PushTTaskEnv:
     """gym-pusht behind the `TaskEnv` protocol; `raw` is the unwrapped gym-pusht env."""
 
-    def __init__(self, spec: TaskSpec) -> None:
+    def __init__(self, spec: TaskSpec, cameras: dict[str, tuple[int, int]] | None = None,
+                 video_size: tuple[int, int] | None = None) -> None:
         self.spec = spec
+        cameras = dict(cameras or {})
+        if set(cameras) - {PIXELS}:
+            raise ValueError(f"Push-T renders only {PIXELS!r}, not "
+                             f"{sorted(set(cameras) - {PIXELS})}")
+        self.cameras: tuple[str, ...] = tuple(cameras)
+        self.video_size = video_size
         kwargs = dict(spec.env_kwargs)
+        if PIXELS in cameras:
+            kwargs["observation_height"], kwargs["observation_width"] = map(int, cameras[PIXELS])
+        if video_size is not None:
+            kwargs["visualization_height"], kwargs["visualization_width"] = map(int, video_size)
         obs_type = kwargs.setdefault("obs_type", OBS_TYPE)
         if obs_type != OBS_TYPE:
             raise ValueError(f"PushTTaskEnv needs obs_type={OBS_TYPE!r}, got {obs_type!r}")
@@ -113,6 +131,12 @@ class PushTTaskEnv:
     def close(self) -> None:
         self._gym_env.close()
 
+    def render_video(self) -> np.ndarray:
+        """The current scene as a video frame, (H, W, 3) uint8 at `video_size`."""
+        if self.video_size is None:
+            raise RuntimeError("this Push-T env was built without a video_size")
+        return np.ascontiguousarray(self.raw._render(visualize=True))
+
     # ---- helpers -------------------------------------------------------------------------
 
     @property
@@ -131,7 +155,10 @@ class PushTTaskEnv:
         self._succeeded = False
 
     def _format_obs(self, obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        return {key: np.array(obs[key], dtype=np.float64).reshape(-1) for key in self.spec.obs_keys}
+        out = {key: np.array(obs[key], dtype=np.float64).reshape(-1) for key in self.spec.obs_keys}
+        if self.cameras:                       # gym-pusht's pixels_agent_pos frame
+            out[PIXELS] = np.ascontiguousarray(self.raw._render(visualize=False), dtype=np.uint8)
+        return out
 
     def _check_control_freq(self) -> None:
         raw_hz = int(self.raw.control_hz)

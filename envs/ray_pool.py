@@ -29,10 +29,11 @@ from .episode import ActFn
 _RUN: dict[str, Any] = {"id": None}
 
 
-def _episode(run_id: str, task: str, make_act: Callable[[], ActFn], seed: int,
-             n_obs_steps: int, n_action_steps: int, max_steps: int | None) -> dict:
+def _episode(run_id: str, task: str, make_act: Callable[[], ActFn],
+             env: worker.EpisodeEnv | None, seed: int, n_obs_steps: int, n_action_steps: int,
+             max_steps: int | None) -> dict:
     if _RUN["id"] != run_id:          # first episode of this run in this process
-        worker.setup(task, make_act)
+        worker.setup(task, make_act, env)
         _RUN["id"] = run_id
     return worker.run_one(seed, n_obs_steps, n_action_steps, max_steps)
 
@@ -62,17 +63,18 @@ class RayExecutor:
     record (a dict, as a local worker returns it); an envs.worker.EpisodeExecutor with
     `workers` episodes in flight."""
 
-    def __init__(self, address: str, task: str, make_act: Callable[[], ActFn], workers: int):
+    def __init__(self, address: str, task: str, make_act: Callable[[], ActFn], workers: int,
+                 env: worker.EpisodeEnv | None = None):
         import ray
         connect(address)
         self.in_flight = workers
         self._ray = ray
         self._fn = ray.remote(num_cpus=1, max_retries=2)(_episode)
-        self._args = (uuid.uuid4().hex, task, ray.put(make_act))
+        self._args = (uuid.uuid4().hex, task, ray.put(make_act), env)
         self._refs: list = []
 
     def submit(self, seed: int, *args) -> Future:
-        ref = self._fn.remote(self._args[0], self._args[1], self._args[2], seed, *args)
+        ref = self._fn.remote(*self._args, seed, *args)
         self._refs.append(ref)
         return ref.future()
 
@@ -88,8 +90,9 @@ class RayExecutor:
         self._refs.clear()
 
 
-def ray_executor(address: str, task: str, make_act: Callable[[], ActFn]
-                 ) -> Callable[[int], RayExecutor]:
+def ray_executor(address: str, task: str, make_act: Callable[[], ActFn],
+                 env: worker.EpisodeEnv | None = None) -> Callable[[int], RayExecutor]:
     """What `envs.runner.run_episodes(executor=...)` takes: Ray tasks on the cluster at
-    `address` (local, auto or HOST:PORT) for this run's episodes."""
-    return partial(RayExecutor, address, task, make_act)
+    `address` (local, auto or HOST:PORT) for this run's episodes (`env`: their cameras and
+    videos, as a local worker's; a video is written on the node that ran its episode)."""
+    return partial(RayExecutor, address, task, make_act, env=env)

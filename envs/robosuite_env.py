@@ -8,11 +8,20 @@ gives the same scene without the ~0.3 s model rebuild of a hard reset.
 The low-dim "object" vector is assembled from named observables in robomimic's order
 (pos, quat, to_eef_pos, to_eef_quat per object), not from robosuite 1.5.2's "object-state",
 which orders the per-object pieces differently.
+
+Cameras (`cameras={"agentview_image": (H, W), ...}`, image policies; robomimic's image datasets'
+keys, `<camera>_image`): robosuite renders them offscreen at that size into each observation,
+(H, W, 3) uint8 as robosuite returns them (its default OpenGL convention, bottom row first, as
+in robomimic's image datasets). `video_size` ((H, W)): `render_video()` renders the `agentview`
+camera upright at that size. Either needs an OpenGL context: MuJoCo's EGL
+(`MUJOCO_GL=egl`, Mesa's software EGL on a machine without a GPU), set here when MUJOCO_GL is
+unset or `disable` and robosuite is not imported yet. Without either nothing is rendered.
 """
 
 from __future__ import annotations
 
 import os
+import sys
 from typing import Any
 
 import numpy as np
@@ -22,6 +31,24 @@ from envs.base import StepResult, TaskSpec
 os.environ.setdefault("MUJOCO_GL", "disable")
 
 ROBOT_OBS_KEYS: tuple[str, ...] = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
+VIDEO_CAMERA = "agentview"
+_GL_OFF = ("disable", "disabled", "off", "false", "0")
+
+
+def _gl_for_rendering() -> None:
+    """Make robosuite render offscreen: MUJOCO_GL=egl where it is unset or `disable` (this
+    module's headless default), which robosuite reads once, at its import."""
+    if os.environ.get("MUJOCO_GL", "").lower().strip() not in ("", *_GL_OFF):
+        return
+    if "robosuite" in sys.modules:
+        from robosuite.utils import binding_utils
+        if getattr(binding_utils, "_MUJOCO_GL", "") in _GL_OFF:
+            from ragdp.errors import ConfigError
+            raise ConfigError("rendering robosuite needs an OpenGL backend, but robosuite was "
+                              "imported with MUJOCO_GL=disable: set MUJOCO_GL=egl (no GPU: "
+                              "Mesa's software EGL) before starting")
+        return
+    os.environ["MUJOCO_GL"] = "egl"
 
 
 def _object_pose_keys(obj: str) -> tuple[str, ...]:
@@ -79,14 +106,30 @@ class RobosuiteTaskEnv:
         raw: the underlying robosuite env, for experts that read privileged state.
     """
 
-    def __init__(self, spec: TaskSpec):
+    def __init__(self, spec: TaskSpec, cameras: dict[str, tuple[int, int]] | None = None,
+                 video_size: tuple[int, int] | None = None):
+        cameras = dict(cameras or {})
+        if cameras or video_size:
+            _gl_for_rendering()
         import robosuite  # lazy: importing envs must not pull in the simulator
 
         if spec.env_name not in OBJECT_OBS_KEYS:
             raise ValueError(f"RobosuiteTaskEnv has no observation layout for {spec.env_name!r}; "
                              f"known: {sorted(OBJECT_OBS_KEYS)}")
+        bad = [k for k in cameras if not k.endswith("_image")]
+        if bad:
+            raise ValueError(f"camera keys are <camera>_image (robomimic's names), got {bad}")
         self.spec = spec
+        self.cameras: tuple[str, ...] = tuple(cameras)
+        self.video_size = video_size
         kwargs = {**DEFAULT_ENV_KWARGS, **spec.env_kwargs}
+        if cameras or video_size:
+            kwargs["has_offscreen_renderer"] = True
+        if cameras:
+            kwargs.update(use_camera_obs=True,
+                          camera_names=[k[:-len("_image")] for k in cameras],
+                          camera_heights=[int(h) for h, _ in cameras.values()],
+                          camera_widths=[int(w) for _, w in cameras.values()])
         self.raw = robosuite.make(spec.env_name, **kwargs)
         self._object_keys = OBJECT_OBS_KEYS[spec.env_name]
         self._milestones = MILESTONES.get(spec.env_name, {})
@@ -117,6 +160,8 @@ class RobosuiteTaskEnv:
         obs = {"object": obj}
         for k in ROBOT_OBS_KEYS:
             obs[k] = np.asarray(raw_obs[k], dtype=np.float64).reshape(-1).copy()
+        for k in self.cameras:
+            obs[k] = np.ascontiguousarray(raw_obs[k], dtype=np.uint8)
         return obs
 
     def _observe(self) -> dict[str, np.ndarray]:
@@ -188,6 +233,15 @@ class RobosuiteTaskEnv:
                     if hasattr(controller, initial) and hasattr(controller, current):
                         setattr(controller, initial, np.array(getattr(controller, current)))
                 controller.reset_goal()
+
+    def render_video(self) -> np.ndarray:
+        """The current scene from the `agentview` camera, upright, (H, W, 3) uint8 at
+        `video_size`."""
+        if self.video_size is None:
+            raise RuntimeError("this robosuite env was built without a video_size")
+        h, w = self.video_size
+        frame = self.raw.sim.render(camera_name=VIDEO_CAMERA, width=int(w), height=int(h))
+        return np.ascontiguousarray(frame[::-1])
 
     def close(self) -> None:
         self.raw.close()

@@ -27,7 +27,7 @@ from ragdp.errors import ConfigError
 from ragdp_wire.contract import SAMPLING_FIELDS
 
 from .episode import ActFn, EpisodeRecord, summarize
-from .worker import EpisodeExecutor, LocalExecutor, WorkerSetupError
+from .worker import EpisodeEnv, EpisodeExecutor, LocalExecutor, WorkerSetupError
 
 RECORDS_SUFFIX = ".jsonl.gz"
 
@@ -131,12 +131,14 @@ def run_episodes(task: str, seeds: list[int], make_act: Callable[[], ActFn], *,
                  max_steps: int | None = None, record_file: Path | None = None,
                  resume: bool = False,
                  progress: bool = True, desc: str = "episodes",
-                 executor: Callable[[int], EpisodeExecutor] | None = None
-                 ) -> list[EpisodeRecord]:
+                 executor: Callable[[int], EpisodeExecutor] | None = None,
+                 env: EpisodeEnv | None = None) -> list[EpisodeRecord]:
     """Run an episode per seed; returns the records (earlier ones first when resuming).
     `workers` episodes run at once, in local worker processes (envs.worker.LocalExecutor) or
     in what `executor(workers)` makes (envs.ray_pool.ray_executor: Ray tasks on a cluster).
-    KeyboardInterrupt stops new episodes, keeps the finished ones, and re-raises."""
+    KeyboardInterrupt stops new episodes, keeps the finished ones, and re-raises. `env`: what
+    the local workers' envs render (cameras, videos; envs.worker.EpisodeEnv); an `executor`
+    takes its own."""
     done: list[EpisodeRecord] = []
     if record_file is not None:
         record_file.parent.mkdir(parents=True, exist_ok=True)
@@ -151,7 +153,7 @@ def run_episodes(task: str, seeds: list[int], make_act: Callable[[], ActFn], *,
                dynamic_ncols=True)
     sink = RecordSink(record_file, done) if record_file is not None else None
     n = max(1, min(workers, len(todo) or 1))
-    pool = executor(n) if executor is not None else LocalExecutor(n, task, make_act)
+    pool = executor(n) if executor is not None else LocalExecutor(n, task, make_act, env)
     pending: set[Future] = set()
     queue = list(todo)
     try:

@@ -26,13 +26,21 @@ _ROBOSUITE_KWARGS: dict[str, Any] = dict(
     use_object_obs=True, hard_reset=False)
 
 
+# robomimic's image datasets' camera keys (robosuite's observation names, 84 x 84 there) and
+# LeRobot's `observation.images.<camera>` names for them.
+_ROBOSUITE_CAMERAS = {f"{cam}_image": f"observation.images.{cam}"
+                      for cam in ("agentview", "robot0_eye_in_hand")}
+
+
 def _robosuite_spec(name: str, env_name: str, object_dim: int, max_steps: int) -> TaskSpec:
     return TaskSpec(
         name=name, env_name=env_name, env_type=1,
         obs_keys=("object", *_ROBOT_DIMS), obs_dims={"object": object_dim, **_ROBOT_DIMS},
         action_dim=7, max_steps=max_steps, control_freq=20, action_normalization="identity",
         env_kwargs=dict(_ROBOSUITE_KWARGS),
-        lerobot_features={LEROBOT_STATE: tuple(_ROBOT_DIMS), LEROBOT_ENV: ("object",)})
+        lerobot_features={LEROBOT_STATE: tuple(_ROBOT_DIMS), LEROBOT_ENV: ("object",)},
+        cameras=_ROBOSUITE_CAMERAS, camera_size=(84, 84))
+
 
 
 TASKS: Mapping[str, TaskSpec] = MappingProxyType({
@@ -45,7 +53,10 @@ TASKS: Mapping[str, TaskSpec] = MappingProxyType({
         obs_dims={"agent_pos": 2, "environment_state": 16},
         action_dim=2, max_steps=300, control_freq=10, action_normalization="minmax",
         env_kwargs={"obs_type": "environment_state_agent_pos"},
-        lerobot_features={LEROBOT_STATE: ("agent_pos",), LEROBOT_ENV: ("environment_state",)}),
+        lerobot_features={LEROBOT_STATE: ("agent_pos",), LEROBOT_ENV: ("environment_state",)},
+        # gym-pusht's `pixels` (its pixels_agent_pos observation), 96 x 96 as LeRobot's Push-T
+        # image policy and dataset (lerobot/pusht's observation.image) have it
+        cameras={"pixels": "observation.image"}, camera_size=(96, 96)),
 })
 
 # task name -> (module, class) of its env and expert; imported only when asked for.
@@ -92,9 +103,20 @@ def _load(name: str, table: dict[str, tuple[str, str]], what: str) -> Callable[.
         raise ImportError(f"{module_name} defines no {class_name} ({what} for {name!r})") from None
 
 
-def make_env(name: str) -> TaskEnv:
-    """Build the headless simulator for a task."""
-    return _load(name, _ENV_CLASSES, "environment")(get_task(name))
+def make_env(name: str, cameras: Mapping[str, tuple[int, int]] | None = None,
+             video_size: tuple[int, int] | None = None) -> TaskEnv:
+    """Build the headless simulator for a task. `cameras` ({camera key: (H, W)}, keys of the
+    task's `cameras`): its observations also hold those frames, (H, W, 3) uint8; `video_size`
+    ((H, W)): it can `render_video()`. Without either nothing is rendered."""
+    cls = _load(name, _ENV_CLASSES, "environment")
+    if not cameras and not video_size:
+        return cls(get_task(name))
+    spec = get_task(name)
+    unknown = sorted(set(cameras or {}) - set(spec.cameras))
+    if unknown:
+        raise ValueError(f"task {name!r} renders no camera {unknown}; its cameras: "
+                         f"{list(spec.cameras) or 'none'}")
+    return cls(spec, cameras=dict(cameras or {}), video_size=video_size)
 
 
 def make_expert(name: str, env: TaskEnv, rng: np.random.Generator,
