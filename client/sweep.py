@@ -17,7 +17,8 @@ config whose success is the recovery-rate denominator (a config without one is i
 Every configuration is one rollout with its own result file in OUT/, so a sweep resumes
 configuration by configuration (and inside an unfinished one, episode by episode). At the end
 it writes OUT/table.md, OUT/table.csv and the plots OUT/success_vs_steps.png and
-OUT/success_vs_latency.png.
+OUT/success_vs_latency.png. `--video DIR [--video-episodes N]`: every configuration's first N
+episodes as MP4s in DIR (client.rollout's --video; the request is in each file's name).
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ from typing import Any
 from envs.base import EVAL_SEED_START
 from envs.runner import add_max_steps_argument, check_same_run, default_results_dir
 from envs.tasks import get_task, task_names
+from envs.video import add_video_arguments
 from ragdp.errors import ConfigError, EpisodesFailed, cli
 from ragdp_wire.contract import SAMPLING_FIELDS, PolicyInfo, SamplingRequest
 
@@ -199,7 +201,9 @@ def write_plots(rows: list[dict], out: Path, task: str) -> None:
 def run_grid(task: str, configs: list[dict], out: Path, *, server: str, episodes: int,
              seed: int, num_envs: int, max_steps: int | None = None, api_key: str | None = None,
              timeout_s: float = 60.0, budget_s: float = 20.0,
-             progress: bool = True, ray: str | None = None) -> list[dict[str, Any]]:
+             progress: bool = True, ray: str | None = None, video: Path | None = None,
+             video_episodes: int = 4, video_size: tuple[int, int] | None = None
+             ) -> list[dict[str, Any]]:
     """Run every configuration (reusing finished rows of the same configuration), then write
     the table and the plots into `out`; returns the rows."""
     out.mkdir(parents=True, exist_ok=True)
@@ -225,7 +229,9 @@ def run_grid(task: str, configs: list[dict], out: Path, *, server: str, episodes
             results[c["name"]] = rollout(task, server, request, episodes, seed, num_envs, path,
                                          resume=True, api_key=api_key, timeout_s=timeout_s,
                                          budget_s=budget_s, max_steps=max_steps, progress=progress,
-                                         ray=ray, policy=c["policy"])
+                                         ray=ray, policy=c["policy"], video=video,
+                                         video_episodes=video_episodes,
+                                         video_size=video_size)
         except KeyboardInterrupt:
             print(f"interrupted in {c['name']}: rerun the same command to resume",
                   file=sys.stderr)
@@ -249,6 +255,7 @@ def main(argv: list[str] | None = None) -> int:
     add_max_steps_argument(ap)
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--no-progress", action="store_true")
+    add_video_arguments(ap)
     args = ap.parse_args(argv)
     out = args.out or default_results_dir() / "sweeps" / f"{args.task}-{Path(args.grid).stem}"
     offered = {p.name: p for p in server_policies(args.server, args.api_key, args.timeout,
@@ -257,7 +264,8 @@ def main(argv: list[str] | None = None) -> int:
     rows = run_grid(args.task, configs, out, server=args.server, episodes=args.episodes,
                     seed=args.seed, num_envs=args.num_envs, max_steps=args.max_steps,
                     api_key=args.api_key, timeout_s=args.timeout, budget_s=args.retry_budget,
-                    progress=not args.no_progress, ray=args.ray)
+                    progress=not args.no_progress, ray=args.ray, video=args.video,
+                    video_episodes=args.video_episodes, video_size=args.video_size)
     print((out / "table.md").read_text())
     print(f"sweep results in {out}", file=sys.stderr)
     if any(r["errors"] for r in rows):

@@ -2,11 +2,13 @@
 
     python -m envs.evaluate --bundle runs/square_ph-edm/bundle --task square_ph \
         [--policy edm] [--sampler dpmpp --num-steps 10 | --sampler ragdp-ve --leap-ratio 0.75] \
-        [--episodes 20] [--seed 100000] [--workers 2] [--out results/eval.json]
+        [--episodes 20] [--seed 100000] [--workers 2] [--out results/eval.json] \
+        [--video DIR [--video-episodes 4] [--video-size 256x256]]
 
 Each worker process loads the bundle (torch limited to one thread) and runs the same episode
 loop as the network rollout client. This is the one module of `envs` that imports the
-algorithm (and so torch), and only inside the workers.
+algorithm (and so torch), and only inside the workers. --video and an image policy's cameras
+work as in client.rollout (envs/video.py, TaskSpec.cameras).
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ from .runner import (
     run_summary,
 )
 from .tasks import get_task
+from .video import add_video_arguments
 from .worker import WorkerSetupError
 
 
@@ -39,7 +42,8 @@ class InProcessPolicy:
 
     def __init__(self, bundle: str, policy: str | None, request: SamplingRequest,
                  backend: str = "auto", threads: int = 1,
-                 index: tuple[int, ...] | None = None):
+                 index: tuple[int, ...] | None = None,
+                 cameras: dict[str, str] | None = None):
         import tempfile
         from pathlib import Path
 
@@ -58,16 +62,19 @@ class InProcessPolicy:
         self.episode_seed, self.calls, self.previous = 0, 0, None
         # the policy's flat observation in the task's (describe's "observation_index")
         self.index = None if index is None else list(index)
+        self.cameras = dict(cameras or {})        # the policy's image key -> the task's camera
 
     def begin_episode(self, seed: int) -> None:
         """A new episode: new per-call seeds, and no warm start from the last one."""
         self.episode_seed, self.calls, self.previous = seed, 0, None
 
-    def __call__(self, obs):
+    def __call__(self, obs, images=None):
         if self.index is not None:
             obs = obs[..., self.index]
+        frames = ({key: images[camera][None] for key, camera in self.cameras.items()}
+                  if self.cameras else None)
         r = self.policy.act(obs[None], self.plan, [call_seed(self.episode_seed, self.calls)],
-                            previous=[self.previous] if self.plan.warm else None)
+                            previous=[self.previous] if self.plan.warm else None, images=frames)
         self.calls += 1
         if r.errors:
             raise RuntimeError(r.errors[0])
@@ -97,14 +104,25 @@ def describe(bundle: str, policy: str | None, task: str | None = None) -> dict:
     h = m["horizons"]
     info = {"policy": policy, "n_obs_steps": h["n_obs_steps"],
             "n_action_steps": h["n_action_steps"], "task": m["task"],
-            "fingerprint": fingerprint(m, specs[policy]), "observation_index": None}
+            "fingerprint": fingerprint(m, specs[policy]), "observation_index": None,
+            "cameras": {}, "camera_sizes": ()}
     if task is not None:
         spec = get_task(task)
         obs = m["observation"]
+        images = m.get("images") or {}
         try:
-            index = spec.observation_index(obs["keys"], obs["dims"])
+            index = spec.observation_index(obs["keys"], obs["dims"], partial=bool(images))
+            cameras = spec.camera_keys(list(images))
         except ValueError as e:
             raise ConfigError(f"{bundle}: policy {policy!r} {e}") from None
+        for key, image in images.items():
+            shape = [int(x) for x in image["shape"]]
+            if shape[0] != 3:
+                raise ConfigError(f"{bundle}: policy {policy!r} takes {key} frames of shape "
+                                  f"{shape}; task {task!r} renders RGB frames, (3, H, W)")
+        info["cameras"] = cameras
+        info["camera_sizes"] = tuple((cameras[k], (int(v["shape"][1]), int(v["shape"][2])))
+                                     for k, v in images.items())
         if int(m["action_dim"]) != spec.action_dim:
             raise ConfigError(f"{bundle}: policy {policy!r} outputs {m['action_dim']}-d actions; "
                               f"task {task!r} takes {spec.action_dim}")
@@ -114,9 +132,22 @@ def describe(bundle: str, policy: str | None, task: str | None = None) -> dict:
 
 def evaluate(task: str, bundle: str, info: dict, factory, seeds: list[int], config: dict, *,
              workers: int, max_steps: int | None = None, out: Path | None = None,
-             resume: bool = False, progress: bool = True) -> dict:
+             resume: bool = False, progress: bool = True, video: Path | None = None,
+             video_episodes: int = 4, video_size: tuple[int, int] | None = None) -> dict:
     """Run `factory`'s act-function over `seeds` and summarise; `config` describes the run in
-    the summary. With `out`, episodes go to out.jsonl.gz as they end and the summary to out."""
+    the summary. With `out`, episodes go to out.jsonl.gz as they end and the summary to out.
+    `video`: MP4s of the first `video_episodes` episodes there (envs/video.py); an image
+    policy's cameras come from `info` (describe)."""
+    from .video import request_tag, video_config, videos_of
+    from .worker import EpisodeEnv
+    env = EpisodeEnv(cameras=tuple(info.get("camera_sizes", ())))
+    if video is not None:
+        try:
+            env = EpisodeEnv(env.cameras, video_config(
+                task, video, seeds, video_episodes, request_tag(info["policy"], config),
+                video_size, get_task(task).control_freq))
+        except ValueError as e:
+            raise ConfigError(str(e)) from None
     header = {"task": task, "bundle": bundle, "policy": info["policy"],
               "policy_fingerprint": info.get("fingerprint"), **config,
               "max_steps": max_steps or get_task(task).max_steps, "seeds": [seeds[0], seeds[-1]]}
@@ -129,12 +160,14 @@ def evaluate(task: str, bundle: str, info: dict, factory, seeds: list[int], conf
                                max_steps=max_steps,
                                record_file=records_path(out) if out else None,
                                resume=resume, progress=progress,
-                               desc=f"{task} {info['policy']}")
+                               desc=f"{task} {info['policy']}", env=env)
     except WorkerSetupError:   # bad settings: no episode ran, leave no summary behind
         if out and not existed:
             out.unlink(missing_ok=True)
         raise
     summary = run_summary(header, records, len(seeds))
+    if env.video is not None:
+        summary["videos"] = videos_of(env.video)
     if out:
         write_json_atomic(out, summary)
     return summary
@@ -156,6 +189,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=None, help="summary JSON (+ .jsonl.gz episodes)")
     ap.add_argument("--resume", action="store_true")
     ap.add_argument("--no-progress", action="store_true")
+    add_video_arguments(ap)
     args = ap.parse_args(argv)
     try:
         get_task(args.task)
@@ -167,11 +201,13 @@ def main(argv: list[str] | None = None) -> int:
         raise ConfigError(str(e)) from None
     info = describe(args.bundle, args.policy, args.task)
     factory = functools.partial(_make_policy, args.bundle, info["policy"], request,
-                                args.backend, index=info["observation_index"])
+                                args.backend, index=info["observation_index"],
+                                cameras=info["cameras"])
     summary = evaluate(args.task, args.bundle, info, factory,
                        list(range(args.seed, args.seed + args.episodes)), request.as_dict(),
                        workers=args.workers, max_steps=args.max_steps, out=args.out,
-                       resume=args.resume, progress=not args.no_progress)
+                       resume=args.resume, progress=not args.no_progress, video=args.video,
+                       video_episodes=args.video_episodes, video_size=args.video_size)
     lo, hi = summary["ci95"]
     rate, ms = summary["success_rate"], summary["latency_per_action_ms"]
     print(f"{args.task} {info['policy']} {args.sampler or 'default'}: success "

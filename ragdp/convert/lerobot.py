@@ -508,24 +508,28 @@ def default_request(ckpt: LeRobotCheckpoint, has_kb: bool) -> tuple[SamplingRequ
 
 def task_features(task: str, ckpt: LeRobotCheckpoint) -> dict[str, list[str]] | None:
     """For a task of ragdp's registry (envs.tasks, read lazily: torch-free, no simulator), the
-    task's observation keys behind each of the policy's features; a ConversionError when the
-    policy does not observe what the task provides. None for a name the registry does not
-    know (or where envs is not installed) and for image policies (no task provides images)."""
+    task's observation keys behind each of the policy's features (an image policy's cameras:
+    the task's camera key, TaskSpec.cameras); a ConversionError when the policy does not
+    observe what the task provides (an image policy may observe a part of the task's state and
+    needs a camera the task renders for each image feature). None for a name the registry does
+    not know (or where envs is not installed)."""
     try:
         from envs.tasks import TASKS
     except ImportError:
         return None
     spec = TASKS.get(task)
-    if spec is None or ckpt.image_keys:
+    if spec is None:
         return None
     try:
-        spec.observation_index(ckpt.obs_keys, ckpt.dims)
+        spec.observation_index(ckpt.obs_keys, ckpt.dims, partial=bool(ckpt.image_keys))
+        cameras = spec.camera_keys(ckpt.image_keys)
     except ValueError as e:
         raise ConversionError(f"{ckpt.path}: the policy {e}; pass another --task") from None
     if spec.action_dim != ckpt.action_dim:
         raise ConversionError(f"{ckpt.path}: the policy outputs {ckpt.action_dim}-d actions; "
                               f"task {task!r} takes {spec.action_dim}; pass another --task")
-    return {k: list(spec.lerobot_features.get(k, (k,))) for k in ckpt.obs_keys}
+    return {**{k: list(spec.lerobot_features.get(k, (k,))) for k in ckpt.obs_keys},
+            **{k: [cameras[k]] for k in ckpt.image_keys}}
 
 
 def registry_tasks() -> list[str] | None:
