@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import typing
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -12,9 +13,13 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from ragdp_wire.contract import MAX_IMAGE_BYTES, MAX_IMAGE_PIXELS
 
 ROOT = Path(__file__).resolve().parents[1]
-# The shipped default bundle, served when no bundle is named.
-DEFAULT_BUNDLE = ROOT / "models" / "square_ph"
+# The shipped bundles, all served when no bundle is named; the first one's default policy is
+# the server's default (a request without `policy`).
+DEFAULT_BUNDLES = (ROOT / "models" / "square_ph", ROOT / "models" / "pusht")
+DEFAULT_BUNDLE = DEFAULT_BUNDLES[0]
 ENV_PREFIX = "RAGDP_"
+# Environment only, never a flag: a flag's value shows in `ps`.
+SECRETS = frozenset({"api_key", "admin_key"})
 
 
 class BundleRef(BaseModel):
@@ -32,62 +37,97 @@ class BundleRef(BaseModel):
         return cls(path=Path(text))
 
 
+def setting(default, doc: str, **bounds):
+    """A setting: its default, its help (the flag's and docs/serving.md's) and its bounds. The
+    flag (--NAME), the variable (RAGDP_NAME) and the default shown in `--help` derive from it."""
+    if callable(default):
+        return Field(default_factory=default, description=doc, **bounds)
+    return Field(default, description=doc, **bounds)
+
+
 class Settings(BaseModel):
+    """Every server setting, defined once: `python -m service --help` lists each as a flag
+    (`parser`), RAGDP_<NAME> sets it from the environment (`from_env`), docs/serving.md's table
+    says the same (tests/test_service_cli.py checks). The keys (SECRETS) have no flag."""
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    bundles: list[BundleRef] = Field(default_factory=list)
-    host: str = "127.0.0.1"
-    http_port: int = Field(8000, ge=0, le=65535)
-    grpc_port: int = Field(50051, ge=0, le=65535)
-    api_key: str | None = None
-    # admin calls (growing a knowledge base): off unless set (RAGDP_ADMIN_KEY; no flag)
-    admin_key: str | None = None
-    max_admin_body_bytes: int = Field(64 << 20, ge=1024)     # an admin call's body limit
-    admin_nice: int = Field(10, ge=0, le=19)         # niceness of the knowledge-base builder
-    max_batch: int = Field(16, ge=1, le=1024)        # requests merged into one forward pass
-    max_wait_ms: float = Field(5.0, ge=0, le=1000)   # longest wait for expected company
-    queue_size: int = Field(64, ge=1)                # waiting requests before 503
-    workers: int = Field(1, ge=1, le=64)             # inference threads
-    torch_threads: int = Field(1, ge=1, le=256)      # intra-op threads (1: fastest here)
-    max_body_bytes: int = Field(1 << 20, ge=1024)    # HTTP body and gRPC message limit
-    max_nfe: int = Field(200, ge=1)                  # network evaluations one request may cost
-    # image policies: pixels (H x W) of one camera frame, bytes of one base64 PNG / JPEG frame
-    max_image_pixels: int = Field(MAX_IMAGE_PIXELS, ge=1)
-    max_image_bytes: int = Field(MAX_IMAGE_BYTES, ge=1)
-    max_sessions: int = Field(4096, ge=1)            # warm-start sessions kept (LRU)
-    max_sessions_per_caller: int = Field(256, ge=1)  # of which one caller may hold
-    session_ttl_s: float = Field(60.0, gt=0)         # a session unused this long is forgotten
+    bundles: list[BundleRef] = setting(
+        list, "a bundle to serve (repeatable; the variable: comma-separated); its policies "
+              "are served as <NAME or task>-<policy>")
+    host: str = setting("127.0.0.1", "bind address (0.0.0.0: every interface)")
+    http_port: int = setting(8000, "HTTP port (0: any free one)", ge=0, le=65535)
+    grpc_port: int = setting(50051, "gRPC port (0: any free one)", ge=0, le=65535)
+    api_key: str | None = setting(None, "when set, required on both transports")
+    admin_key: str | None = setting(
+        None, "when set, admin calls (growing a knowledge base) are on, authenticated by this "
+              "key (it must differ from RAGDP_API_KEY); unset, they answer 403")
+    max_admin_body_bytes: int = setting(64 << 20, "an admin call's body limit", ge=1024)
+    admin_nice: int = setting(10, "niceness of the process that builds a knowledge-base "
+                                  "update", ge=0, le=19)
+    max_batch: int = setting(16, "requests merged into one forward pass", ge=1, le=1024)
+    max_wait_ms: float = setting(5.0, "the longest a batch waits for the company recent "
+                                      "concurrency predicts", ge=0, le=1000)
+    queue_size: int = setting(64, "waiting requests before 503 / RESOURCE_EXHAUSTED", ge=1)
+    workers: int = setting(1, "inference threads", ge=1, le=64)
+    torch_threads: int = setting(1, "intra-op threads of torch, FAISS and the engines (1 is "
+                                    "fastest for these networks on a shared CPU)", ge=1, le=256)
+    max_body_bytes: int = setting(1 << 20, "HTTP body (413 above) and gRPC message limit",
+                                  ge=1024)
+    max_nfe: int = setting(200, "network evaluations one request may cost (more: 422)", ge=1)
+    max_image_pixels: int = setting(MAX_IMAGE_PIXELS, "image policies: pixels (H x W) of one "
+                                                      "camera frame", ge=1)
+    max_image_bytes: int = setting(MAX_IMAGE_BYTES, "image policies: bytes of one PNG / JPEG "
+                                                    "frame (after base64 decoding)", ge=1)
+    max_sessions: int = setting(4096, "warm-start sessions kept (least recently used dropped)",
+                                ge=1)
+    max_sessions_per_caller: int = setting(256, "of which one caller may hold (over it, it "
+                                                "loses its own oldest)", ge=1)
+    session_ttl_s: float = setting(60.0, "a session unused this long is forgotten", gt=0)
     # HTTP connection limits (service/connections.py): a client that sends nothing, or its
     # headers or body too slowly (total deadlines), is disconnected (slowloris); an idle
     # kept-alive connection is closed; at the connection limits the longest-waiting
     # connection gives way
-    header_timeout_s: float = Field(10.0, gt=0)
-    body_timeout_s: float = Field(10.0, gt=0)
-    admin_body_timeout_s: float = Field(120.0, gt=0)
-    keep_alive_s: float = Field(5.0, gt=0)
-    max_header_bytes: int = Field(16384, ge=1024)
-    max_connections: int = Field(8192, ge=1)
-    max_connections_per_client: int = Field(128, ge=1)
+    header_timeout_s: float = setting(10.0, "a request's complete headers must arrive within "
+                                            "this (less up to 20 %) of the connection opening "
+                                            "or its last response", gt=0)
+    body_timeout_s: float = setting(10.0, "a request's whole body must arrive within this "
+                                          "(less up to 20 %) of its headers, else 408", gt=0)
+    admin_body_timeout_s: float = setting(120.0, "the same for admin calls", gt=0)
+    keep_alive_s: float = setting(5.0, "an idle kept-alive connection is closed after this",
+                                  gt=0)
+    max_header_bytes: int = setting(16384, "request line and headers (more: 431)", ge=1024)
+    max_connections: int = setting(8192, "open HTTP connections (at the limit a new one "
+                                         "closes the one that has waited longest)", ge=1)
+    max_connections_per_client: int = setting(128, "open HTTP connections per client address",
+                                              ge=1)
     # TLS (both transports): certificate chain and key files (PEM); with a client CA file,
     # clients must present a certificate it signed (mutual TLS)
-    tls_cert_file: Path | None = None
-    tls_key_file: Path | None = None
-    tls_client_ca_file: Path | None = None
-    device: str = "cpu"
+    tls_cert_file: Path | None = setting(None, "TLS: the PEM certificate chain (with the key: "
+                                               "both transports speak TLS only)")
+    tls_key_file: Path | None = setting(None, "TLS: the PEM private key")
+    tls_client_ca_file: Path | None = setting(None, "mutual TLS: clients must present a "
+                                                    "certificate this CA signed")
+    device: str = setting("cpu", "torch device")
     # what runs the networks (ragdp.runtime): auto measures the built engines per batch bucket
     # at start-up and keeps the fastest; exports and the measured table are cached in cache_dir
-    backend: str = "auto"
-    precision: str = "f32"
-    cache_dir: Path | None = None
+    backend: str = setting("auto", "network engine (ragdp.runtime.KINDS): auto measures the "
+                                   "built engines per batch bucket and keeps the fastest")
+    precision: str = setting("f32", "f32, bf16 (OpenVINO) or f16 (cudagraph)")
+    cache_dir: Path | None = setting(None, "where engine exports and measured tables are "
+                                           "cached (unset: $XDG_CACHE_HOME/ragdp, else "
+                                           "~/.cache/ragdp)")
     # ready on the eager network at once, the engines built and swapped in while serving
     # (service/engines.py): a restart is back in seconds instead of ~15 s
-    fast_start: bool = True
+    fast_start: bool = setting(True, "ready on the eager network at once, the engines built "
+                                     "and swapped in while serving (off: ready once built)")
     # python -m service as a supervisor (service/supervisor.py): a parent that has imported
     # everything and loaded the bundles forks the serving process and forks another at once
     # when it dies (kill -9 -> ready in ~1 s instead of the imports' 3-5 s)
-    supervise: bool = True
-    log_level: str = "info"
-    shutdown_grace_s: float = Field(5.0, ge=0)
+    supervise: bool = setting(True, "a supervisor forks the serving process and forks another "
+                                    "at once when it dies (off: one process)")
+    log_level: str = setting("info", "debug, info, warning or error")
+    shutdown_grace_s: float = setting(5.0, "graceful-stop budget: queued requests run for up "
+                                           "to this after SIGTERM", ge=0)
 
     @field_validator("api_key", "admin_key")
     @classmethod
@@ -132,7 +172,7 @@ class Settings(BaseModel):
 
     @property
     def bundle_refs(self) -> list[BundleRef]:
-        return self.bundles or [BundleRef(path=DEFAULT_BUNDLE)]
+        return self.bundles or [BundleRef(path=p) for p in DEFAULT_BUNDLES]
 
     @property
     def cache_path(self) -> Path:
@@ -162,35 +202,67 @@ def from_env(environ: Mapping[str, str] | None = None) -> dict:
     return raw
 
 
+def flag(name: str) -> str:
+    return "--" + ("bundle" if name == "bundles" else name.replace("_", "-"))
+
+
+def _shown(name: str, info) -> str:
+    if name == "bundles":
+        return ", ".join(str(p.relative_to(ROOT)) for p in DEFAULT_BUNDLES) + " (every shipped one)"
+    default = info.get_default(call_default_factory=True)
+    if isinstance(default, bool):
+        return "on" if default else "off"
+    return "unset" if default is None else str(default)
+
+
 def parser() -> argparse.ArgumentParser:
+    """`python -m service`'s flags: one per Settings field but the SECRETS, derived from the
+    field (its name, description and default); a flag not given stays out of the namespace, so
+    the environment and then the default apply."""
     ap = argparse.ArgumentParser(
         prog="python -m service",
+        usage="%(prog)s [--bundle [NAME=]DIR ...] [--FLAG VALUE ...]   (every flag: --help)",
         description="Serve ragdp policy bundles over HTTP and gRPC. Every flag can also be set "
-                    "with an environment variable (RAGDP_<FLAG>, e.g. RAGDP_MAX_BATCH).")
-    ap.add_argument("--bundle", dest="bundles", action="append", metavar="[NAME=]DIR",
-                    help=f"a bundle to serve (repeatable; env RAGDP_BUNDLES, comma-separated). "
-                         f"Default: {DEFAULT_BUNDLE.relative_to(ROOT)}")
-    ap.add_argument("--host", help="bind address (default 127.0.0.1)")
-    ap.add_argument("--http-port", type=int, help="HTTP port (default 8000; 0 = any free)")
-    ap.add_argument("--grpc-port", type=int, help="gRPC port (default 50051; 0 = any free)")
-    ap.add_argument("--max-batch", type=int, help="max requests per batch (default 16)")
-    ap.add_argument("--max-wait-ms", type=float, help="max batching wait (default 5 ms)")
-    ap.add_argument("--queue-size", type=int, help="max waiting requests (default 64)")
-    ap.add_argument("--workers", type=int, help="inference threads (default 1)")
-    ap.add_argument("--torch-threads", type=int, help="torch intra-op threads (default 1)")
-    ap.add_argument("--max-body-bytes", type=int, help="request size limit (default 1 MiB)")
-    ap.add_argument("--max-nfe", type=int,
-                    help="network evaluations one request may cost (default 200)")
-    ap.add_argument("--device", help="torch device (default cpu)")
-    ap.add_argument("--backend", help="network engine: auto (default), eager, torch, compile, "
-                                      "onnxruntime, openvino, cudagraph (GPU)")
-    ap.add_argument("--precision", help="f32 (default), bf16 (OpenVINO) or f16 (cudagraph)")
-    ap.add_argument("--cache-dir", type=Path, help="where backend exports are cached "
-                                                   "(default ~/.cache/ragdp)")
-    ap.add_argument("--log-level", help="debug, info, warning, error (default info)")
-    # no --api-key flag on purpose: a key on the command line shows in `ps`; use RAGDP_API_KEY
-    # (and RAGDP_ADMIN_KEY for the admin calls)
+                    "with an environment variable (RAGDP_<FLAG>, e.g. RAGDP_MAX_BATCH); a flag "
+                    "wins over the variable, which wins over the default.",
+        epilog="Keys are read from the environment only, so that they never show in `ps`: "
+               + ", ".join(f"{_ENV_FIELDS[n]} ({Settings.model_fields[n].description})"
+                           for n in sorted(SECRETS)) + ".",
+        argument_default=argparse.SUPPRESS)
+    for name, info in Settings.model_fields.items():
+        if name in SECRETS:
+            ap.add_argument(flag(name), nargs="?", action=_EnvOnly, help=argparse.SUPPRESS)
+            continue
+        text = (f"{info.description} [{_ENV_FIELDS[name]}; default: {_shown(name, info)}]"
+                ).replace("%", "%%")
+        if name == "bundles":
+            ap.add_argument(flag(name), dest=name, action="append", metavar="[NAME=]DIR",
+                            help=text)
+        elif info.annotation is bool:
+            ap.add_argument(flag(name), dest=name, action=argparse.BooleanOptionalAction,
+                            help=text)
+        else:
+            ap.add_argument(flag(name), dest=name, metavar=_metavar(name, info), help=text)
     return ap
+
+
+class _EnvOnly(argparse.Action):
+    """A key given as a flag: refused with where it goes instead (and the value is not echoed)."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        var = _ENV_FIELDS[self.dest]
+        parser.exit(2, f"{parser.prog}: error: {option_string} is not a flag: keys are read "
+                       f"from {var} only, so that they never show in `ps`\n")
+
+
+def _metavar(name: str, info) -> str:
+    kind = next((t for t in (int, float, Path) if t in (info.annotation,
+                                                        *typing.get_args(info.annotation))), str)
+    if kind is Path:
+        return "DIR" if name.endswith("_dir") else "FILE"
+    if kind is float:
+        return "MS" if name.endswith("_ms") else "SECONDS" if name.endswith("_s") else "X"
+    return "N" if kind is int else name.rpartition("_")[2].upper()
 
 
 def load_settings(argv: list[str] | None = None,
@@ -201,8 +273,6 @@ def load_settings(argv: list[str] | None = None,
     args = ap.parse_args(argv)
     raw = from_env(environ)
     for key, value in vars(args).items():
-        if value is None:
-            continue
         raw[key] = [BundleRef.parse(v) for v in value] if key == "bundles" else value
     try:
         return Settings(**raw)
@@ -210,5 +280,5 @@ def load_settings(argv: list[str] | None = None,
         lines = [f"  {_ENV_FIELDS.get(str(err['loc'][0]), err['loc'][0])} / "
                  f"--{str(err['loc'][0]).replace('_', '-')}: {err['msg']}" if err["loc"] else
                  f"  {err['msg'].removeprefix('Value error, ')}" for err in e.errors()]
-        ap.error("invalid settings:\n" + "\n".join(lines))
+        ap.exit(2, f"{ap.prog}: error: invalid settings:\n" + "\n".join(lines) + "\n")
         raise  # unreachable

@@ -16,7 +16,7 @@ from ragdp.policy import Policy
 from ragdp.sampling import SamplingError
 from ragdp_wire.contract import PolicyInfo, SamplerDefaults
 
-from .config import DEFAULT_BUNDLE, BundleRef
+from .config import DEFAULT_BUNDLES, BundleRef
 
 log = logging.getLogger("service.registry")
 
@@ -47,8 +47,8 @@ def check_bundles(refs: list[BundleRef]) -> None:
     for ref in refs:
         if not (ref.path / MANIFEST).is_file():
             hint = ""
-            if ref.path.resolve() == DEFAULT_BUNDLE.resolve():
-                hint = (" (the shipped default bundle; train it with `python -m ragdp.train` "
+            if ref.path.resolve() in {p.resolve() for p in DEFAULT_BUNDLES}:
+                hint = (" (a shipped default bundle; train it with `python -m ragdp.train` "
                         "or name one with --bundle DIR / RAGDP_BUNDLES)")
             raise BundleError(f"no policy bundle at {ref.path}: {MANIFEST} is missing{hint}")
         read_manifest(ref.path)

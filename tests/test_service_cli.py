@@ -14,7 +14,7 @@ import httpx
 import pytest
 from test_service_support import free_port
 
-from service.config import DEFAULT_BUNDLE, load_settings
+from service.config import DEFAULT_BUNDLE, DEFAULT_BUNDLES, SECRETS, Settings, flag, load_settings
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -31,6 +31,48 @@ def test_settings_from_env_and_flags(tmp_path):
     assert load_settings([], {}).bundle_refs[0].path == DEFAULT_BUNDLE
     with pytest.raises(SystemExit):
         load_settings([], {"RAGDP_MAX_BATCH": "zero"})
+
+
+def test_every_setting_is_a_flag_but_the_keys_and_the_docs_list_them(capsys):
+    """One definition per setting: `--help` lists a flag for every Settings field (with its
+    variable and default), none for the keys; docs/serving.md's table names every variable."""
+    with pytest.raises(SystemExit) as e:
+        load_settings(["--help"], {})
+    assert e.value.code == 0
+    text = " ".join(capsys.readouterr().out.split())
+    table = (ROOT / "docs" / "serving.md").read_text()
+    for name in Settings.model_fields:
+        var = f"RAGDP_{name.upper()}"
+        assert f"`{var}`" in table, var
+        if name in SECRETS:
+            assert f"{flag(name)} " not in text and var in text     # named, environment only
+        else:
+            assert f"{flag(name)}" in text and f"[{var}; default: " in text, name
+    assert "default: models/square_ph, models/pusht" in text
+
+
+def test_flags_win_over_the_environment_which_wins_over_the_defaults(tmp_path):
+    cert = tmp_path / "c.pem"
+    cert.write_text("x")
+    env = {"RAGDP_SESSION_TTL_S": "7.5", "RAGDP_FAST_START": "0", "RAGDP_KEEP_ALIVE_S": "3"}
+    s = load_settings(["--keep-alive-s", "2", "--no-supervise", "--max-image-pixels", "64",
+                       "--tls-cert-file", str(cert), "--tls-key-file", str(cert)], env)
+    assert (s.session_ttl_s, s.fast_start, s.keep_alive_s, s.supervise, s.max_image_pixels,
+            s.tls_key_file) == (7.5, False, 2.0, False, 64, cert)
+    assert load_settings(["--fast-start"], env).fast_start is True
+    d = load_settings([], {})
+    assert (d.session_ttl_s, d.fast_start, d.supervise) == (60.0, True, True)
+    assert [r.path for r in d.bundle_refs] == list(DEFAULT_BUNDLES)
+
+
+def test_a_key_given_as_a_flag_is_refused_without_echoing_it():
+    p = subprocess.run([sys.executable, "-m", "service", "--api-key", "hunter2"], cwd=ROOT,
+                       env=_env(), capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2 and "RAGDP_API_KEY" in p.stderr and "hunter2" not in p.stderr
+    assert "Traceback" not in p.stderr
+    p = subprocess.run([sys.executable, "-m", "service", "--max-batch", "0"], cwd=ROOT,
+                       env=_env(), capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2 and "RAGDP_MAX_BATCH / --max-batch" in p.stderr, p.stderr
 
 
 def _env(**kw) -> dict:
