@@ -1,6 +1,16 @@
 """Generate scripted-expert demonstrations into a robomimic HDF5 file.
 
     python -m envs.generate --task square_ph --demos 200 --out data/square_ph.hdf5 --workers 2
+    python -m envs.generate --task pusht --cameras pixels --out data/pusht-pixels.hdf5
+    python -m envs.generate --task square_ph --cameras agentview,robot0_eye_in_hand \
+        [--camera-size 84x84] --out data/square_ph-image.hdf5
+
+`--cameras` (the task's, TaskSpec.cameras; `agentview` for `agentview_image`) also records each
+camera's frame of every step as `obs/<camera key>` (N, H, W, 3) uint8, robomimic's image
+datasets' layout (gzip-compressed HDF5 datasets), beside the low-dim keys; the frames are
+rendered as the expert acts (robosuite offscreen: MUJOCO_GL=egl, 0.2-0.9 s per step for two
+84 x 84 cameras here; Push-T's pygame drawing a few ms). The expert sees only the state, so the
+demonstrations are the same with or without cameras.
 
 Each attempt runs the task's expert from one seed (all seeds < EVAL_SEED_START) and keeps the
 episode only if it succeeds. Tasks with operator profiles (square_mh) get `--demos` split evenly
@@ -51,30 +61,33 @@ class Attempt:
     profile: str | None
 
 
-_WORKER_ENV: dict[str, Any] = {}
+_WORKER_ENV: dict[Any, Any] = {}
+Cameras = tuple[tuple[str, tuple[int, int]], ...]      # (camera key, (H, W)) pairs
 
 
-def _worker_env(task: str):
-    if task not in _WORKER_ENV:
-        _WORKER_ENV[task] = make_env(task)
-    return _WORKER_ENV[task]
+def _worker_env(task: str, cameras: Cameras = ()):
+    if (task, cameras) not in _WORKER_ENV:
+        _WORKER_ENV[(task, cameras)] = make_env(task, cameras=dict(cameras))
+    return _WORKER_ENV[(task, cameras)]
 
 
-def rollout(task: str, attempt: Attempt) -> tuple[dict[str, Any], dict[str, np.ndarray] | None]:
+def rollout(task: str, attempt: Attempt, cameras: Cameras = ()
+            ) -> tuple[dict[str, Any], dict[str, np.ndarray] | None]:
     """Run the expert once; returns (stats, arrays) with arrays None if it failed."""
     spec = get_task(task)
-    env = _worker_env(task)
+    env = _worker_env(task, cameras)
+    keys = (*spec.obs_keys, *(k for k, _ in cameras))
     expert = make_expert(task, env, np.random.default_rng([attempt.seed, attempt.stream]),
                          profile=attempt.profile)
     t0 = time.perf_counter()
     obs = env.reset(attempt.seed)
     expert.reset(attempt.seed)
     steps: dict[str, list[np.ndarray]] = {"states": [], "actions": [], "rewards": [], "dones": []}
-    obs_seq: dict[str, list[np.ndarray]] = {k: [] for k in spec.obs_keys}
+    obs_seq: dict[str, list[np.ndarray]] = {k: [] for k in keys}
     success = False
     for _ in range(spec.max_steps):
         steps["states"].append(env.get_state())
-        for k in spec.obs_keys:
+        for k in keys:
             obs_seq[k].append(np.asarray(obs[k]))
         action = np.asarray(expert.act(obs), dtype=np.float64)
         result = env.step(action)
@@ -95,17 +108,19 @@ def rollout(task: str, attempt: Attempt) -> tuple[dict[str, Any], dict[str, np.n
         return stats, None
     arrays = {k: np.stack(v) for k, v in steps.items()}
     arrays.update({f"obs/{k}": np.stack(v) for k, v in obs_seq.items()})
-    arrays.update({f"final_obs/{k}": np.asarray(obs[k])[None] for k in spec.obs_keys})
+    arrays.update({f"final_obs/{k}": np.asarray(obs[k])[None] for k in keys})
     return stats, arrays
 
 
-def _run_and_store(task: str, attempt: Attempt, parts: str) -> dict[str, Any]:
+def _run_and_store(task: str, attempt: Attempt, parts: str, cameras: Cameras = ()
+                   ) -> dict[str, Any]:
     """Worker entry point: roll out, and write a successful episode to the journal dir."""
-    stats, arrays = rollout(task, attempt)
+    stats, arrays = rollout(task, attempt, cameras)
     if arrays is not None:
         path = Path(parts) / _part_name(attempt)
         tmp = path.with_suffix(".tmp.npz")
-        np.savez(tmp, **{k.replace("/", "."): v for k, v in arrays.items()})
+        save = np.savez_compressed if cameras else np.savez
+        save(tmp, **{k.replace("/", "."): v for k, v in arrays.items()})
         os.replace(tmp, path)
     return stats
 
@@ -201,11 +216,13 @@ def _split_counts(total: int, profiles: tuple[str | None, ...]) -> list[int]:
 
 def run_generation(task: str, demos: int, out: Path, workers: int, seed: int,
                    fresh: bool = False, max_failures: int | None = None,
-                   progress: bool = True) -> dict[str, Any]:
+                   progress: bool = True, cameras: Cameras = ()) -> dict[str, Any]:
     spec = get_task(task)
     profiles: tuple[str | None, ...] = PROFILES.get(task, (None,))
     targets = _split_counts(demos, profiles)
     config = {"task": task, "demos": demos, "seed": seed, "profiles": list(profiles)}
+    if cameras:
+        config["cameras"] = {k: list(hw) for k, hw in cameras}
     journal = Journal(out, config, fresh)
     seed_order = np.random.default_rng(seed).permutation(EVAL_SEED_START)
     streams = [Stream(i, p, t, seed_order, len(profiles)) for i, (p, t)
@@ -214,9 +231,10 @@ def run_generation(task: str, demos: int, out: Path, workers: int, seed: int,
     t0 = time.perf_counter()
     resumed = len(journal.done)
     try:
-        _run_attempts(task, streams, journal, workers, max_failures, progress)
+        _run_attempts(task, streams, journal, workers, max_failures, progress, cameras)
         summary = _write_dataset(spec, streams, journal, out, seed, workers,
-                                 wall_s=time.perf_counter() - t0, resumed=resumed)
+                                 wall_s=time.perf_counter() - t0, resumed=resumed,
+                                 cameras=cameras)
     except BaseException:
         journal.close()
         raise
@@ -225,7 +243,7 @@ def run_generation(task: str, demos: int, out: Path, workers: int, seed: int,
 
 
 def _run_attempts(task: str, streams: list[Stream], journal: Journal, workers: int,
-                  max_failures: int, progress: bool) -> None:
+                  max_failures: int, progress: bool, cameras: Cameras = ()) -> None:
     from tqdm import tqdm
 
     def n_kept() -> int:
@@ -247,7 +265,8 @@ def _run_attempts(task: str, streams: list[Stream], journal: Journal, workers: i
                         a = s.attempt(s.next_index)
                         s.next_index += 1
                         if (a.stream, a.index) not in journal.done:
-                            pending[pool.submit(_run_and_store, task, a, str(journal.dir))] = a
+                            pending[pool.submit(_run_and_store, task, a, str(journal.dir),
+                                                cameras)] = a
                 if not pending:
                     break
                 finished, _ = wait(pending, return_when=FIRST_COMPLETED)
@@ -284,12 +303,30 @@ def _valid_split(names_by_stream: list[list[str]], seed: int) -> tuple[list[str]
     return train, valid
 
 
+def _camera_kwargs(spec: TaskSpec, cameras: Cameras) -> dict[str, Any]:
+    """What robomimic's image datasets record in env_kwargs about their cameras."""
+    if not cameras:
+        return {}
+    if spec.env_type == 1:      # robosuite
+        return {"use_camera_obs": True, "has_offscreen_renderer": True,
+                "camera_names": [k[:-len("_image")] for k, _ in cameras],
+                "camera_heights": [int(h) for _, (h, _) in cameras],
+                "camera_widths": [int(w) for _, (_, w) in cameras]}
+    (h, w), = [hw for _, hw in cameras]     # gym-pusht's pixels_agent_pos frame size
+    return {"observation_height": int(h), "observation_width": int(w)}
+
+
 def _write_dataset(spec: TaskSpec, streams: list[Stream], journal: Journal, out: Path,
-                   seed: int, workers: int, wall_s: float, resumed: int) -> dict[str, Any]:
+                   seed: int, workers: int, wall_s: float, resumed: int,
+                   cameras: Cameras = ()) -> dict[str, Any]:
     from ragdp.robomimic import RobomimicWriter
 
     env_args = {"env_name": spec.env_name, "type": spec.env_type,
-                "env_kwargs": dict(spec.env_kwargs), "task": spec.name}
+                "env_kwargs": {**spec.env_kwargs, **_camera_kwargs(spec, cameras)},
+                "task": spec.name}
+    if cameras:
+        env_args["cameras"] = {k: list(hw) for k, hw in cameras}
+    keys = (*spec.obs_keys, *(k for k, _ in cameras))
     names_by_stream: list[list[str]] = []
     lengths: list[int] = []
     with RobomimicWriter(out, env_args) as writer:
@@ -299,8 +336,8 @@ def _write_dataset(spec: TaskSpec, streams: list[Stream], journal: Journal, out:
                 a = s.attempt(i)
                 arrays = journal.load(a)
                 stats = journal.done[(a.stream, a.index)]
-                obs = {k: arrays[f"obs/{k}"] for k in spec.obs_keys}
-                final = {k: arrays[f"final_obs/{k}"][0] for k in spec.obs_keys}
+                obs = {k: arrays[f"obs/{k}"] for k in keys}
+                final = {k: arrays[f"final_obs/{k}"][0] for k in keys}
                 names.append(writer.add_demo(
                     obs=obs, final_obs=final, actions=arrays["actions"],
                     rewards=arrays["rewards"], dones=arrays["dones"], states=arrays["states"],
@@ -343,6 +380,26 @@ def _summary(spec: TaskSpec, streams: list[Stream], journal: Journal, lengths: l
     }
 
 
+def parse_cameras(spec: TaskSpec, names: str | None, size: str | None) -> Cameras:
+    """`agentview,robot0_eye_in_hand` (or the keys, `agentview_image`) and `84x84` -> the
+    task's (camera key, (H, W)) pairs; a ValueError naming the task's cameras."""
+    if not names:
+        if size:
+            raise ValueError("--camera-size needs --cameras")
+        return ()
+    from envs.video import parse_size
+    hw = parse_size(size) if size else tuple(spec.camera_size)
+    out = []
+    for name in (n.strip() for n in names.split(",") if n.strip()):
+        key = name if name in spec.cameras else f"{name}_image"
+        if key not in spec.cameras:
+            raise ValueError(f"task {spec.name!r} has no camera {name!r}; its cameras: "
+                             f"{', '.join(spec.cameras) or 'none'}")
+        if key not in dict(out):
+            out.append((key, hw))
+    return tuple(out)
+
+
 @cli("python -m envs.generate")
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m envs.generate", description=__doc__.split("\n")[0])
@@ -356,16 +413,28 @@ def main(argv: list[str] | None = None) -> int:
                    help="discard an unfinished run's journal instead of resuming it")
     p.add_argument("--max-failures", type=int, default=None)
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--cameras", default=None, metavar="CAM[,CAM...]",
+                   help="also record these cameras' frames (the task's: pusht `pixels`, "
+                        "robosuite `agentview`, `robot0_eye_in_hand`)")
+    p.add_argument("--camera-size", default=None, metavar="HxW",
+                   help="the cameras' frame size (default: the task's, Push-T 96x96, "
+                        "robosuite 84x84)")
     args = p.parse_args(argv)
     demos = args.demos or DEFAULT_DEMOS.get(args.task, DEFAULT_DEMOS_OTHER)
     if demos < 1 or args.workers < 1:
         p.error("--demos and --workers must be positive")
     if args.out.exists() and not args.fresh:
         p.error(f"{args.out} exists; remove it or pass --fresh to overwrite")
+    try:
+        cameras = parse_cameras(get_task(args.task), args.cameras, args.camera_size)
+    except ValueError as e:
+        p.error(str(e))
+    if cameras and os.environ.get("MUJOCO_GL", "disable") in ("", "disable"):
+        os.environ["MUJOCO_GL"] = "egl"             # robosuite renders offscreen
     os.environ.setdefault("MUJOCO_GL", "disable")   # inherited by the spawned workers
     try:
         s = run_generation(args.task, demos, args.out, args.workers, args.seed, args.fresh,
-                           args.max_failures, progress=not args.no_progress)
+                           args.max_failures, progress=not args.no_progress, cameras=cameras)
     except KeyboardInterrupt:
         print(f"\ninterrupted; finished attempts are kept in {args.out}.parts/ - rerun the same "
               "command to resume", file=sys.stderr)

@@ -8,7 +8,13 @@ The task's observation keys become LeRobot's feature names by the task's one map
 `environment_state` (the T's keypoints) -> `observation.environment_state`, as in LeRobot's own
 Push-T keypoint dataset; on the robosuite tasks the robot's keys are concatenated into
 `observation.state` and `object` becomes `observation.environment_state`. `actions` becomes
-`action`. Episodes are written `train` split first, then `valid` (the file's masks), and
+`action`. A file with camera frames (`python -m envs.generate --cameras ...`) also gets
+them as LeRobot image features by the task's camera mapping (`TaskSpec.cameras`: Push-T's
+`pixels` -> `observation.image`, robosuite's `agentview_image` ->
+`observation.images.agentview`, ...): dtype `image`, each frame a PNG in the data parquet
+(`{bytes, path}`, what LeRobot's writer stores for image features), statistics per channel
+on [0, 1] as LeRobot computes them (shape (3, 1, 1)); `--no-cameras` leaves them out.
+Episodes are written `train` split first, then `valid` (the file's masks), and
 `meta/info.json` names both splits, so `ragdp.convert lerobot --filter train` builds the
 knowledge base from the demonstrations a policy was trained on.
 
@@ -91,9 +97,11 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def read_episodes(task: str, data: Path) -> tuple[list[dict], dict[str, str], str | None]:
+def read_episodes(task: str, data: Path, cameras: bool = True
+                  ) -> tuple[list[dict], dict[str, str], str | None]:
     """The file's demos in the dataset's order (train split first), each {"name", "split",
-    feature: (n, d) float32 ..., "action"}; the splits as "start:stop"; the file's task."""
+    feature: (n, d) float32 ..., "action"} (and, with `cameras`, each camera feature the file
+    has: (n, H, W, 3) uint8); the splits as "start:stop"; the file's task."""
     spec = get_task(task)
     if not spec.lerobot_features:
         raise ConfigError(f"task {task!r} declares no LeRobot feature names")
@@ -102,6 +110,8 @@ def read_episodes(task: str, data: Path) -> tuple[list[dict], dict[str, str], st
         if file_task is not None and file_task != task:
             raise ConfigError(f"{data} holds demonstrations of task {file_task!r}, not {task!r}")
         names = ds.demo_names()
+        present = set(ds.obs_keys()) if names else set()
+        cams = [k for k in spec.cameras if k in present] if cameras else []
         filters = ds.filters
         if "train" in filters:
             train = set(ds.demo_names("train"))
@@ -115,13 +125,20 @@ def read_episodes(task: str, data: Path) -> tuple[list[dict], dict[str, str], st
         for split, members in order:
             if not members:
                 continue
-            for demo in (ds.load(n, list(spec.obs_keys), extras=False) for n in members):
+            for demo in (ds.load(n, [*spec.obs_keys, *cams], extras=False, low_dim=not cams)
+                         for n in members):
                 ep = {"name": demo.name, "split": split,
                       "action": np.asarray(demo.actions, dtype=np.float32)}
                 for feature, keys in spec.lerobot_features.items():
                     ep[feature] = np.concatenate(
                         [np.asarray(demo.obs[k], dtype=np.float32).reshape(len(demo), -1)
                          for k in keys], axis=1)
+                for k in cams:
+                    frames = np.asarray(demo.obs[k])
+                    if frames.dtype != np.uint8 or frames.ndim != 4 or frames.shape[-1] != 3:
+                        raise ConfigError(f"{data}: {demo.name}/obs/{k} is {frames.dtype} "
+                                          f"{frames.shape}, not (n, H, W, 3) uint8 frames")
+                    ep[spec.cameras[k]] = frames
                 if ep["action"].shape[1] != spec.action_dim:
                     raise ConfigError(f"{data}: {demo.name} has {ep['action'].shape[1]}-d "
                                       f"actions; task {task!r} takes {spec.action_dim}")
@@ -133,9 +150,47 @@ def read_episodes(task: str, data: Path) -> tuple[list[dict], dict[str, str], st
     return episodes, splits, file_task
 
 
+def _png(frame: np.ndarray) -> bytes:
+    import io
+
+    from PIL import Image
+    buf = io.BytesIO()
+    Image.fromarray(frame).save(buf, format="PNG", compress_level=6)
+    return buf.getvalue()
+
+
+def _image_stats(frames: np.ndarray) -> dict[str, list]:
+    """LeRobot's statistics of an image feature over frames (n, H, W, 3) uint8: per channel,
+    on values / 255, shaped (3, 1, 1); exact, from each channel's 256-bin histogram (the
+    quantiles interpolate between order statistics as numpy's default does)."""
+    values = np.arange(256, dtype=np.float64) / 255.0
+    out: dict[str, list] = {s: [] for s in ("min", "max", "mean", "std",
+                                            *(f"q{round(q * 100):02d}" for q in QUANTILES))}
+    for c in range(frames.shape[-1]):
+        hist = np.bincount(frames[..., c].reshape(-1), minlength=256).astype(np.float64)
+        n = hist.sum()
+        cum = np.cumsum(hist)
+        mean = float((hist * values).sum() / n)
+        nz = np.flatnonzero(hist)
+        out["min"].append([[values[nz[0]]]])
+        out["max"].append([[values[nz[-1]]]])
+        out["mean"].append([[mean]])
+        out["std"].append([[float(np.sqrt((hist * (values - mean) ** 2).sum() / n))]])
+        for q in QUANTILES:
+            pos = q * (n - 1)
+            lo, hi = int(np.floor(pos)), int(np.ceil(pos))
+            v_lo = values[np.searchsorted(cum, lo + 1)]
+            v_hi = values[np.searchsorted(cum, hi + 1)]
+            out[f"q{round(q * 100):02d}"].append([[float(v_lo + (pos - lo) * (v_hi - v_lo))]])
+    out["count"] = [int(len(frames))]
+    return out
+
+
 def write(task: str, data: str | os.PathLike, out: str | os.PathLike, fps: float | None = None,
-          instruction: str | None = None, overwrite: bool = False) -> dict:
-    """Write the LeRobotDataset at `out` (atomically); returns a summary with its statistics."""
+          instruction: str | None = None, overwrite: bool = False,
+          cameras: bool = True) -> dict:
+    """Write the LeRobotDataset at `out` (atomically); returns a summary with its statistics.
+    `cameras`: the file's camera frames too, as image features."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
@@ -147,8 +202,9 @@ def write(task: str, data: str | os.PathLike, out: str | os.PathLike, fps: float
     if not fps > 0:
         raise ConfigError(f"--fps must be positive, got {fps}")
     text = instruction or INSTRUCTIONS.get(task, f"Complete the {task} task.")
-    episodes, splits, _ = read_episodes(task, data)
+    episodes, splits, _ = read_episodes(task, data, cameras)
     features = [*spec.lerobot_features, "action"]
+    images = [f for f in spec.cameras.values() if f in episodes[0]]
     lengths = [len(ep["action"]) for ep in episodes]
     total = int(sum(lengths))
     cols: dict[str, np.ndarray] = {f: np.concatenate([ep[f] for ep in episodes]) for f in features}
@@ -170,11 +226,23 @@ def write(task: str, data: str | os.PathLike, out: str | os.PathLike, fps: float
     hf = {f: {"feature": {"dtype": "float32", "_type": "Value"},
               "length": int(cols[f].shape[1]), "_type": "List"} for f in features}
     hf.update({k: {"dtype": info_features[k]["dtype"], "_type": "Value"} for k in INDEX_COLUMNS})
+    image_cols: dict[str, pa.Array] = {}
+    for f in images:       # LeRobot's image features: a PNG per frame, HF datasets' Image
+        shape = episodes[0][f].shape[1:]
+        if any(ep[f].shape[1:] != shape for ep in episodes):
+            raise ConfigError(f"{data}: the {f} frames differ in size between demonstrations")
+        info_features[f] = {"dtype": "image", "shape": [int(x) for x in shape],
+                            "names": ["height", "width", "channels"]}
+        hf[f] = {"_type": "Image"}
+        pngs = [_png(frame) for ep in episodes for frame in ep[f]]
+        image_cols[f] = pa.StructArray.from_arrays(
+            [pa.array(pngs, pa.binary()), pa.array([None] * len(pngs), pa.string())],
+            names=["bytes", "path"])
 
     def vector(v: np.ndarray) -> pa.Array:
         return pa.FixedSizeListArray.from_arrays(pa.array(v.reshape(-1)), v.shape[1])
 
-    table = pa.table({**{f: vector(cols[f]) for f in features},
+    table = pa.table({**{f: vector(cols[f]) for f in features}, **image_cols,
                       **{k: pa.array(cols[k]) for k in INDEX_COLUMNS}})
     table = table.replace_schema_metadata({"huggingface": json.dumps({"info": {"features": hf}})})
 
@@ -182,15 +250,17 @@ def write(task: str, data: str | os.PathLike, out: str | os.PathLike, fps: float
         return _stats(v if v.ndim == 2 else v[:, None])
 
     stats = {k: column_stats(cols[k]) for k in [*features, *INDEX_COLUMNS]}
+    stats.update({f: _image_stats(np.concatenate([ep[f] for ep in episodes])) for f in images})
     bounds = np.cumsum([0, *lengths])
     ep_cols: dict[str, list] = {
         "episode_index": list(range(len(episodes))), "tasks": [[text]] * len(episodes),
         "length": lengths, "data/chunk_index": [0] * len(episodes),
         "data/file_index": [0] * len(episodes),
         "dataset_from_index": bounds[:-1].tolist(), "dataset_to_index": bounds[1:].tolist()}
-    per_episode = [{k: column_stats(cols[k][lo:hi]) for k in [*features, *INDEX_COLUMNS]}
-                   for lo, hi in zip(bounds[:-1], bounds[1:])]
-    for k in [*features, *INDEX_COLUMNS]:
+    per_episode = [{**{k: column_stats(cols[k][lo:hi]) for k in [*features, *INDEX_COLUMNS]},
+                    **{f: _image_stats(ep[f]) for f in images}}
+                   for ep, lo, hi in zip(episodes, bounds[:-1], bounds[1:])]
+    for k in [*features, *images, *INDEX_COLUMNS]:
         for s in stats[k]:
             ep_cols[f"stats/{k}/{s}"] = [e[k][s] for e in per_episode]
     ep_cols["meta/episodes/chunk_index"] = [0] * len(episodes)
@@ -204,7 +274,8 @@ def write(task: str, data: str | os.PathLike, out: str | os.PathLike, fps: float
             "features": info_features}
     source = {"task": task, "source": str(data), "source_sha256": _sha256(data),
               "episodes": [ep["name"] for ep in episodes],
-              "features": {f: list(k) for f, k in spec.lerobot_features.items()},
+              "features": {**{f: list(k) for f, k in spec.lerobot_features.items()},
+                           **{f: [k] for k, f in spec.cameras.items() if f in images}},
               "written_by": "python -m envs.to_lerobot"}
 
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -237,7 +308,9 @@ def write(task: str, data: str | os.PathLike, out: str | os.PathLike, fps: float
             "features": {f: {"from": list(spec.lerobot_features.get(f, ("actions",))),
                              "dim": int(cols[f].shape[1]),
                              "min": float(cols[f].min()), "max": float(cols[f].max())}
-                         for f in features}}
+                         for f in features},
+            "images": {f: {"from": [k for k, v in spec.cameras.items() if v == f],
+                           "shape": info_features[f]["shape"]} for f in images}}
 
 
 def normalisation_notes(summary: dict) -> list[str]:
@@ -261,8 +334,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--fps", type=float, default=None, help="default: the task's control rate")
     ap.add_argument("--instruction", default=None, help="the episodes' task text")
     ap.add_argument("--overwrite", action="store_true", help="replace an existing --out")
+    ap.add_argument("--no-cameras", action="store_true",
+                    help="leave the file's camera frames out (state features only)")
     args = ap.parse_args(argv)
-    summary = write(args.task, args.data, args.out, args.fps, args.instruction, args.overwrite)
+    summary = write(args.task, args.data, args.out, args.fps, args.instruction, args.overwrite,
+                    cameras=not args.no_cameras)
     for note in normalisation_notes(summary):
         print(f"python -m envs.to_lerobot: note: {note}", file=sys.stderr)
     print(json.dumps(summary))

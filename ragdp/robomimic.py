@@ -353,7 +353,11 @@ class RobomimicWriter:
         for k, v in (attrs or {}).items():
             g.attrs[k] = json.dumps(v) if isinstance(v, (dict, list, tuple)) else v
         for k, a in arrays.items():
-            g.create_dataset(k, data=a)
+            if a.dtype == np.uint8 and a.ndim >= 3:     # camera frames: gzip, a frame a chunk
+                g.create_dataset(k, data=a, compression="gzip", compression_opts=4,
+                                 chunks=(1, *a.shape[1:]))
+            else:
+                g.create_dataset(k, data=a)
         self._count += 1
         self._total += n
         return name
