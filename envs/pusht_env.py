@@ -58,8 +58,10 @@ class PushTTaskEnv:
         kwargs = dict(spec.env_kwargs)
         if PIXELS in cameras:
             kwargs["observation_height"], kwargs["observation_width"] = map(int, cameras[PIXELS])
-        if video_size is not None:
-            kwargs["visualization_height"], kwargs["visualization_width"] = map(int, video_size)
+        if video_size is not None:       # gym-pusht's target marker needs >= 96 pixels a side
+            scale = max(1.0, 96 / min(video_size))
+            kwargs["visualization_height"], kwargs["visualization_width"] = (
+                int(round(x * scale)) for x in video_size)
         obs_type = kwargs.setdefault("obs_type", OBS_TYPE)
         if obs_type != OBS_TYPE:
             raise ValueError(f"PushTTaskEnv needs obs_type={OBS_TYPE!r}, got {obs_type!r}")
@@ -135,7 +137,12 @@ class PushTTaskEnv:
         """The current scene as a video frame, (H, W, 3) uint8 at `video_size`."""
         if self.video_size is None:
             raise RuntimeError("this Push-T env was built without a video_size")
-        return np.ascontiguousarray(self.raw._render(visualize=True))
+        frame = self.raw._render(visualize=True)
+        h, w = map(int, self.video_size)
+        if frame.shape[:2] != (h, w):
+            import cv2          # gym-pusht's own resizer
+            frame = cv2.resize(frame, (w, h), interpolation=cv2.INTER_AREA)
+        return np.ascontiguousarray(frame)
 
     # ---- helpers -------------------------------------------------------------------------
 
