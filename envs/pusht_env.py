@@ -140,7 +140,7 @@ class PushTTaskEnv:
         frame = self.raw._render(visualize=True)
         h, w = map(int, self.video_size)
         if frame.shape[:2] != (h, w):
-            import cv2          # gym-pusht's own resizer
+            import cv2  # gym-pusht's own resizer
             frame = cv2.resize(frame, (w, h), interpolation=cv2.INTER_AREA)
         return np.ascontiguousarray(frame)
 
