@@ -14,49 +14,31 @@ from typing import Any
 import numpy as np
 
 from envs.base import Expert, TaskEnv, TaskSpec
+from ragdp.task_features import TASK_FEATURES
 
-_ROBOT_DIMS = {"robot0_eef_pos": 3, "robot0_eef_quat": 4, "robot0_gripper_qpos": 2}
-# LeRobot's names: the robot's own state is observation.state, what it observes of the world
-# observation.environment_state (LeRobot's Push-T keypoint datasets: agent position and the
-# T's keypoints); LeRobot conditions on state first.
-LEROBOT_STATE, LEROBOT_ENV = "observation.state", "observation.environment_state"
 _ROBOSUITE_KWARGS: dict[str, Any] = dict(
     robots="Panda", control_freq=20, reward_shaping=False, ignore_done=True,
     has_renderer=False, has_offscreen_renderer=False, use_camera_obs=False,
     use_object_obs=True, hard_reset=False)
 
 
-# robomimic's image datasets' camera keys (robosuite's observation names, 84 x 84 there) and
-# LeRobot's `observation.images.<camera>` names for them.
-_ROBOSUITE_CAMERAS = {f"{cam}_image": f"observation.images.{cam}"
-                      for cam in ("agentview", "robot0_eye_in_hand")}
-
-
-def _robosuite_spec(name: str, env_name: str, object_dim: int, max_steps: int) -> TaskSpec:
+def _robosuite_spec(name: str, env_name: str, max_steps: int) -> TaskSpec:
     return TaskSpec(
-        name=name, env_name=env_name, env_type=1,
-        obs_keys=("object", *_ROBOT_DIMS), obs_dims={"object": object_dim, **_ROBOT_DIMS},
-        action_dim=7, max_steps=max_steps, control_freq=20, action_normalization="identity",
-        env_kwargs=dict(_ROBOSUITE_KWARGS),
-        lerobot_features={LEROBOT_STATE: tuple(_ROBOT_DIMS), LEROBOT_ENV: ("object",)},
-        cameras=_ROBOSUITE_CAMERAS, camera_size=(84, 84))
+        **TASK_FEATURES[name].features_fields(), env_name=env_name, env_type=1,
+        max_steps=max_steps, control_freq=20, action_normalization="identity",
+        env_kwargs=dict(_ROBOSUITE_KWARGS))
 
 
-
+# What each task observes, acts and renders, in its own and LeRobot's names, is
+# ragdp.task_features.TASK_FEATURES (the one statement of the mapping); here, how it runs.
 TASKS: Mapping[str, TaskSpec] = MappingProxyType({
-    "square_ph": _robosuite_spec("square_ph", "NutAssemblySquare", 14, 400),
-    "square_mh": _robosuite_spec("square_mh", "NutAssemblySquare", 14, 500),
-    "toolhang_ph": _robosuite_spec("toolhang_ph", "ToolHang", 44, 700),
+    "square_ph": _robosuite_spec("square_ph", "NutAssemblySquare", 400),
+    "square_mh": _robosuite_spec("square_mh", "NutAssemblySquare", 500),
+    "toolhang_ph": _robosuite_spec("toolhang_ph", "ToolHang", 700),
     "pusht": TaskSpec(
-        name="pusht", env_name="gym_pusht/PushT-v0", env_type=2,
-        obs_keys=("agent_pos", "environment_state"),
-        obs_dims={"agent_pos": 2, "environment_state": 16},
-        action_dim=2, max_steps=300, control_freq=10, action_normalization="minmax",
-        env_kwargs={"obs_type": "environment_state_agent_pos"},
-        lerobot_features={LEROBOT_STATE: ("agent_pos",), LEROBOT_ENV: ("environment_state",)},
-        # gym-pusht's `pixels` (its pixels_agent_pos observation), 96 x 96 as LeRobot's Push-T
-        # image policy and dataset (lerobot/pusht's observation.image) have it
-        cameras={"pixels": "observation.image"}, camera_size=(96, 96)),
+        **TASK_FEATURES["pusht"].features_fields(), env_name="gym_pusht/PushT-v0", env_type=2,
+        max_steps=300, control_freq=10, action_normalization="minmax",
+        env_kwargs={"obs_type": "environment_state_agent_pos"}),
 })
 
 # task name -> (module, class) of its env and expert; imported only when asked for.

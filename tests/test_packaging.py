@@ -151,3 +151,37 @@ def test_no_import_cycle_among_first_party_modules():
     graph = {m: _imports(m, f, mods) for m, f in mods.items()}
     assert graph["envs.runner"] >= {"envs.worker", "envs.episode"}       # the walk sees imports
     assert _cycles(graph) == []
+
+
+# What each package may import of the first-party ones (README: service -> ragdp ->
+# ragdp_wire; client -> envs + ragdp_client -> ragdp_wire; envs and client use ragdp's torch-free
+# modules, which tests/test_client.py checks by importing them).
+MAY_IMPORT = {
+    "ragdp_wire": {"ragdp_wire"},
+    "ragdp_client": {"ragdp_client", "ragdp_wire"},
+    "ragdp": {"ragdp", "ragdp_wire"},
+    "envs": {"envs", "ragdp", "ragdp_wire", "ragdp_client"},
+    "client": {"client", "envs", "ragdp", "ragdp_wire", "ragdp_client"},
+    "service": {"service", "ragdp", "ragdp_wire"},
+}
+
+
+def _layering_breaks(graph: dict[str, set[str]]) -> list[str]:
+    return sorted(f"{m} imports {n}" for m, deps in graph.items()
+                  if m.split(".")[0] in MAY_IMPORT for n in deps
+                  if n.split(".")[0] not in MAY_IMPORT[m.split(".")[0]])
+
+
+def test_the_layering_finder_finds_an_arrow_back_up():
+    graph = {"ragdp.convert.lerobot": {"envs.tasks", "ragdp.bundle"}, "envs.tasks": {"ragdp"}}
+    assert _layering_breaks(graph) == ["ragdp.convert.lerobot imports envs.tasks"]
+
+
+def test_dependencies_point_one_way():
+    """No module of ragdp/ imports envs, service or client (deferred imports in functions
+    included); the wire and robot packages import nothing above them; service imports no
+    simulator-side package."""
+    mods = _modules()
+    graph = {m: _imports(m, f, mods) for m, f in mods.items()}
+    assert "ragdp.task_features" in graph["envs.base"]               # the walk sees imports
+    assert _layering_breaks(graph) == []

@@ -51,7 +51,7 @@ def main(argv: list[str] | None = None) -> None:
     for note in prov.get("notes", []):
         print(f"python -m ragdp.convert: note: {note}", file=sys.stderr)
     tasks = registry_tasks()
-    if tasks is not None and policy.task not in tasks:
+    if policy.task not in tasks:
         print(f"python -m ragdp.convert: note: the bundle's task is {policy.task!r}, which is "
               f"none of ragdp's tasks ({', '.join(tasks)}): client.rollout --task NAME looks "
               "policies up by task; pass --task NAME to convert for one", file=sys.stderr)

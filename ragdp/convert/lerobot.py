@@ -62,6 +62,7 @@ from ..kb import KnowledgeBase, sha256_file
 from ..lerobot_dataset import LeRobotDataset
 from ..noise import VPConfig, VPNoiseModel
 from ..normalize import Normalizer
+from ..task_features import TASK_FEATURES
 from ..unet import ConditionalUnet1D, UNetConfig
 from ..vision import ImageConditioning, from_lerobot
 from ..windows import WindowSpec
@@ -507,17 +508,12 @@ def default_request(ckpt: LeRobotCheckpoint, has_kb: bool) -> tuple[SamplingRequ
 
 
 def task_features(task: str, ckpt: LeRobotCheckpoint) -> dict[str, list[str]] | None:
-    """For a task of ragdp's registry (envs.tasks, read lazily: torch-free, no simulator), the
-    task's observation keys behind each of the policy's features (an image policy's cameras:
-    the task's camera key, TaskSpec.cameras); a ConversionError when the policy does not
-    observe what the task provides (an image policy may observe a part of the task's state and
-    needs a camera the task renders for each image feature). None for a name the registry does
-    not know (or where envs is not installed)."""
-    try:
-        from envs.tasks import TASKS
-    except ImportError:
-        return None
-    spec = TASKS.get(task)
+    """For one of ragdp's tasks (ragdp.task_features.TASK_FEATURES), the task's observation
+    keys behind each of the policy's features (an image policy's cameras: the task's camera
+    key, TaskFeatures.cameras); a ConversionError when the policy does not observe what the
+    task provides (an image policy may observe a part of the task's state and needs a camera
+    the task renders for each image feature). None for a name ragdp does not know."""
+    spec = TASK_FEATURES.get(task)
     if spec is None:
         return None
     try:
@@ -532,12 +528,8 @@ def task_features(task: str, ckpt: LeRobotCheckpoint) -> dict[str, list[str]] | 
             **{k: [cameras[k]] for k in ckpt.image_keys}}
 
 
-def registry_tasks() -> list[str] | None:
-    try:
-        from envs.tasks import task_names
-    except ImportError:
-        return None
-    return task_names()
+def registry_tasks() -> list[str]:
+    return sorted(TASK_FEATURES)
 
 
 def convert(checkpoint: str | Path, out: str | Path, data: str | Path | None = None,
