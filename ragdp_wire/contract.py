@@ -267,6 +267,12 @@ class PolicyInfo:
     image_shapes: dict[str, list[int]] = field(default_factory=dict, metadata=meta(
         "Image policies: per camera key the frame shape [C, H, W] that `images` must send "
         "(empty for state-only policies)."))
+    engine: str = field(default="", metadata=meta(
+        "What runs its network now: `building` (served on the eager reference network while "
+        "its fast engine is built; it answers the same, slower), `ready` (on its fast engine), "
+        "`eager` (on the reference network, as the server was told: RAGDP_BACKEND=eager), "
+        "`failed` or `stopped` (building ended without an engine: eager from then on); empty "
+        "from a server older than this field. The rollout tools wait while it is `building`."))
 
 
 @dataclass

@@ -39,7 +39,15 @@ def build(entry: Entry, s: Settings, cache) -> None:
     log.info("backend %s: %s", entry.name, d.get("table") or d["kind"])
     ms = warm_up(Entry(entry.name, shadow, entry.bundle))
     entry.policy.backend = shadow.backend
+    entry.engine = "ready"
     log.info("warm-up %s on it: %.1f ms", entry.name, ms)
+
+
+def _left(entries: list[Entry], state: str) -> None:
+    """The entries still waiting for their engine will not get one: `state` in the listing."""
+    for e in entries:
+        if e.engine == "building":
+            e.engine = state
 
 
 class EngineBuilder:
@@ -64,12 +72,14 @@ class EngineBuilder:
             for e in entries:
                 if self.stopping.is_set():
                     self.state = "stopped"
+                    _left(entries, "stopped")
                     return
                 build(e, s, cache)
             self.state = "ready"
             log.info("engines built in %.1f s: serving on them", time.perf_counter() - t)
         except Exception:  # noqa: BLE001 - the eager network keeps serving
             self.state = "failed"
+            _left(entries, "failed")
             log.exception("building the engines failed: serving on the eager network")
         if self._on_done is not None:
             self._on_done(self.state)

@@ -27,6 +27,9 @@ class Entry:
     policy: Policy
     bundle: Path
     is_default: bool = False      # its bundle's default policy
+    # what runs its network (the listing's `engine`): "eager" until the service says
+    # otherwise; "building" -> "ready" | "failed" | "stopped" by service/engines.py
+    engine: str = "eager"
 
     def describe(self, max_nfe: int) -> PolicyInfo:
         d = self.policy.describe()
@@ -34,7 +37,7 @@ class Entry:
                              "sampler_defaults": {k: SamplerDefaults(**v) for k, v in
                                                   d["sampler_defaults"].items()}},
                           name=self.name, bundle=str(self.bundle), is_default=self.is_default,
-                          max_nfe=max_nfe)
+                          max_nfe=max_nfe, engine=self.engine)
 
 
 # A loader returns the entries to serve; the default reads bundles from disk. Tests pass their

@@ -138,6 +138,8 @@ class PolicyService:
             else:
                 log.info("warm-up %s: %.1f ms", e.name, warm_up(e))
         self._engines = "building" if later else ("eager" if s.backend == "eager" else "ready")
+        for e in entries:               # each policy's own state, in the listing
+            e.engine = self._engines
         self.registry.add(entries)
         self.admin.remember(entries)
         self.metrics.policies.set(len(self.registry))
@@ -185,8 +187,11 @@ class PolicyService:
             if not self.ready:
                 raise ServiceError(Code.UNAVAILABLE, f"not ready: {self.state}"
                                    + (f" ({self.error})" if self.error else ""))
-            job = prepare(self.registry, req, timeout_s, self.settings.max_nfe, rid,
-                          limits=self.image_limits)
+            args = (self.registry, req, timeout_s, self.settings.max_nfe, rid)
+            # camera frames are decoded off the event loop (Pillow releases the GIL while it
+            # decodes a PNG / JPEG: the loop serves other requests meanwhile)
+            job = await asyncio.to_thread(prepare, *args, limits=self.image_limits) \
+                if req.images else prepare(*args, limits=self.image_limits)
             labels = (job.entry.name, job.plan.sampler)
             session = None if job.session is None else \
                 SessionStore.key(job.session, job.entry.name, caller)

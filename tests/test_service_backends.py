@@ -16,6 +16,9 @@ def test_auto_backend_serves_the_eager_answers(tiny_bundle, square_demos, tmp_pa
     for backend in ("eager", "auto"):
         with running(tiny_bundle, backend=backend, cache_dir=tmp_path / "cache") as srv:
             client = HttpTransport(srv.http_url)
+            # the listing says what runs each policy's network (running() waits for engines)
+            assert {p.engine for p in client.policies()} == \
+                {"eager" if backend == "eager" else "ready"}
             answers[backend] = [
                 client.act(c.ActRequest(observation=o, policy=p, sampler=s, seed=i))
                 for i, o in enumerate(obs)
@@ -37,9 +40,11 @@ def test_fast_start_serves_at_once_and_swaps_the_engines_in(tiny_bundle, square_
         first = httpx.get(f"{srv.http_url}/readyz").json()
         assert first["status"] == "ready" and first["engines"] in ("building", "ready")
         client = HttpTransport(srv.http_url)
+        assert {p.engine for p in client.policies()} <= {"building", "ready"}
         early = client.act(req)
         srv.wait_ready()                            # and now on the built engines
         assert httpx.get(f"{srv.http_url}/readyz").json()["engines"] == "ready"
+        assert {p.engine for p in client.policies()} == {"ready"}
         late = client.act(req)
         client.close()
         kinds = {e.policy.backend.describe()["kind"] for e in srv.service.registry.entries()}

@@ -157,7 +157,7 @@ class SamplerDefaults(_message.Message):
     def __init__(self, sampler: _Optional[str] = ..., num_steps: _Optional[int] = ..., leap_ratio: _Optional[float] = ..., base: _Optional[str] = ..., nfe: _Optional[int] = ..., start_sigma: _Optional[float] = ..., retrieval_k: _Optional[int] = ...) -> None: ...
 
 class PolicyInfo(_message.Message):
-    __slots__ = ("name", "task", "model", "observation_keys", "observation_dims", "obs_dim", "action_dim", "n_obs_steps", "horizon", "n_action_steps", "samplers", "max_steps", "defaults", "knowledge_base_entries", "bundle", "fingerprint", "policy", "is_default", "max_nfe", "sampler_defaults", "image_shapes")
+    __slots__ = ("name", "task", "model", "observation_keys", "observation_dims", "obs_dim", "action_dim", "n_obs_steps", "horizon", "n_action_steps", "samplers", "max_steps", "defaults", "knowledge_base_entries", "bundle", "fingerprint", "policy", "is_default", "max_nfe", "sampler_defaults", "image_shapes", "engine")
     class ObservationDimsEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -200,6 +200,7 @@ class PolicyInfo(_message.Message):
     MAX_NFE_FIELD_NUMBER: _ClassVar[int]
     SAMPLER_DEFAULTS_FIELD_NUMBER: _ClassVar[int]
     IMAGE_SHAPES_FIELD_NUMBER: _ClassVar[int]
+    ENGINE_FIELD_NUMBER: _ClassVar[int]
     name: str
     task: str
     model: str
@@ -221,7 +222,8 @@ class PolicyInfo(_message.Message):
     max_nfe: int
     sampler_defaults: _containers.MessageMap[str, SamplerDefaults]
     image_shapes: _containers.MessageMap[str, Shape]
-    def __init__(self, name: _Optional[str] = ..., task: _Optional[str] = ..., model: _Optional[str] = ..., observation_keys: _Optional[_Iterable[str]] = ..., observation_dims: _Optional[_Mapping[str, int]] = ..., obs_dim: _Optional[int] = ..., action_dim: _Optional[int] = ..., n_obs_steps: _Optional[int] = ..., horizon: _Optional[int] = ..., n_action_steps: _Optional[int] = ..., samplers: _Optional[_Iterable[str]] = ..., max_steps: _Optional[int] = ..., defaults: _Optional[_Union[SamplerDefaults, _Mapping]] = ..., knowledge_base_entries: _Optional[int] = ..., bundle: _Optional[str] = ..., fingerprint: _Optional[str] = ..., policy: _Optional[str] = ..., is_default: _Optional[bool] = ..., max_nfe: _Optional[int] = ..., sampler_defaults: _Optional[_Mapping[str, SamplerDefaults]] = ..., image_shapes: _Optional[_Mapping[str, Shape]] = ...) -> None: ...
+    engine: str
+    def __init__(self, name: _Optional[str] = ..., task: _Optional[str] = ..., model: _Optional[str] = ..., observation_keys: _Optional[_Iterable[str]] = ..., observation_dims: _Optional[_Mapping[str, int]] = ..., obs_dim: _Optional[int] = ..., action_dim: _Optional[int] = ..., n_obs_steps: _Optional[int] = ..., horizon: _Optional[int] = ..., n_action_steps: _Optional[int] = ..., samplers: _Optional[_Iterable[str]] = ..., max_steps: _Optional[int] = ..., defaults: _Optional[_Union[SamplerDefaults, _Mapping]] = ..., knowledge_base_entries: _Optional[int] = ..., bundle: _Optional[str] = ..., fingerprint: _Optional[str] = ..., policy: _Optional[str] = ..., is_default: _Optional[bool] = ..., max_nfe: _Optional[int] = ..., sampler_defaults: _Optional[_Mapping[str, SamplerDefaults]] = ..., image_shapes: _Optional[_Mapping[str, Shape]] = ..., engine: _Optional[str] = ...) -> None: ...
 
 class ListPoliciesResponse(_message.Message):
     __slots__ = ("policies",)
