@@ -19,6 +19,7 @@ from pathlib import Path
 from envs.base import EVAL_SEED_START
 from envs.runner import add_max_steps_argument, default_results_dir
 from envs.tasks import task_names
+from envs.video import request_tag
 from ragdp.errors import EpisodesFailed, cli
 from ragdp_wire.contract import add_sampling_arguments, sampling_from_args
 
@@ -32,7 +33,8 @@ def grid_for(args: argparse.Namespace) -> list[dict]:
     if not asked and args.policy is None:
         return grid
     base = grid[0]
-    name = "-".join(str(v) for v in (args.policy or "", *asked.values()) if v != "") or "asked"
+    # named by every setting asked for (`--num-steps 2` and `--retrieval-k 2` differ)
+    name = request_tag(args.policy or base["policy"], asked)
     return [base, {"name": name, "policy": args.policy or base["policy"],
                    "sampler": asked.get("sampler", "ragdp-ve"), "reference": base["name"],
                    **{k: v for k, v in asked.items() if k != "sampler"}}]

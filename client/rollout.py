@@ -2,7 +2,7 @@
 
     python -m client.rollout --task square_ph [--server http://127.0.0.1:8000 | grpc://127.0.0.1:50051]
         [--policy NAME] [--sampler ragdp-ve] [--leap-ratio 0.75] [--num-steps 40] [--base dpmpp]
-        [--episodes 50] [--seed 100000] [--num-envs 4] [--out results/NAME.json] [--resume]
+        [--episodes 50] [--seed 100000] [--num-envs 4] [--out OUT.json] [--resume | --overwrite]
         [--video DIR [--video-episodes 4] [--video-size 256x256]]
 
 With only --task, the server's default policy for the task runs its default request (listed
@@ -10,9 +10,15 @@ by GET /v1/policies); with --sampler alone, the task's policy that offers it. En
 in parallel worker processes (one client connection each), so concurrent requests reach the
 server and its batching. Every finished episode is appended to OUT.jsonl.gz as it ends; --resume
 continues an interrupted run without repeating finished seeds (and refuses episodes recorded
-with another policy or configuration); Ctrl-C leaves a valid partial result. A call that
-keeps failing transiently for the whole retry budget (--retry-budget seconds, long enough to
-outlast a server restart) ends its episode as an error, counted apart, never as a success.
+with another policy or configuration); Ctrl-C leaves a valid partial result. Without --out, a
+run writes rollouts/<task>-<policy>-<every setting of its request>.json under $RAGDP_RESULTS
+(else ~/.local/share/ragdp/results), so two configurations never share a file; a complete
+result is replaced only with --overwrite. The summary table goes to stdout, progress to stderr.
+A server that has just become ready answers on the eager network while its fast engines build
+(the same actions, slower): the rollout waits for its policy's engine first (--engine-wait).
+A call that keeps failing transiently for the whole retry budget (--retry-budget seconds, long
+enough to outlast a server restart) ends its episode as an error, counted apart, never as a
+success.
 
 --video DIR writes an MP4 of each of the run's first --video-episodes episodes (envs/video.py:
 seed, outcome, policy and request in the file name; step, NFE and call latency on the frame);
@@ -32,6 +38,7 @@ import dataclasses
 import functools
 import os
 import sys
+import time
 import uuid
 from pathlib import Path
 from typing import Any
@@ -44,8 +51,10 @@ from envs.ray_pool import ray_executor
 from envs.runner import (
     add_max_steps_argument,
     begin_run,
+    default_results_dir,
     read_records,
     records_path,
+    refuse_complete,
     run_episodes,
     run_summary,
 )
@@ -152,11 +161,22 @@ def _make_remote(*args) -> RemoteAct:
 def choose_policy(policies: list[PolicyInfo], task: str, name: str | None,
                   request: SamplingRequest) -> PolicyInfo:
     """The policy `name` (or, unset, `request`) means for `task`; a ConfigError whose message
-    lists the choices with a command to copy."""
+    lists the choices that can run the task (`check_compatible`) with a command to copy, or
+    says to serve one when none can."""
     try:
         return select_policy(policies, task, name, request.sampler)
     except PolicyChoiceError as e:
         by_name = {p.name: p for p in policies}
+        fits = [n for n in e.choices if n in by_name and runs_task(by_name[n], task)]
+        if not fits:
+            fits = [p.name for p in policies if runs_task(p, task)]
+        if not fits:
+            raise ConfigError(
+                f"{e}\nnone of the served policies can run task {task!r} (it provides "
+                f"{list(get_task(task).obs_keys)}, {get_task(task).action_dim}-d actions): "
+                f"serve one, e.g. its bundle with `python -m service --bundle DIR` (with no "
+                f"--bundle, `python -m service` serves every shipped bundle)") from None
+        e = PolicyChoiceError(str(e), fits)
         offering = [n for n in e.choices if n in by_name
                     and (request.sampler is None or request.sampler in by_name[n].samplers)]
         if request.sampler and e.choices and not offering:
@@ -208,6 +228,15 @@ def policy_cameras(policy: PolicyInfo, task: str) -> tuple[dict[str, str], Episo
                               f"task {task!r} renders RGB frames, (3, H, W)")
         sizes[cameras[key]] = (int(shape[1]), int(shape[2]))
     return cameras, EpisodeEnv(cameras=tuple(sizes.items()))
+
+
+def runs_task(policy: PolicyInfo, task: str) -> bool:
+    """Whether `policy` can run `task` (`check_compatible` passes)."""
+    try:
+        check_compatible(policy, task)
+    except ConfigError:
+        return False
+    return True
 
 
 def check_compatible(policy: PolicyInfo, task: str) -> None:
@@ -263,7 +292,10 @@ def format_summary(s: dict[str, Any]) -> str:
     rate = "-" if s["success_rate"] is None else f"{s['success_rate']:.3f}"
     rows = [
         ("policy / sampler", f"{s['policy']} / {s['sampler']} steps={s['num_steps']} "
-                             f"r={s['leap_ratio']} base={s.get('base')}"),
+                             f"r={s['leap_ratio']} base={s.get('base')}"
+                             + "".join(f" {k}={s[key]}" for k, key in (
+                                 ("sigma", "start_sigma"), ("k", "retrieval_k"))
+                                 if s.get(key) is not None)),
         ("episodes (errors)", f"{s['episodes']} ({s['errors']})"),
         ("success", f"{s['successes']}/{s['episodes']} = {rate}  95% CI [{lo:.3f}, {hi:.3f}]"),
     ]
@@ -299,6 +331,56 @@ def server_policies(server: str, api_key: str | None = None, timeout_s: float = 
         probe.close()
 
 
+ENGINE_WAIT_S = 300.0
+"""How long a rollout waits by default for its policy's fast engine (60 s under load here)."""
+
+
+def wait_for_engine(server: str, policy: PolicyInfo, api_key: str | None = None,
+                    timeout_s: float = 30.0, budget_s: float = 20.0,
+                    wait_s: float = ENGINE_WAIT_S) -> PolicyInfo:
+    """The policy's listing once the server runs it on its fast engine: a server that has just
+    become ready answers on the eager reference network while the engines build (the same
+    actions, several times slower: a run's latencies would be the eager network's), so while
+    the listing's `engine` says `building`, this polls it, at most `wait_s` seconds (0: not
+    at all), saying so on stderr."""
+    if wait_s <= 0 or policy.engine != "building":
+        return policy
+    print(f"waiting up to {wait_s:g} s for {policy.name}'s fast engine: the server answers on "
+          f"the eager network while it is built, the same actions, slower "
+          f"(--engine-wait 0 starts at once)", file=sys.stderr)
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < wait_s:
+        time.sleep(min(1.0, max(0.0, wait_s - (time.monotonic() - t0))))
+        now = next((p for p in server_policies(server, api_key, timeout_s, budget_s)
+                    if p.name == policy.name), None)
+        if now is None:
+            raise ConfigError(f"{server}: the policy {policy.name!r} is no longer served")
+        if now.engine != "building":
+            print(f"{policy.name}: engine {now.engine} after {time.monotonic() - t0:.0f} s",
+                  file=sys.stderr)
+            return now
+        policy = now
+    print(f"{policy.name}: its engine is still building after {wait_s:g} s: starting on the "
+          "eager network (latencies will be the eager network's until it is in)",
+          file=sys.stderr)
+    return policy
+
+
+def default_out(task: str, policy: PolicyInfo, request: SamplingRequest, seed: int,
+                max_steps: int | None) -> Path:
+    """Where a rollout writes without --out: under $RAGDP_RESULTS (envs.runner.
+    default_results_dir) rollouts/, named by the task, the policy, every setting of the
+    resolved request and a first seed or episode cap that is not the default, so that runs
+    of two configurations never share a file (and one configuration's runs do: --resume)."""
+    tag = request_tag(policy.name, request.as_dict())
+    parts = [tag if tag.startswith(f"{task}-") else f"{task}-{tag}"]
+    if seed != EVAL_SEED_START:
+        parts.append(f"seed{seed}")
+    if max_steps is not None:
+        parts.append(f"max{max_steps}")
+    return default_results_dir() / "rollouts" / f"{'-'.join(parts)}.json"
+
+
 def plan_run(task: str, server: str, request: SamplingRequest, api_key: str | None = None,
              timeout_s: float = 30.0, budget_s: float = 20.0, policy: str | None = None,
              check: bool = True) -> tuple[PolicyInfo, SamplingRequest]:
@@ -318,14 +400,19 @@ def rollout(task: str, server: str, request: SamplingRequest, episodes: int, see
             timeout_s: float = 30.0, budget_s: float = 20.0, max_steps: int | None = None,
             progress: bool = True, ray: str | None = None, grow_kb: bool = False,
             policy: str | None = None, video: str | Path | None = None,
-            video_episodes: int = 4, video_size: tuple[int, int] | None = None
-            ) -> dict[str, Any]:
+            video_episodes: int = 4, video_size: tuple[int, int] | None = None,
+            overwrite: bool = False, engine_wait_s: float = ENGINE_WAIT_S) -> dict[str, Any]:
     """Run a rollout and return (and write) its summary. KeyboardInterrupt carries the partial
     summary in its args. `grow_kb`: every successful episode is added to the server's
     knowledge base as it ends (the admin call; RAGDP_ADMIN_KEY), so later episodes retrieve
     from it. `video`: a directory for MP4s of the first `video_episodes` episodes
-    (envs/video.py), listed in the summary's `videos`."""
+    (envs/video.py), listed in the summary's `videos`. A complete result in `out` is replaced
+    only with `overwrite` (or continued with `resume`). Before the first episode it waits up
+    to `engine_wait_s` for the policy's fast engine (`wait_for_engine`)."""
     policy, request = plan_run(task, server, request, api_key, timeout_s, budget_s, policy)
+    if out and not resume and not overwrite:
+        refuse_complete(out)            # before waiting for anything
+    policy = wait_for_engine(server, policy, api_key, timeout_s, budget_s, engine_wait_s)
     grow = None
     if grow_kb:
         key = os.environ.get("RAGDP_ADMIN_KEY")
@@ -359,9 +446,10 @@ def rollout(task: str, server: str, request: SamplingRequest, episodes: int, see
               **request.as_dict(),
               "max_steps": max_steps or get_task(task).max_steps,
               "seeds": [seeds[0], seeds[-1]], "num_envs": num_envs,
+              "engine": policy.engine or None,        # what ran the network at the start
               **({"grow_kb": True} if grow_kb else {})}
     if out:
-        begin_run(out, header, resume)
+        begin_run(out, header, resume, overwrite)
     interrupted = False
     try:
         records = run_episodes(task, seeds, factory, n_obs_steps=policy.n_obs_steps,
@@ -414,8 +502,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=EVAL_SEED_START)
     ap.add_argument("--num-envs", type=int, default=4)
     add_max_steps_argument(ap)
-    ap.add_argument("--out", type=Path, default=None)
-    ap.add_argument("--resume", action="store_true")
+    ap.add_argument("--out", type=Path, default=None,
+                    help="the summary JSON (episodes beside it, OUT.jsonl.gz); default: "
+                         "rollouts/TASK-POLICY-REQUEST.json under $RAGDP_RESULTS, else "
+                         "~/.local/share/ragdp/results, named by every sampling setting")
+    ap.add_argument("--resume", action="store_true",
+                    help="continue the run in OUT: its finished episodes are kept")
+    ap.add_argument("--overwrite", action="store_true",
+                    help="replace a complete result in OUT (without it, or --resume, a "
+                         "complete result is never replaced)")
+    ap.add_argument("--engine-wait", type=float, default=ENGINE_WAIT_S, metavar="SECONDS",
+                    help="wait this long at most for the policy's fast engine when the server "
+                         "is still building it (0: start at once, on the eager network; "
+                         "default %(default)g)")
     ap.add_argument("--no-progress", action="store_true")
     ap.add_argument("--grow-kb", action="store_true",
                     help="add every successful episode to the server's knowledge base as it "
@@ -428,23 +527,25 @@ def main(argv: list[str] | None = None) -> int:
         raise ConfigError(str(e)) from None
     out = args.out
     if out is None:
-        parts = (args.task, args.policy or "default", args.sampler or "default",
-                 args.num_steps or "", args.leap_ratio or "")
-        tag = "-".join(str(x) for x in parts if x != "")
-        out = Path("results") / f"{tag}.json"
+        info, resolved = plan_run(args.task, args.server, request, args.api_key, args.timeout,
+                                  args.retry_budget, args.policy, check=False)
+        out = default_out(args.task, info, resolved, args.seed, args.max_steps)
     try:
         s = rollout(args.task, args.server, request, args.episodes, args.seed, args.num_envs,
                     out, args.resume, args.api_key, args.timeout, args.retry_budget,
                     args.max_steps, not args.no_progress, args.ray, args.grow_kb, args.policy,
-                    args.video, args.video_episodes, args.video_size)
+                    args.video, args.video_episodes, args.video_size, args.overwrite,
+                    args.engine_wait)
     except KeyboardInterrupt as e:
         s = e.args[0] if e.args and isinstance(e.args[0], dict) else None
         if s:
-            print(format_summary(s), file=sys.stderr)
+            print(format_summary(s), flush=True)
         print(f"interrupted: partial result in {out} (resume with --resume)", file=sys.stderr)
         raise
-    print(format_summary(s), file=sys.stderr)
-    print(f"results: {out} and {records_path(out)}", file=sys.stderr)
+    # the summary is the tool's output (stdout: `> out.txt` keeps it); progress and notes
+    # go to stderr
+    print(format_summary(s))
+    print(f"results: {out} and {records_path(out)}", flush=True)
     if s.get("videos") is not None:
         print(f"videos: {len(s['videos'])} in {args.video}", file=sys.stderr)
     if s["errors"]:

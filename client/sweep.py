@@ -2,7 +2,8 @@
 
     python -m client.sweep --task square_ph --grid paper [--episodes 50] [--server URL]
         [--out DIR] [--num-envs 4]     # default DIR: sweeps/TASK-GRID under $RAGDP_RESULTS,
-                                       # else under ~/.local/share/ragdp/results
+                                       # else under ~/.local/share/ragdp/results (a grid
+                                       # file: TASK-GRID-HASH, a hash of its configurations)
     python -m client.sweep --task square_ph --grid my_grid.yaml
 
 The paper grid, per task (policies "<task>-ddpm" and "<task>-edm"):
@@ -25,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import hashlib
 import json
 import sys
 from pathlib import Path
@@ -96,6 +98,16 @@ def load_grid(spec: str) -> list[dict[str, Any]]:
     if len(set(names)) != len(names):
         raise ConfigError(f"{spec}: configuration names must be unique")
     return grid
+
+
+def grid_dir_name(task: str, spec: str, configs: list[dict]) -> str:
+    """A sweep's default folder: TASK-GRID, and for a grid file a short hash of its
+    configurations, so that an edited grid file gets a folder of its own instead of meeting
+    the old results (which a changed configuration could not resume anyway)."""
+    if spec in GRIDS:
+        return f"{task}-{spec}"
+    digest = hashlib.sha256(json.dumps(configs, sort_keys=True).encode()).hexdigest()[:8]
+    return f"{task}-{Path(spec).stem}-{digest}"
 
 
 def resolve_grid(grid: list[dict], task: str, offered: dict[str, PolicyInfo]) -> list[dict]:
@@ -202,17 +214,18 @@ def run_grid(task: str, configs: list[dict], out: Path, *, server: str, episodes
              seed: int, num_envs: int, max_steps: int | None = None, api_key: str | None = None,
              timeout_s: float = 60.0, budget_s: float = 20.0,
              progress: bool = True, ray: str | None = None, video: Path | None = None,
-             video_episodes: int = 4, video_size: tuple[int, int] | None = None
-             ) -> list[dict[str, Any]]:
-    """Run every configuration (reusing finished rows of the same configuration), then write
-    the table and the plots into `out`; returns the rows."""
+             video_episodes: int = 4, video_size: tuple[int, int] | None = None,
+             overwrite: bool = False) -> list[dict[str, Any]]:
+    """Run every configuration (reusing finished rows of the same configuration; with
+    `overwrite`, running each again from scratch), then write the table and the plots into
+    `out`; returns the rows."""
     out.mkdir(parents=True, exist_ok=True)
     (out / "grid.json").write_text(json.dumps(configs, indent=1))
     results: dict[str, dict] = {}
     for i, c in enumerate(configs, 1):
         path = out / f"{c['name']}.json"
         request = SamplingRequest(**{k: c.get(k) for k in SAMPLING_FIELDS})
-        if path.exists():
+        if path.exists() and not overwrite:
             prev = json.loads(path.read_text())
             policy, resolved = plan_run(task, server, request, api_key, timeout_s, budget_s,
                                         c["policy"], check=False)
@@ -227,7 +240,8 @@ def run_grid(task: str, configs: list[dict], out: Path, *, server: str, episodes
         print(f"[{i}/{len(configs)}] {c['name']}", file=sys.stderr)
         try:
             results[c["name"]] = rollout(task, server, request, episodes, seed, num_envs, path,
-                                         resume=True, api_key=api_key, timeout_s=timeout_s,
+                                         resume=not overwrite, overwrite=overwrite,
+                                         api_key=api_key, timeout_s=timeout_s,
                                          budget_s=budget_s, max_steps=max_steps, progress=progress,
                                          ray=ray, policy=c["policy"], video=video,
                                          video_episodes=video_episodes,
@@ -253,14 +267,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=EVAL_SEED_START)
     ap.add_argument("--num-envs", type=int, default=4)
     add_max_steps_argument(ap)
-    ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument("--out", type=Path, default=None,
+                    help="default: sweeps/TASK-GRID under $RAGDP_RESULTS (a grid file's name "
+                         "also holds a short hash of its configurations)")
+    ap.add_argument("--overwrite", action="store_true",
+                    help="run every configuration again, replacing its finished result")
     ap.add_argument("--no-progress", action="store_true")
     add_video_arguments(ap)
     args = ap.parse_args(argv)
-    out = args.out or default_results_dir() / "sweeps" / f"{args.task}-{Path(args.grid).stem}"
     offered = {p.name: p for p in server_policies(args.server, args.api_key, args.timeout,
                                                    args.retry_budget)}
     configs = resolve_grid(load_grid(args.grid), args.task, offered)
+    out = args.out or default_results_dir() / "sweeps" / grid_dir_name(args.task, args.grid,
+                                                                      configs)
     rows = run_grid(args.task, configs, out, server=args.server, episodes=args.episodes,
                     seed=args.seed, num_envs=args.num_envs, max_steps=args.max_steps,
                     api_key=args.api_key, timeout_s=args.timeout, budget_s=args.retry_budget,

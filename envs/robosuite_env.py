@@ -20,6 +20,7 @@ unset or `disable` and robosuite is not imported yet. Without either nothing is 
 
 from __future__ import annotations
 
+import logging
 import os
 import sys
 from typing import Any
@@ -29,6 +30,21 @@ import numpy as np
 from envs.base import StepResult, TaskSpec
 
 os.environ.setdefault("MUJOCO_GL", "disable")
+
+# What robosuite 1.5.2 logs at every import and env build, none of it ours to act on: no
+# private macro file (its defaults are the ones we want), robosuite_models and mink not
+# installed (robots and an IK controller these tasks do not use), where the Panda's
+# controller config was read from. Dropped before they print; its other messages still show.
+_ROBOSUITE_NOTES = ("No private macro file found", "It is recommended to use a private macro",
+                    "To setup, run:", "Could not import robosuite_models",
+                    "Could not load the mink-based", "Loading controller configuration from")
+
+
+def _not_a_robosuite_note(record: logging.LogRecord) -> bool:
+    return not str(record.msg).startswith(_ROBOSUITE_NOTES)
+
+
+logging.getLogger("robosuite_logs").addFilter(_not_a_robosuite_note)   # robosuite's logger
 
 ROBOT_OBS_KEYS: tuple[str, ...] = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
 VIDEO_CAMERA = "agentview"

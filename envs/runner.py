@@ -230,11 +230,33 @@ def check_same_run(path: Path, prev: dict, header: dict) -> None:
                              f"to another --out")
 
 
-def begin_run(out: Path, header: dict, resume: bool) -> None:
+class ResultExists(ConfigError):
+    """A run would replace a complete result without --overwrite."""
+
+
+def refuse_complete(out: Path) -> None:
+    """ResultExists when `out` holds a complete result (a run about to replace it has neither
+    --overwrite nor --resume)."""
+    try:
+        prev = json.loads(out.read_text())
+    except (OSError, json.JSONDecodeError):
+        return
+    if isinstance(prev, dict) and prev.get("complete"):
+        raise ResultExists(
+            f"{out} holds a complete result ({prev.get('episodes')} episodes of "
+            f"{prev.get('policy')!r}, success {prev.get('successes')}/{prev.get('episodes')}): "
+            f"--overwrite replaces it, --resume continues it (more --episodes of the same "
+            f"configuration), --out writes elsewhere")
+
+
+def begin_run(out: Path, header: dict, resume: bool, overwrite: bool = True) -> None:
     """Before a run's episodes: refuse to resume episodes that another policy or
-    configuration produced (`check_same_run`), then write out's summary at once, so that even
+    configuration produced (`check_same_run`); without `overwrite` or `resume`, refuse to
+    replace a complete result (ResultExists); then write out's summary at once, so that even
     a killed run's episodes say which policy made them."""
     jsonl = records_path(out)
+    if not resume and not overwrite:
+        refuse_complete(out)
     if resume and out.exists():
         try:
             prev = json.loads(out.read_text())

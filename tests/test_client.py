@@ -21,12 +21,13 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 class ServerProcess:
-    def __init__(self, bundle: Path, http_port: int | None = None, grpc_port: int | None = None):
+    def __init__(self, bundle: Path, http_port: int | None = None, grpc_port: int | None = None,
+                 *flags: str):
         self.http_port = http_port or free_port()
         self.grpc_port = grpc_port or free_port()
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "service", "--bundle", str(bundle), "--http-port",
-             str(self.http_port), "--grpc-port", str(self.grpc_port)], cwd=ROOT,
+             str(self.http_port), "--grpc-port", str(self.grpc_port), *flags], cwd=ROOT,
             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         deadline = time.time() + 120
         while time.time() < deadline:
@@ -143,6 +144,10 @@ def test_bad_request_fails_fast_with_a_message(server, tmp_path):
     r = rollout("--task", "pusht", "--server", server.http, "--policy", "square_ph-ddpm",
                 check=False)
     assert r.returncode == 2 and "task 'pusht' provides" in r.stderr
+    # no served policy can run the task: no command that cannot work is suggested
+    r = rollout("--task", "pusht", "--server", server.http, check=False)
+    assert r.returncode == 2 and "none of the served policies can run task 'pusht'" in r.stderr
+    assert "--policy square_ph" not in r.stderr and "Traceback" not in r.stderr
     r = rollout("--task", "square_ph", "--server", "http://127.0.0.1:1", "--retry-budget", 0,
                 check=False)
     assert r.returncode == 2 and "Connect" in r.stderr
@@ -156,6 +161,57 @@ def test_bad_request_fails_fast_with_a_message(server, tmp_path):
                 "--out", tmp_path / "h.json", check=False)
     assert r.returncode == 0, r.stderr
     assert json.loads((tmp_path / "h.json").read_text())["policy"] == "square_ph-edm"
+
+
+def test_default_names_hold_the_request_and_a_complete_result_is_kept(server, tmp_path):
+    """Without --out: two runs that differ only in start_sigma write two results; the same
+    run again without --resume or --overwrite is refused and leaves the result as it was;
+    --overwrite replaces it. The summary goes to stdout, so `> file` keeps it."""
+    env = {**os.environ, "RAGDP_RESULTS": str(tmp_path)}
+    base = ["--task", "square_ph", "--server", server.http, "--policy", "square_ph-edm",
+            "--sampler", "ragdp-warm", "--num-steps", 1, "--episodes", 1, "--num-envs", 1,
+            "--max-steps", 8]
+    for sigma in (1.0, 2.0):
+        r = rollout(*base, "--start-sigma", sigma, env=env)
+        assert "round trip ms" in r.stdout and "results: " in r.stdout, r.stdout
+        assert "round trip ms" not in r.stderr
+    files = sorted((tmp_path / "rollouts").glob("*.json"))
+    assert [json.loads(f.read_text())["start_sigma"] for f in files] == [1.0, 2.0], files
+    assert all("ragdp-warm" in f.name and "max8" in f.name for f in files)
+    first, kept = files[0], files[0].read_bytes()
+    episodes = records_path(first).read_bytes()
+    r = rollout(*base, "--start-sigma", 1.0, env=env, check=False)
+    assert r.returncode == 2 and "holds a complete result" in r.stderr, r.stderr
+    assert "--overwrite" in r.stderr and "Traceback" not in r.stderr
+    assert first.read_bytes() == kept and records_path(first).read_bytes() == episodes
+    rollout(*base, "--start-sigma", 1.0, "--resume", env=env)          # --resume: as before
+    assert json.loads(first.read_text())["episodes"] == 1
+    rollout(*base, "--start-sigma", 1.0, "--overwrite", "--seed", 100001, "--out", first,
+            env=env)
+    assert json.loads(first.read_text())["seeds"] == [100001, 100001]
+
+
+def test_a_rollout_waits_for_its_policys_fast_engine(tiny_bundle, tmp_path):
+    """A server that has just become ready serves on the eager network while its engines
+    build (fast start): the rollout's episodes run once its policy's engine is in."""
+    srv = ServerProcess(tiny_bundle, None, None, "--backend", "auto", "--cache-dir",
+                        str(tmp_path / "cache"))      # the suite's servers run eager
+    try:
+        listed = httpx.get(f"{srv.http}/v1/policies", timeout=10).json()["policies"]
+        assert {p["engine"] for p in listed} <= {"building", "ready"}
+        out = tmp_path / "w.json"
+        r = rollout("--task", "square_ph", "--server", srv.http, "--policy", "square_ph-ddpm",
+                    "--sampler", "ddim", "--num-steps", 2, "--episodes", 1, "--num-envs", 1,
+                    "--max-steps", 8, "--out", out)
+        assert json.loads(out.read_text())["engine"] == "ready"
+        if "waiting up to" in r.stderr:             # it found the engine still building
+            assert "square_ph-ddpm: engine ready after" in r.stderr, r.stderr
+        r = rollout("--task", "square_ph", "--server", srv.http, "--policy", "square_ph-ddpm",
+                    "--sampler", "ddim", "--num-steps", 2, "--episodes", 1, "--num-envs", 1,
+                    "--max-steps", 8, "--out", tmp_path / "now.json", "--engine-wait", 0)
+        assert "waiting" not in r.stderr
+    finally:
+        srv.kill()
 
 
 @pytest.mark.slow
