@@ -40,7 +40,7 @@ def grid_for(args: argparse.Namespace) -> list[dict]:
                    **{k: v for k, v in asked.items() if k != "sampler"}}]
 
 
-@cli("python -m client.demo")
+@cli("python -m client.demo", needs=("client",))
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m client.demo", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)

@@ -63,6 +63,7 @@ from envs.video import add_video_arguments, request_tag, video_config, videos_of
 from envs.worker import EpisodeEnv
 from ragdp.atomic import write_json_atomic
 from ragdp.errors import ConfigError, EpisodesFailed, cli
+from ragdp.extras import require
 from ragdp_client import (
     HttpTransport,
     PolicyChoiceError,
@@ -490,7 +491,7 @@ def add_server_args(ap: argparse.ArgumentParser, timeout: float = 30.0) -> None:
                          "else a local one); --num-envs of them at once")
 
 
-@cli("python -m client.rollout")
+@cli("python -m client.rollout", needs=("sim", "robot"))
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m client.rollout", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -521,6 +522,8 @@ def main(argv: list[str] | None = None) -> int:
                          "ends (its admin call: RAGDP_ADMIN_KEY; HTTP; not resumable)")
     add_video_arguments(ap)
     args = ap.parse_args(argv)
+    if args.ray:
+        require("python -m client.rollout --ray", "ray")
     try:
         request = sampling_from_args(args)
     except ValueError as e:

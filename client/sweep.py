@@ -37,6 +37,7 @@ from envs.runner import add_max_steps_argument, check_same_run, default_results_
 from envs.tasks import get_task, task_names
 from envs.video import add_video_arguments
 from ragdp.errors import ConfigError, EpisodesFailed, cli
+from ragdp.extras import require
 from ragdp_wire.contract import SAMPLING_FIELDS, PolicyInfo, SamplingRequest
 
 from .rollout import add_server_args, plan_run, rollout, server_policies
@@ -256,7 +257,7 @@ def run_grid(task: str, configs: list[dict], out: Path, *, server: str, episodes
     return rows
 
 
-@cli("python -m client.sweep")
+@cli("python -m client.sweep", needs=("client",))
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m client.sweep", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -275,6 +276,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-progress", action="store_true")
     add_video_arguments(ap)
     args = ap.parse_args(argv)
+    if args.ray:
+        require("python -m client.sweep --ray", "ray")
     offered = {p.name: p for p in server_policies(args.server, args.api_key, args.timeout,
                                                    args.retry_budget)}
     configs = resolve_grid(load_grid(args.grid), args.task, offered)

@@ -173,7 +173,7 @@ def evaluate(task: str, bundle: str, info: dict, factory, seeds: list[int], conf
     return summary
 
 
-@cli("python -m envs.evaluate")
+@cli("python -m envs.evaluate", needs=("sim", "policy"))
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m envs.evaluate", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)

@@ -400,7 +400,7 @@ def parse_cameras(spec: TaskSpec, names: str | None, size: str | None) -> Camera
     return tuple(out)
 
 
-@cli("python -m envs.generate")
+@cli("python -m envs.generate", needs=("sim",))
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m envs.generate", description=__doc__.split("\n")[0])
     p.add_argument("--task", required=True, choices=task_names())

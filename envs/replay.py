@@ -83,7 +83,7 @@ def replay_dataset(path: str | os.PathLike[str], demos: int | None = None,
     return results
 
 
-@cli("python -m envs.replay")
+@cli("python -m envs.replay", needs=("sim",))
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m envs.replay", description=__doc__.split("\n")[0])
     p.add_argument("--data", type=Path, required=True)

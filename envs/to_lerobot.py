@@ -324,7 +324,7 @@ def normalisation_notes(summary: dict) -> list[str]:
             "scripts/lerobot_pusht.py does), or the network sees raw values"]
 
 
-@cli("python -m envs.to_lerobot")
+@cli("python -m envs.to_lerobot", needs=("sim", "lerobot"))
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m envs.to_lerobot", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)

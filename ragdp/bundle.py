@@ -405,7 +405,7 @@ def set_defaults(path: str | Path, policy: str, request: SamplingRequest,
     return new
 
 
-@cli("python -m ragdp.bundle")
+@cli("python -m ragdp.bundle", needs=("policy",))
 def main(argv: list[str] | None = None) -> None:
     import argparse
     ap = argparse.ArgumentParser(prog="python -m ragdp.bundle",

@@ -33,18 +33,34 @@ class EpisodesFailed(Exception):
     """The run finished, but some of its episodes ended in errors (exit 1)."""
 
 
-def cli(prog: str) -> Callable[[Callable[..., int | None]], Callable[..., int]]:
+def cli(prog: str, needs: tuple[str, ...] = ()
+        ) -> Callable[[Callable[..., int | None]], Callable[..., int]]:
     """Wrap an entry point `main(argv) -> int | None` so that it returns the exit status:
     ConfigError and missing files -> 2 with `error: ...`; EpisodesFailed -> 1;
-    KeyboardInterrupt -> 130. Anything else propagates (a bug: Python prints the traceback
-    and exits 1)."""
+    KeyboardInterrupt -> 130. `needs`: the optional extras the tool needs (ragdp.extras),
+    checked before `main` runs (exit 2 naming the install command); a module of an extra that
+    turns out missing later (a deferred import) exits 2 the same way. Anything else propagates
+    (a bug: Python prints the traceback and exits 1)."""
     def wrap(main: Callable[..., int | None]) -> Callable[..., int]:
         @functools.wraps(main)
         def run(argv: list[str] | None = None) -> int:
             try:
+                if needs and not (argv is None and {"-h", "--help"} & set(sys.argv[1:])):
+                    from .extras import require
+                    require(prog, *needs)
                 return int(main(argv) or EXIT_OK)
             except (ConfigError, FileNotFoundError, NotADirectoryError, PermissionError) as e:
                 print(f"{prog}: error: {e}", file=sys.stderr)
+                return EXIT_CONFIG
+            except ModuleNotFoundError as e:
+                from .extras import EXTRAS, install_hint
+                top = (e.name or "").split(".")[0]
+                extras = [x for x, mods in EXTRAS.items()
+                          if any(m.split(".")[0] == top for m in mods)]
+                if not top or not extras:
+                    raise
+                print(f"{prog}: error: no module {e.name!r}, which the {extras[0]} extra "
+                      f"installs: {install_hint(extras[:1])}", file=sys.stderr)
                 return EXIT_CONFIG
             except EpisodesFailed as e:
                 print(f"{prog}: {e}", file=sys.stderr)

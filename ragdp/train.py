@@ -433,7 +433,7 @@ def _norm(v):
     return list(v) if isinstance(v, tuple) else v
 
 
-@cli("python -m ragdp.train")
+@cli("python -m ragdp.train", needs=("policy",))
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(prog="python -m ragdp.train", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)

@@ -65,7 +65,7 @@ async def serve(settings: Settings, http_socket: socket.socket | None = None,
     return code
 
 
-@cli("python -m service")
+@cli("python -m service", needs=("serve",))
 def main(argv: list[str] | None = None) -> int:
     """Exit status: 0 stopped by SIGTERM/SIGINT after answering every request; 1 a bundle
     failed to load; 2 bad settings or a missing, corrupted or edited bundle; 130 interrupted

@@ -29,7 +29,7 @@ from ..errors import cli
 from .lerobot import convert, registry_tasks
 
 
-@cli("python -m ragdp.convert")
+@cli("python -m ragdp.convert", needs=("lerobot",))
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(prog="python -m ragdp.convert", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)

@@ -159,7 +159,7 @@ def _auth(key: str | None) -> dict[str, str]:
     return {"x-api-key": key} if key else {}
 
 
-@cli("python -m ragdp.kb")
+@cli("python -m ragdp.kb", needs=("policy",))
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(prog="python -m ragdp.kb", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)

@@ -83,7 +83,7 @@ def _bounded(fn, timeout_s: float) -> None:
                     timeout_s)
 
 
-@cli("python -m service.ray")
+@cli("python -m service.ray", needs=("serve", "ray"))
 def main(argv: list[str] | None = None) -> int:
     settings, scaling, opts = parse(argv)
     logging.basicConfig(level=settings.log_level.upper(),
