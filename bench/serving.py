@@ -76,19 +76,26 @@ def settled(r) -> bool:
 class Process:
     """A server (python -m service) or an echo (python -m bench.echo) on free ports."""
 
-    def __init__(self, argv: list[str], env: dict[str, str] | None = None, tree: Path = ROOT):
-        """`tree`: the source tree to run from (bench.ab_servers runs two)."""
+    def __init__(self, argv: list[str], env: dict[str, str] | None = None, tree: Path = ROOT,
+                 log: Path | None = None, scheme: str = "http", verify=True):
+        """`tree`: the source tree to run from (bench.ab_servers runs two); `log`: a file for
+        its output (else inherited); `scheme` and `verify`: https and its CA context."""
+        self.scheme, self.verify = scheme, verify
         self.http, self.grpc = free_port(), free_port()
         env = {**os.environ, "PYTHONPATH": str(tree), "RAGDP_LOG_LEVEL": "warning",
                "RAGDP_HTTP_PORT": str(self.http), "RAGDP_GRPC_PORT": str(self.grpc),
                **(env or {})}
         argv = [a.replace("{http}", str(self.http)).replace("{grpc}", str(self.grpc))
                 for a in argv]
-        self.proc = subprocess.Popen([sys.executable, "-m", *argv], cwd=tree, env=env)
+        out = None if log is None else open(log, "ab")      # noqa: SIM115 - the child's
+        self.proc = subprocess.Popen([sys.executable, "-m", *argv], cwd=tree, env=env,
+                                     stdout=out, stderr=out)
+        if out is not None:
+            out.close()
         deadline = time.monotonic() + 300
         while time.monotonic() < deadline:
             try:
-                if settled(httpx.get(f"{self.url}/readyz", timeout=1)):
+                if settled(httpx.get(f"{self.url}/readyz", timeout=1, verify=self.verify)):
                     return
             except httpx.TransportError:
                 pass
@@ -100,7 +107,7 @@ class Process:
 
     @property
     def url(self) -> str:
-        return f"http://127.0.0.1:{self.http}"
+        return f"{self.scheme}://127.0.0.1:{self.http}"
 
     def serving_pid(self) -> int:
         """The process that serves: a supervised `python -m service` (the default) forks it

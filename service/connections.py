@@ -22,13 +22,20 @@
   so a body sent a byte at a time costs the parser's callbacks and never a task; its deadline
   (`body_timeout_s`, `admin_body_timeout_s` on admin paths) is kept here, and a declared
   Content-Length over the limit is `413` before any body is read;
-- malformed HTTP is `400 bad_request` in the contract's JSON, not uvicorn's text/plain.
+- malformed HTTP is `400 bad_request` in the contract's JSON, not uvicorn's text/plain;
+- with TLS, the handshake is ours (`TlsGate`), not the event loop's: a TCP connection is counted
+  by the same limits from the moment it is accepted, waits like any other connection, and must
+  finish its handshake within the header deadline. (uvicorn passes its SSL context to
+  `create_server`, where a protocol sees a connection only after its handshake: sockets that
+  never handshake were held for asyncio's 60 s outside every limit, and ~650 connects/s took
+  the process to its open-file limit.)
 """
 
 from __future__ import annotations
 
 import asyncio
 import random
+import ssl
 from collections import Counter
 from collections.abc import Callable
 
@@ -67,8 +74,10 @@ class ConnectionGuard:
                  header_timeout_s: float = 10.0, max_header_bytes: int = 16384,
                  body_timeout_s: float = 10.0, max_body_bytes: int = 1 << 20,
                  admin_body_timeout_s: float = 120.0, max_admin_body_bytes: int = 64 << 20,
-                 on_event: Callable[[str], None] | None = None):
+                 on_event: Callable[[str], None] | None = None,
+                 client_cert_required: bool = False):
         self.max_connections, self.max_per_client = max_connections, max_per_client
+        self.client_cert_required = client_cert_required
         self.header_timeout_s, self.max_header_bytes = header_timeout_s, max_header_bytes
         self.body_limits = {False: (body_timeout_s, max_body_bytes),
                             True: (admin_body_timeout_s, max_admin_body_bytes)}
@@ -138,7 +147,12 @@ class GuardedProtocol(HttpToolsProtocol):
         super().connection_made(transport)
         self.host = self.client[0] if self.client else ""
         self._header_bytes, self._in_headers, self._refused, self._tail = 0, True, False, b""
+        self._in_message = False
         self._header_timer = self._deferred = self._body_timer = None
+        # mutual TLS: the handshake lets a client without a certificate through (CERT_OPTIONAL),
+        # so that its request gets a 401 it can read, not a closed socket it would retry
+        self._no_client_cert = self.guard.client_cert_required and not \
+            transport.get_extra_info("peercert")
         if not self.guard.admit(self):
             self._refused = True
             self.guard.event("refused")
@@ -211,6 +225,7 @@ class GuardedProtocol(HttpToolsProtocol):
 
     def on_message_begin(self) -> None:
         super().on_message_begin()
+        self._in_message = True
         if not self._in_headers:            # pipelined: a new message right after the last
             self._in_headers, self._header_bytes, self._tail = True, 0, b""
 
@@ -219,6 +234,11 @@ class GuardedProtocol(HttpToolsProtocol):
         if size > self.guard.max_header_bytes:
             raise _HeadersTooLarge()
         self._in_headers = False
+        if self._no_client_cert:
+            self._refuse(Code.UNAUTHENTICATED, "this server requires a client certificate "
+                         "(mutual TLS) signed by its client CA; present one (ragdp_client: "
+                         "RAGDP_CLIENT_CERT and RAGDP_CLIENT_KEY)")
+            raise _Refused()
         if self._refused:
             self._refuse(Code.RESOURCE_EXHAUSTED, "the server's HTTP connections are all busy "
                          "with requests; retry shortly")
@@ -260,6 +280,7 @@ class GuardedProtocol(HttpToolsProtocol):
             self._start_deferred()         # a large body: the application reads the rest
 
     def on_message_complete(self) -> None:
+        self._in_message = False
         self.guard.busy(self)
         super().on_message_complete()
         if self._deferred is not None:
@@ -268,7 +289,11 @@ class GuardedProtocol(HttpToolsProtocol):
     def on_response_complete(self) -> None:
         super().on_response_complete()
         if not self.transport.is_closing():
-            self._in_headers, self._header_bytes, self._tail = True, 0, b""
+            # an early answer (a refusal before the body was read) leaves the rest of the body
+            # to come: its bytes are not the next request's headers (on_message_begin counts
+            # those), and the header deadline bounds how long it may take
+            if not self._in_message:
+                self._in_headers, self._header_bytes, self._tail = True, 0, b""
             self.guard.wait(self)
             self._arm_header_deadline()
 
@@ -289,6 +314,121 @@ def _reason(e: Exception) -> str:
     return text[:120]
 
 
-def protocol_class(guard: ConnectionGuard) -> type[asyncio.Protocol]:
-    """uvicorn's HTTP/1.1 protocol under `guard` (one class per server)."""
-    return type("GuardedHttpToolsProtocol", (GuardedProtocol,), {"guard": guard})
+TLS_RECORD_HANDSHAKE = 0x16       # the first byte of a TLS client's hello
+
+
+class TlsGate(asyncio.Protocol):
+    """A TLS server connection under the guard: admitted (or refused) when the TCP connection
+    is accepted, counted as waiting while it handshakes, cut when its hello and handshake take
+    longer than the header deadline. A client that speaks plain HTTP to the TLS port is
+    answered `400 bad_request` in plain HTTP ("use https://"), as nginx does, instead of a
+    silent close a client would retry. Once the handshake is done the guarded HTTP protocol
+    takes over on the TLS transport and admits itself as any connection does. `guard`, `inner`
+    (the guarded protocol class) and `context` are set per server by `protocol_class`."""
+
+    guard: ConnectionGuard
+    inner: type[GuardedProtocol]
+    context: ssl.SSLContext
+
+    def __init__(self, **kwargs):
+        self._kwargs = kwargs                  # uvicorn's, for the HTTP protocol
+        self.loop = kwargs.get("_loop") or asyncio.get_event_loop()
+        self.transport: asyncio.Transport | None = None
+        self.host = ""
+        self._timer: asyncio.TimerHandle | None = None
+        self._started = False                  # the first bytes came: the handshake runs
+        self._early: list[bytes] = []          # application data that came with the handshake
+        self._lost = False
+
+    def connection_made(self, transport: asyncio.Transport) -> None:
+        self.transport = transport
+        peer = transport.get_extra_info("peername")
+        self.host = peer[0] if peer else ""
+        if not self.guard.admit(self):
+            self.guard.event("refused")        # every open connection has a request in the
+            transport.abort()                  # server: nothing to answer before a handshake
+            return
+        self._deadline = self.loop.time() + jittered(self.guard.header_timeout_s)
+        self._timer = self.loop.call_at(self._deadline, self._too_slow)
+
+    def _too_slow(self) -> None:
+        if not self._started and not self.transport.is_closing():
+            self.guard.event("tls_timeout")
+            self.guard.forget(self)
+            self.transport.abort()
+
+    def data_received(self, data: bytes) -> None:
+        if self._started:                      # from the TLS transport, before `_handshake`
+            self._early.append(data)           # resumed: data right behind the handshake
+            return
+        self._started = True
+        if self._timer is not None:
+            self._timer.cancel()
+        if data[0] != TLS_RECORD_HANDSHAKE:
+            self.guard.event("plain_http_on_tls")
+            self.guard.forget(self)
+            self.transport.write(raw_error(Code.BAD_REQUEST, "this port serves HTTPS: the "
+                                           "request was sent in plain HTTP; use https://"))
+            self.transport.close()
+            return
+        self.transport.pause_reading()
+        self.loop.create_task(self._handshake(data))
+
+    async def _handshake(self, hello: bytes) -> None:
+        # start_tls connects its TLS protocol with call_soon: two turns from now it is
+        # connected, and the bytes read so far go in
+        self.loop.call_soon(self.loop.call_soon, self._replay, hello)
+        timeout = max(0.01, self._deadline - self.loop.time())
+        try:
+            tls = await self.loop.start_tls(
+                self.transport, self, self.context, server_side=True,
+                ssl_handshake_timeout=timeout, ssl_shutdown_timeout=self.guard.header_timeout_s)
+        except Exception:  # noqa: BLE001 - every failure closes this one connection
+            if self in self.guard.open:        # (an evicted one was counted as such)
+                self.guard.event("tls_timeout" if self.loop.time() >= self._deadline - 0.05
+                                 else "tls_failed")
+            self.guard.forget(self)
+            self.transport.abort()
+            return
+        self.guard.forget(self)
+        if self._lost:
+            return
+        protocol = self.inner(**self._kwargs)
+        tls.set_protocol(protocol)
+        protocol.connection_made(tls)
+        for data in self._early:
+            protocol.data_received(data)
+        self._early = []
+
+    def _replay(self, data: bytes) -> None:
+        """Hand the client's first bytes, read before the handshake started, to the TLS
+        protocol (both loops' are buffered protocols)."""
+        if self.transport.is_closing():
+            return
+        tls = self.transport.get_protocol()
+        view = memoryview(data)
+        while view:
+            buf = tls.get_buffer(len(view))
+            n = min(len(buf), len(view))
+            buf[:n] = view[:n]
+            tls.buffer_updated(n)
+            view = view[n:]
+
+    def eof_received(self) -> bool:
+        return False
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        self._lost = True
+        if self._timer is not None:
+            self._timer.cancel()
+        self.guard.forget(self)
+
+
+def protocol_class(guard: ConnectionGuard,
+                   tls: ssl.SSLContext | None = None) -> type[asyncio.Protocol]:
+    """uvicorn's HTTP/1.1 protocol under `guard` (one class per server); with a TLS context,
+    the gate that does the handshake under the guard first (`TlsGate`)."""
+    inner = type("GuardedHttpToolsProtocol", (GuardedProtocol,), {"guard": guard})
+    if tls is None:
+        return inner
+    return type("GuardedTlsGate", (TlsGate,), {"guard": guard, "inner": inner, "context": tls})

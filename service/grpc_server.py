@@ -4,6 +4,7 @@ grpc.health.v1 health service and server reflection, on grpc.aio in the server's
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import logging
 from collections.abc import AsyncIterator, Awaitable, Callable
 
@@ -23,7 +24,7 @@ from ragdp_wire.v1 import policy_pb2 as pb
 from ragdp_wire.v1 import policy_pb2_grpc as pb_grpc
 from ragdp_wire.wire import WireError, from_message, to_message
 
-from .errors import Code, ServiceError, bounded
+from .errors import Code, RateLimitedLog, ServiceError, bounded
 from .front import caller, key_matches, lower_keys, missing_key, new_request_id, request_id_from
 from .service import PolicyService
 
@@ -32,6 +33,9 @@ log = logging.getLogger("service.grpc")
 SERVICE_NAME = pb.DESCRIPTOR.services_by_name["PolicyService"].full_name
 OPEN_SERVICES = (health.SERVICE_NAME,)
 
+
+CORE_LIMIT_FACTOR = 2
+"""gRPC's own receive limit, in multiples of the server's message limit (FrontInterceptor)."""
 
 INHERITED = ("policy", *SAMPLING_FIELDS, "session")
 """What a StreamAct request leaves unset takes from the stream's first request."""
@@ -137,14 +141,51 @@ class PolicyServicer(pb_grpc.PolicyServiceServicer):
         return to_message(PolicyList(self.service.policies()))
 
 
-class ApiKeyInterceptor(grpc.aio.ServerInterceptor):
-    """Metadata `authorization: Bearer <key>` or `x-api-key: <key>` on every service but
-    health. A refused call ends like every other refusal (UNAUTHENTICATED with the trailing
-    metadata ragdp-code and x-request-id) and is counted in the metrics as HTTP's is
-    (`service.refused`)."""
+class _Refused:
+    """What a request's bytes deserialise to when they are refused before parsing (over the
+    size limit) or do not parse."""
 
-    def __init__(self, api_key: str, service: PolicyService):
-        self.api_key, self.service = api_key, service
+    def __init__(self, code: Code, detail: str, log: bool = False):
+        self.code, self.detail, self.log = code, detail, log
+
+
+def _safe(deserializer: Callable[[bytes], object] | None,
+          limit: int) -> Callable[[bytes], object] | None:
+    """`deserializer` that returns `_Refused` instead of raising (gRPC would log a traceback
+    per message and answer UNKNOWN), and for a message over `limit` bytes without parsing it."""
+    if deserializer is None:
+        return None
+
+    def parse(raw: bytes) -> object:
+        if len(raw) > limit:
+            return _Refused(Code.PAYLOAD_TOO_LARGE, f"message of {len(raw)} bytes, over the "
+                            f"{limit}-byte limit")
+        try:
+            return deserializer(raw)
+        except Exception as e:  # noqa: BLE001 - DecodeError, or whatever a parser raises
+            return _Refused(Code.INVALID_ARGUMENT, f"the request is not a valid protobuf "
+                            f"message for this method ({type(e).__name__})", log=True)
+    return parse
+
+
+class FrontInterceptor(grpc.aio.ServerInterceptor):
+    """In front of every method, ours and the health and reflection services':
+
+    - the API key (when the server has one: metadata `authorization: Bearer <key>` or
+      `x-api-key: <key>`), on every service but health, checked before the message is
+      deserialised: a refused call's bytes are never parsed;
+    - a message that does not parse is INVALID_ARGUMENT (`invalid_argument`) with one log line
+      per 10 s at most, not gRPC's UNKNOWN and a traceback per message; one over the message
+      limit is RESOURCE_EXHAUSTED (`payload_too_large`). gRPC's own receive limit is set to
+      twice ours (`CORE_LIMIT_FACTOR`) so that such a message reaches this check and gets the
+      trailing metadata; past that, gRPC refuses it itself, without them.
+
+    A refusal ends like every other (the status with trailing metadata ragdp-code and
+    x-request-id) and is counted in the metrics as HTTP's are (`service.refused`)."""
+
+    def __init__(self, service: PolicyService, api_key: str | None, limit: int):
+        self.api_key, self.service, self.limit = api_key, service, limit
+        self.malformed_log = RateLimitedLog(log, every_s=10.0)
 
     def _ok(self, metadata) -> bool:
         md = lower_keys(metadata)
@@ -153,34 +194,109 @@ class ApiKeyInterceptor(grpc.aio.ServerInterceptor):
     async def intercept_service(self, continuation: Callable[..., Awaitable],
                                 details: grpc.HandlerCallDetails):
         handler = await continuation(details)
-        if handler is None or details.method.lstrip("/").startswith(OPEN_SERVICES) \
-                or self._ok(details.invocation_metadata):
-            return handler
-        return _deny(handler, self.service)
+        if handler is None:
+            return None
+        if self.api_key is not None and not details.method.lstrip("/").startswith(
+                OPEN_SERVICES) and not self._ok(details.invocation_metadata):
+            return _replace(handler, _deny(self.service), None)
+        return _replace(handler, _checked(self, details.method),
+                        _safe(handler.request_deserializer, self.limit))
+
+    async def refuse(self, context, method: str, refused: _Refused) -> None:
+        self.service.refused("grpc", refused.code)
+        if refused.log:
+            self.malformed_log.warning("%s from %s: %s", method, context.peer(), refused.detail)
+        await abort(context, refused.code, f"{method}: {refused.detail}", _metadata_id(context))
 
 
-def _deny(handler: grpc.RpcMethodHandler, service: PolicyService) -> grpc.RpcMethodHandler:
+def _deny(service: PolicyService) -> Callable:
     async def refuse(context) -> None:
         service.refused("grpc", Code.UNAUTHENTICATED)
         await abort(context, Code.UNAUTHENTICATED, missing_key(metadata=True),
                     _metadata_id(context))
+    return lambda handler: _refusing(refuse, handler.response_streaming)
 
-    async def unary(_request, context):
-        await refuse(context)
+
+def _refusing(refuse: Callable, streaming: bool) -> Callable:
+    if not streaming:
+        async def unary(_request, context):
+            await refuse(context)
+        return unary
 
     async def stream(_request, context):
         await refuse(context)
         yield  # pragma: no cover - makes this an async generator
+    return stream
 
-    kw = dict(request_deserializer=handler.request_deserializer,
-              response_serializer=handler.response_serializer)
-    if handler.request_streaming and handler.response_streaming:
-        return grpc.stream_stream_rpc_method_handler(stream, **kw)
-    if handler.request_streaming:
-        return grpc.stream_unary_rpc_method_handler(unary, **kw)
-    if handler.response_streaming:
-        return grpc.unary_stream_rpc_method_handler(stream, **kw)
-    return grpc.unary_unary_rpc_method_handler(unary, **kw)
+
+def _checked(front: FrontInterceptor, method: str) -> Callable:
+    """The behaviour wrapped so that a `_Refused` request (or streamed message) is refused."""
+    def wrap(handler: grpc.RpcMethodHandler) -> Callable:
+        behavior = getattr(handler, _KINDS[_kind(handler)][0])
+
+        async def requests(iterator, context):
+            async for m in iterator:
+                if isinstance(m, _Refused):
+                    await front.refuse(context, method, m)
+                yield m
+
+        if handler.request_streaming:
+            if handler.response_streaming:
+                return _streaming(behavior, lambda it, context: requests(it, context))
+
+            async def stream_unary(iterator, context):
+                return await behavior(requests(iterator, context), context)
+            return stream_unary
+        if handler.response_streaming:
+            async def checked(request, context):
+                if isinstance(request, _Refused):
+                    await front.refuse(context, method, request)
+                return request
+            return _streaming(behavior, checked)
+
+        async def unary_unary(request, context):
+            if isinstance(request, _Refused):
+                await front.refuse(context, method, request)
+            return await behavior(request, context)
+        return unary_unary
+    return wrap
+
+
+def _streaming(behavior: Callable, first: Callable) -> Callable:
+    """A response-streaming behaviour (an async generator, or a coroutine that writes with
+    context.write) run on `first(request, context)` (awaited, or a wrapped request iterator)."""
+    wrap_iterator = not inspect.iscoroutinefunction(first)
+
+    async def prepare(request, context):
+        return first(request, context) if wrap_iterator else await first(request, context)
+
+    if inspect.isasyncgenfunction(behavior):
+        async def generator(request, context):
+            async for r in behavior(await prepare(request, context), context):
+                yield r
+        return generator
+
+    async def writer(request, context):
+        return await behavior(await prepare(request, context), context)
+    return writer
+
+
+_KINDS = {(False, False): ("unary_unary", grpc.unary_unary_rpc_method_handler),
+          (False, True): ("unary_stream", grpc.unary_stream_rpc_method_handler),
+          (True, False): ("stream_unary", grpc.stream_unary_rpc_method_handler),
+          (True, True): ("stream_stream", grpc.stream_stream_rpc_method_handler)}
+
+
+def _kind(handler: grpc.RpcMethodHandler) -> tuple[bool, bool]:
+    return bool(handler.request_streaming), bool(handler.response_streaming)
+
+
+def _replace(handler: grpc.RpcMethodHandler, behavior: Callable,
+             deserializer: Callable | None) -> grpc.RpcMethodHandler:
+    """`handler` with `behavior(handler)` as its behaviour and the given request deserialiser."""
+    make = _KINDS[_kind(handler)][1]
+    return make(behavior(handler), request_deserializer=deserializer,
+                response_serializer=handler.response_serializer)
 
 
 def server_credentials(s) -> grpc.ServerCredentials | None:
@@ -198,10 +314,11 @@ async def start_grpc(service: PolicyService, host: str, port: int) -> tuple[grpc
     """Start the gRPC server; returns it and the bound port. Health says NOT_SERVING until the
     service is ready."""
     s = service.settings
-    interceptors = [ApiKeyInterceptor(s.api_key, service)] if s.api_key else []
     limit = s.max_body_bytes
+    interceptors = [FrontInterceptor(service, s.api_key, limit)]
     server = grpc.aio.server(interceptors=interceptors, options=[
-        ("grpc.max_receive_message_length", limit), ("grpc.so_reuseport", 0)])
+        ("grpc.max_receive_message_length", CORE_LIMIT_FACTOR * limit),
+        ("grpc.so_reuseport", 0)])
     pb_grpc.add_PolicyServiceServicer_to_server(PolicyServicer(service), server)
     health_servicer = health.aio.HealthServicer()
     health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)

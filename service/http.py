@@ -159,6 +159,45 @@ class GuardMiddleware:
         await r(scope, receive, send)
 
 
+BUDGET_SLACK = 256
+"""Commas of an /act body that are not between the observation's or the frames' values: the
+other fields, a data URL's, a session id's."""
+
+
+def body_budget(service: PolicyService) -> int | None:
+    """Twice the most commas a valid /act body to any served policy holds (one between every
+    two numbers of its observation, in either form, and for an image policy of its camera
+    frames sent as nested lists), and `BUDGET_SLACK`; None while nothing is loaded. Every JSON
+    value but the first of a list or object follows a comma, and lists nested without commas
+    stop at the parser's depth limit, so this bounds what a body costs to parse; the factor
+    leaves a request that is wrong in a small way (a camera too many) to the checks that name
+    what is wrong."""
+    most = None
+    for e in service.registry.entries():
+        p = e.policy
+        T = p.horizons.n_obs_steps
+        n = T * (p.observation.dim + len(p.observation.keys) + 1)
+        for spec in p.images.values():
+            C, H, W = spec.shape
+            n += T * (C * H * W + C * H + C + 1)
+        most = n if most is None else max(most, n)
+    return None if most is None else 2 * most + BUDGET_SLACK
+
+
+def check_budget(body: bytes, budget: int | None) -> None:
+    """Refuse, before it is parsed, a body with more values than any served policy takes:
+    counting costs ~0.1 ms per MB, parsing a body of a million values ~30 ms of the event
+    loop (validating it without the fail-fast schema, 2-3 s)."""
+    if budget is None:
+        return
+    n = body.count(b",")
+    if n > budget:
+        raise ServiceError(Code.INVALID_ARGUMENT, (
+            f"body: {n + 1} or more values, far more than a request to any served policy holds "
+            f"(the observation's T_o x obs_dim numbers, each camera's T_o frames of C x H x W: "
+            f"see /v1/policies; at most {budget} are read)"))
+
+
 def decode_act(body: bytes) -> c.ActRequest:
     """An /act body as the contract request; ServiceError when it is not one."""
     try:
@@ -200,6 +239,7 @@ async def act_response(service: PolicyService, headers: Mapping[str, str], body:
     try:
         try:
             timeout_ms = header_timeout(headers.get("x-request-timeout-ms"))
+            check_budget(body, body_budget(service))
             req = decode_act(body)
         except ServiceError as e:
             service.refused("http", e.code)

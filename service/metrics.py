@@ -54,7 +54,8 @@ class Metrics(BatcherHooks):
         self.connection_events = Counter(
             "ragdp_http_connection_events", "HTTP connections closed or refused by the "
             "connection guard (evicted, refused, header_timeout, headers_too_large, "
-            "bad_request, resource_exhausted).", ["event"], registry=r)
+            "bad_request, resource_exhausted, unauthenticated (mutual TLS without a client "
+            "certificate), tls_timeout, tls_failed, plain_http_on_tls).", ["event"], registry=r)
         self.connections = Gauge("ragdp_http_connections", "Open HTTP connections.",
                                  registry=r)
 

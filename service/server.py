@@ -13,6 +13,7 @@ import resource
 import socket
 import ssl
 import threading
+import time
 
 import grpc
 import uvicorn
@@ -71,14 +72,21 @@ def connection_limit(wanted: int) -> int:
     return wanted
 
 
-def tls_options(s: Settings) -> dict:
-    """uvicorn's TLS settings from ours (none without a certificate)."""
+def tls_context(s: Settings) -> ssl.SSLContext | None:
+    """The HTTP server's TLS context (None without a certificate). With a client CA, a client
+    certificate is verified when one is presented and a request without one is refused by the
+    connection guard with 401 (CERT_OPTIONAL: a handshake that failed for want of a
+    certificate would only close the socket, which a client cannot tell from a restart). The
+    handshake runs in the guard's protocol (service.connections.TlsGate), not in uvicorn's, so
+    that its sockets are counted and its deadline kept."""
     if not s.tls:
-        return {}
-    opts = {"ssl_certfile": str(s.tls_cert_file), "ssl_keyfile": str(s.tls_key_file)}
+        return None
+    ctx = ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER)
+    ctx.load_cert_chain(str(s.tls_cert_file), str(s.tls_key_file))
     if s.tls_client_ca_file is not None:
-        opts.update(ssl_ca_certs=str(s.tls_client_ca_file), ssl_cert_reqs=ssl.CERT_REQUIRED)
-    return opts
+        ctx.verify_mode = ssl.CERT_OPTIONAL
+        ctx.load_verify_locations(str(s.tls_client_ca_file))
+    return ctx
 
 
 class Server:
@@ -106,17 +114,17 @@ class Server:
             connection_limit(s.max_connections), s.max_connections_per_client,
             s.header_timeout_s, s.max_header_bytes, s.body_timeout_s, s.max_body_bytes,
             s.admin_body_timeout_s, s.max_admin_body_bytes,
-            on_event=lambda e: metrics.connection_events.labels(e).inc())
+            on_event=lambda e: metrics.connection_events.labels(e).inc(),
+            client_cert_required=s.tls_client_ca_file is not None)
         metrics.connections.set_function(lambda: len(self.guard.open))
         config = uvicorn.Config(
             create_app(self.service), log_level=s.log_level.lower(), access_log=False,
-            lifespan="off", http=protocol_class(self.guard), ws="none",
+            lifespan="off", http=protocol_class(self.guard, tls_context(s)), ws="none",
             timeout_keep_alive=max(1, round(s.keep_alive_s)),
             limit_concurrency=None,             # the guard's limits (service/connections.py)
             # every request is answered before the ports close (service.close), so this only
             # bounds how long a stuck connection can hold the exit
-            timeout_graceful_shutdown=max(1, int(s.shutdown_grace_s)),
-            **tls_options(s))
+            timeout_graceful_shutdown=max(1, int(s.shutdown_grace_s)))
         self._uvicorn = _Uvicorn(config)
         self._tasks.append(asyncio.create_task(self._uvicorn.serve(sockets=[sock])))
         while not self._uvicorn.started:
@@ -136,13 +144,17 @@ class Server:
     async def stop(self) -> None:
         """Graceful: readiness drops, every queued request is answered (computed within the
         grace period, else UNAVAILABLE), then the ports close."""
-        grace = self.settings.shutdown_grace_s
+        end = time.monotonic() + self.settings.shutdown_grace_s     # one grace for it all
+
+        def left() -> float:
+            return max(0.0, end - time.monotonic())
         if len(self._tasks) > 1 and not self._tasks[1].done():
             self._tasks[1].cancel()
-        await self.service.close()
+        await self.service.close(left())
         if self._grpc is not None:
-            await self._grpc.stop(grace)
+            await self._grpc.stop(left())
         if self._uvicorn is not None:
+            self._uvicorn.config.timeout_graceful_shutdown = max(0.1, left())
             self._uvicorn.should_exit = True
             with contextlib.suppress(asyncio.CancelledError):
                 await self._tasks[0]
@@ -212,6 +224,7 @@ class BackgroundServer:
             asyncio.run_coroutine_threadsafe(self.server.stop(), self._loop).result(60)
             self._loop.call_soon_threadsafe(self._loop.stop)
             self._thread.join(10)
+            self.service.join_engines(120)
 
     def __enter__(self) -> BackgroundServer:
         return self.start()

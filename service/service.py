@@ -144,14 +144,23 @@ class PolicyService:
         self.admin.remember(entries)
         self.metrics.policies.set(len(self.registry))
 
-    async def close(self) -> None:
+    async def close(self, grace_s: float | None = None) -> None:
         """Readiness drops, then every queued request is answered (run, or UNAVAILABLE once
-        the grace period is over) before this returns."""
+        `grace_s`, by default the settings' grace, is over) before this returns. An engine
+        being built is told to stop and not waited for: the process exits without it
+        (service.__main__), so a stop during the build keeps to the grace."""
+        grace = self.settings.shutdown_grace_s if grace_s is None else grace_s
         if self.state != "failed":
             await self._set_state("stopping")
-        await asyncio.to_thread(self.batcher.close, self.settings.shutdown_grace_s)
-        if self._builder is not None and self._builder.alive:
-            await asyncio.to_thread(self._builder.stop, self.settings.shutdown_grace_s)
+        if self._builder is not None:
+            self._builder.stop(0)
+        await asyncio.to_thread(self.batcher.close, grace)
+
+    def join_engines(self, timeout: float | None = None) -> bool:
+        """Wait up to `timeout` for an engine build that was told to stop (a process that
+        lives on after its server, as tests do, must not end while native engine code runs);
+        whether none is running."""
+        return self._builder is None or self._builder.stop(timeout)
 
     @property
     def building(self) -> bool:
