@@ -22,7 +22,7 @@ import httpx
 import numpy as np
 import pytest
 from test_client import ServerProcess
-from test_service_support import free_port, stub
+from test_service_support import free_port, stub, until
 
 from bench.clients import serving
 from ragdp_client import GrpcTransport, HttpTransport, RetryPolicy
@@ -276,7 +276,8 @@ def test_a_killed_replica_costs_only_retryable_errors_and_is_replaced(ray_dep):
         (robot, (GrpcTransport(ray_dep.grpc_target, retry=retry),)))]
     for t in threads:
         t.start()
-    time.sleep(2)
+    until(lambda: raw[(200, "ok")] > 0 and raw[("grpc", "ok")] > 0 and retried,
+          what="every client to be served before a replica is killed")
     os.kill(before[0], signal.SIGKILL)
     for t in threads:
         t.join(120)

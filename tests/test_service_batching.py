@@ -14,7 +14,7 @@ import httpx
 import numpy as np
 import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
-from test_service_support import flat, running, stub, windows
+from test_service_support import flat, running, running_jobs, stub, until, windows
 
 from ragdp_wire.v1 import policy_pb2 as pb
 from ragdp_wire.wire import array_to_tensor, tensor_to_array
@@ -70,7 +70,7 @@ def test_batching_across_transports_keeps_results(tiny_bundle, wins):
         slow = threading.Thread(target=httpx.post, args=(f"{srv.http_url}/act",), kwargs={
             "json": {**SLOW, "observation": flat(wins[0]).tolist()}, "timeout": 60})
         slow.start()
-        time.sleep(0.2)
+        until(lambda: running_jobs(srv) == 1, what="the slow request to run")
         burst()
         slow.join()
         before = httpx.get(f"{srv.http_url}/metrics").text
@@ -159,7 +159,8 @@ def test_deadline_while_queued_is_not_computed(tiny_bundle, wins):
         with ThreadPoolExecutor(3) as ex:
             slow = [ex.submit(httpx.post, f"{srv.http_url}/act",
                               json={**SLOW, "observation": obs}, timeout=60) for _ in range(2)]
-            time.sleep(0.05)
+            until(lambda: running_jobs(srv) == 1 and srv.service.batcher.depth == 1,
+                  what="one slow request running, the other queued")
             late = httpx.post(f"{srv.http_url}/act", timeout=60,
                               json={**SLOW, "observation": obs, "timeout_ms": 30})
             header = httpx.post(f"{srv.http_url}/act", timeout=60,
@@ -174,12 +175,18 @@ def test_deadline_while_queued_is_not_computed(tiny_bundle, wins):
         assert late.status_code == 504 and "deadline" in late.json()["detail"]
         assert header.status_code == 504
         assert e.value.code() == grpc.StatusCode.DEADLINE_EXCEEDED
-        time.sleep(0.5)
-        text = httpx.get(f"{srv.http_url}/metrics").text
+
+        def dropped(text: str) -> float:
+            return metric(text, "ragdp_dropped_total", policy=EDM, reason="deadline") + \
+                metric(text, "ragdp_dropped_total", policy=EDM, reason="cancelled")
+        def all_dropped() -> str | None:
+            text = srv.service.metrics.render().decode()
+            return text if dropped(text) >= 3 else None
+        # the gRPC call's cancellation reaches the server after its client gave up
+        text = until(all_dropped, what="the three late requests to be dropped")
     # only the two slow requests ran; the three late ones were dropped from the queue
     assert metric(text, "ragdp_batch_size_sum", policy=EDM) == 2
-    assert metric(text, "ragdp_dropped_total", policy=EDM, reason="deadline") + \
-        metric(text, "ragdp_dropped_total", policy=EDM, reason="cancelled") == 3
+    assert dropped(text) == 3
 
 
 def test_not_ready_until_loaded_and_warmed(tiny_bundle, wins):

@@ -15,7 +15,7 @@ import time
 
 import httpx
 import pytest
-from test_service_support import flat, running, windows
+from test_service_support import flat, running, running_jobs, until, windows
 
 EDM = "square_ph-edm"
 SLOW = {"policy": EDM, "sampler": "euler", "num_steps": 999}
@@ -56,6 +56,21 @@ def closed(s: socket.socket, wait: float = 0.0) -> bool:
         return False
     except OSError:
         return True
+
+
+def still_open(socks: list[socket.socket]) -> int:
+    """How many of `socks` the server has not closed yet, without waiting on any."""
+    n = 0
+    for s in socks:
+        s.setblocking(False)
+        try:
+            while s.recv(65536):
+                pass
+        except BlockingIOError:
+            n += 1
+        except OSError:
+            pass
+    return n
 
 
 def answer(s: socket.socket, timeout: float = 10) -> tuple[int, dict, dict]:
@@ -123,12 +138,16 @@ def test_slow_headers_from_many_sockets_do_not_lock_a_good_client_out(server, ob
                                                                  b"X-Slow: a"))
             if i % 40 == 0:
                 time.sleep(0.05)
-        time.sleep(1.0)
+        # the server makes room: at most 40 per address stay open once it has seen them all
+        until(lambda: still_open(socks) <= 3 * 40,
+              what="the server to cut the attackers down to the per-client limit")
         open_now = len(server.server.guard.open)
+        served = len(good.statuses)
         for s in socks:                      # keep trickling header bytes
             with contextlib.suppress(OSError):
                 s.sendall(b"a")
-        time.sleep(1.0)
+        until(lambda: len(good.statuses) >= served + 5,
+              what="the good client to be served 5 more times during the trickle")
     good.check()
     alive = [s for s in socks if not closed(s)]
     assert open_now <= 200 and len(alive) <= 3 * 40, (open_now, len(alive))
@@ -179,7 +198,10 @@ def test_a_thousand_idle_connections(tiny_bundle, obs):
         port = port_of(srv)
         with GoodClient(srv.http_url, obs) as good:
             socks = [attacker(port, f"127.0.1.{1 + i % 8}") for i in range(1000)]
-            time.sleep(1.5)
+            until(lambda: still_open(socks) <= 256,
+                  what="the server to cut the idle connections down to its limit")
+            until(lambda: len(good.statuses) >= 5,
+                  what="the good client to be served 5 times beside them")
             guard = srv.server.guard
             assert len(guard.open) <= 256 and max(guard.per_client.values()) <= 64
         good.check()
@@ -195,7 +217,8 @@ def test_when_every_connection_is_busy_a_new_one_gets_503_json(tiny_bundle, obs)
         head = (f"POST /act HTTP/1.1\r\nHost: x\r\ncontent-type: application/json\r\n"
                 f"content-length: {len(body)}\r\n\r\n").encode()
         busy = [attacker(port, "127.0.0.1", head + body) for _ in range(2)]
-        time.sleep(0.5)
+        until(lambda: running_jobs(srv) == 1 and srv.service.batcher.depth == 1,
+              what="both connections' requests to be in (one running, one queued)")
         s = attacker(port, "127.0.0.1", b"GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n")
         status, headers, out = answer(s)
         assert status == 503 and out["code"] == "resource_exhausted"

@@ -20,7 +20,7 @@ import httpx
 import numpy as np
 import pytest
 import torch
-from test_service_support import flat, free_port, running, windows
+from test_service_support import flat, free_port, running, running_jobs, until, windows
 
 from ragdp_client import GrpcTransport, RequestRejected, RetryPolicy
 from ragdp_wire import contract as c
@@ -37,7 +37,8 @@ SLOW = {"policy": EDM, "sampler": "euler", "num_steps": 800}
 
 def metric(text: str, name: str, **labels) -> float:
     sel = ",".join(f'{k}="{v}"' for k, v in sorted(labels.items()))
-    m = re.search(rf"^{re.escape(name)}{{{re.escape(sel)}}} (\S+)$", text, re.MULTILINE)
+    m = re.search(rf"^{re.escape(name)}{{{re.escape(sel)}}} (\S+)$", text, re.MULTILINE) \
+        if labels else re.search(rf"^{re.escape(name)} (\S+)$", text, re.MULTILINE)
     return float(m.group(1)) if m else 0.0
 
 
@@ -332,17 +333,19 @@ def test_requests_of_clients_that_went_away_are_not_computed(tiny_bundle, window
                                 kwargs={"json": {**SLOW, "num_steps": 999, "observation": obs},
                                         "timeout": 120})
         busy.start()
-        time.sleep(0.3)
+        until(lambda: running_jobs(srv) == 1, what="the busy request to run")
         body = httpx.Request("POST", "/act", json={**SLOW, "observation": obs}).content
         head = (f"POST /act HTTP/1.1\r\nHost: x\r\ncontent-type: application/json\r\n"
                 f"content-length: {len(body)}\r\n\r\n").encode()
         socks = [_raw(port, head + body) for _ in range(20)]
-        time.sleep(0.3)
+        until(lambda: srv.service.batcher.depth == 20, what="the 20 requests to be queued")
         for s in socks:
             s.close()
         busy.join(120)
-        time.sleep(0.5)
-        text = httpx.get(f"{srv.http_url}/metrics").text
+        b = srv.service.batcher
+        until(lambda: b.depth == 0 and running_jobs(srv) == 0,
+              what="every queued request to be dropped or computed")
+        text = srv.service.metrics.render().decode()
     computed = metric(text, "ragdp_batch_size_count", policy=EDM)
     dropped = metric(text, "ragdp_dropped_total", policy=EDM, reason="cancelled")
     assert dropped >= 15 and computed <= 6, (dropped, computed)
@@ -386,7 +389,11 @@ def test_sigterm_with_work_queued_answers_everything_and_exits_zero(tiny_bundle,
                 tasks = [asyncio.create_task(client.post("/act", json={
                     **SLOW, "num_steps": 999, "observation": window.tolist()}))
                     for _ in range(12)]
-                await asyncio.sleep(1.0)
+                # SIGTERM once all 12 are in: one running, 11 queued (max batch 1)
+                deadline = time.monotonic() + 60
+                while metric((await client.get("/metrics")).text, "ragdp_queue_depth") < 11:
+                    assert time.monotonic() < deadline, "the 12 requests were not all queued"
+                    await asyncio.sleep(0.02)
                 proc.send_signal(signal.SIGTERM)
                 return await asyncio.gather(*tasks, return_exceptions=True)
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import socket
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -43,6 +44,28 @@ def windows(demos: Path, n: int, T: int = 2) -> list[dict[str, np.ndarray]]:
 
 def flat(window: dict[str, np.ndarray]) -> np.ndarray:
     return np.concatenate([window[k] for k in KEYS], axis=1)
+
+
+def until(condition, timeout: float = 60.0, what: str = "the condition"):
+    """Wait for an event: poll `condition()` until it is true (returns its value), an
+    AssertionError naming `what` once `timeout` seconds pass. Tests order events by this,
+    never by sleeping a fixed time."""
+    deadline = time.monotonic() + timeout
+    while True:
+        value = condition()
+        if value:
+            return value
+        if time.monotonic() > deadline:
+            raise AssertionError(f"waited {timeout:g} s for {what}")
+        time.sleep(0.01)
+
+
+def running_jobs(srv: BackgroundServer) -> int:
+    """Requests an in-process server's batcher is computing now (submitted, not yet answered,
+    not waiting in its queue)."""
+    b = srv.service.batcher
+    with b._cond:
+        return sum(b._inflight.values()) - b.depth
 
 
 def free_port() -> int:

@@ -4,12 +4,10 @@ batch, and sessions that stay with their client."""
 
 from __future__ import annotations
 
-import time
-
 import httpx
 import numpy as np
 import pytest
-from test_service_support import flat, running, windows
+from test_service_support import flat, running, until, windows
 
 from ragdp.bundle import load_bundle
 from ragdp.noise import VENoiseModel, VPConfig, VPNoiseModel
@@ -211,8 +209,8 @@ def test_session_store_is_bounded_and_expires():
     store.put(b, p)
     store.put(cc, p)
     assert store.get(a) is None and store.get(b) is p and len(store) == 2
-    time.sleep(0.25)
-    assert store.get(b) is None
+    # get() does not refresh a session: polling it sees b expire
+    until(lambda: store.get(b) is None, timeout=10, what="the session to expire")
     assert SessionStore.key("a", "pol", "key-1") != SessionStore.key("a", "pol", "key-2")
     assert SessionStore.key("a", "p1") != SessionStore.key("a", "p2")
 
