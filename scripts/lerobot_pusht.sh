@@ -24,14 +24,15 @@
 #            (other jobs, tests) slows a server and its client more than one process
 #            (bench/results/lerobot-pusht-timing.json)
 #
-# Settings: RUN (runs/lerobot-pusht), STEPS (12000), DEV_EPISODES (20), EPISODES (50),
+# Settings: RUN (runs/lerobot-pusht), DATA (data), STEPS (12000), DEV_EPISODES (20), EPISODES (50),
 # HTTP_PORT / GRPC_PORT (19600 / 19651). One torch thread everywhere.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-export MUJOCO_GL=disable PYTHONPATH=.
+export MUJOCO_GL=disable PYTHONPATH=.${PYTHONPATH:+:$PYTHONPATH}
 PY=.venv/bin/python
 LR=.venv-lerobot/bin/python
 RUN=${RUN:-runs/lerobot-pusht}
+DATA=${DATA:-data}
 STEPS=${STEPS:-12000}
 DEV_EPISODES=${DEV_EPISODES:-20}
 EPISODES=${EPISODES:-50}
@@ -41,17 +42,27 @@ CKPT=$RUN/pretrained_model
 BUNDLE=$RUN/bundle
 RESULTS=$RUN/compare
 
-venv() { [ -x "$LR" ] || bash scripts/lerobot_venv.sh; }
-
-data() {
-    [ -f data/pusht.hdf5 ] || $PY -m envs.generate --task pusht --out data/pusht.hdf5 \
-        --workers 2 --seed 0
-    [ -d data/pusht-lerobot ] || $PY -m envs.to_lerobot --task pusht --data data/pusht.hdf5 \
-        --out data/pusht-lerobot
+# Each stage checks the project's .venv for the extras it needs before it starts work, and
+# stops at once (exit 2) with the install command when one is missing (the demo's .venv lacks
+# `lerobot`: bash scripts/setup.sh lerobot).
+needs() {
+    [ -x "$PY" ] || { echo "no $PY: run bash scripts/setup.sh serve,client,lerobot first" >&2
+                      exit 2; }
+    $PY -m ragdp.extras "$@" || exit 2
 }
 
-train() {
-    $LR scripts/lerobot_pusht.py train --data data/pusht-lerobot --out "$RUN" --steps "$STEPS"
+venv() { [ -x "$LR" ] || bash scripts/lerobot_venv.sh; }
+
+data() {   # ~11 min for the 200 demonstrations on 2 cores (docs/byo-policy.md)
+    needs sim lerobot
+    [ -f "$DATA/pusht.hdf5" ] || $PY -m envs.generate --task pusht --out "$DATA/pusht.hdf5" \
+        --workers 2 --seed 0
+    [ -d "$DATA/pusht-lerobot" ] || $PY -m envs.to_lerobot --task pusht --data "$DATA/pusht.hdf5" \
+        --out "$DATA/pusht-lerobot"
+}
+
+train() {   # ~100 min for 12 000 steps on 2 cores (0.5 s/step; docs/byo-policy.md)
+    $LR scripts/lerobot_pusht.py train --data "$DATA/pusht-lerobot" --out "$RUN" --steps "$STEPS"
 }
 
 dev() {
@@ -62,14 +73,16 @@ dev() {
 }
 
 convert() {
+    needs lerobot
     rm -rf "$BUNDLE"
-    $PY -m ragdp.convert lerobot --checkpoint "$CKPT" --out "$BUNDLE" --data data/pusht-lerobot \
+    $PY -m ragdp.convert lerobot --checkpoint "$CKPT" --out "$BUNDLE" --data "$DATA/pusht-lerobot" \
         --filter train
 }
 
 compare() {   # [RESULTS_DIR EPISODES BLOCK TABLE SUMMARIES]
     local results=${1:-$RESULTS} episodes=${2:-$EPISODES} block=${3:-25}
     local table=${4:-bench/results/lerobot-pusht.json} summaries=${5:-bench/results/lerobot-pusht}
+    needs serve sim robot
     mkdir -p "$results" logs
     $PY -m service --bundle "$BUNDLE" --http-port "$HTTP_PORT" --grpc-port "$GRPC_PORT" \
         > logs/lerobot-pusht-server.log 2>&1 &

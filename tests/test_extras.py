@@ -93,3 +93,14 @@ def test_a_deferred_import_of_a_missing_extra_is_exit_2(monkeypatch, capsys):
         import ragdp.no_such_module  # noqa: F401   a bug of ours, not an extra
     with pytest.raises(ModuleNotFoundError):
         ours([])
+
+
+def test_the_walkthrough_stops_within_seconds_without_the_lerobot_extra(tmp_path):
+    """docs/byo-policy.md's `bash scripts/lerobot_pusht.sh data` in the demo's .venv (no
+    pyarrow) stops before generating anything, with the install command."""
+    env = {**_without(tmp_path, "pyarrow"), "DATA": str(tmp_path / "data")}
+    r = subprocess.run(["bash", "scripts/lerobot_pusht.sh", "data"], cwd=ROOT, env=env,
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == EXIT_CONFIG, r.stderr
+    assert "bash scripts/setup.sh lerobot" in r.stderr and "Traceback" not in r.stderr
+    assert not (tmp_path / "data").exists()
