@@ -105,7 +105,7 @@ def describe(bundle: str, policy: str | None, task: str | None = None) -> dict:
     info = {"policy": policy, "n_obs_steps": h["n_obs_steps"],
             "n_action_steps": h["n_action_steps"], "task": m["task"],
             "fingerprint": fingerprint(m, specs[policy]), "observation_index": None,
-            "cameras": {}, "camera_sizes": ()}
+            "cameras": {}, "camera_sizes": (), "defaults": specs[policy].get("defaults")}
     if task is not None:
         spec = get_task(task)
         obs = m["observation"]
@@ -141,10 +141,12 @@ def evaluate(task: str, bundle: str, info: dict, factory, seeds: list[int], conf
     from .video import request_tag, video_config, videos_of
     from .worker import EpisodeEnv
     env = EpisodeEnv(cameras=tuple(info.get("camera_sizes", ())))
-    if video is not None:
+    if video is not None:       # the file names say the request (unset: the policy's default)
+        shown = config if config.get("sampler") or not info.get("defaults") else {
+            **info["defaults"], **{k: v for k, v in config.items() if v is not None}}
         try:
             env = EpisodeEnv(env.cameras, video_config(
-                task, video, seeds, video_episodes, request_tag(info["policy"], config),
+                task, video, seeds, video_episodes, request_tag(info["policy"], shown),
                 video_size, get_task(task).control_freq))
         except ValueError as e:
             raise ConfigError(str(e)) from None

@@ -150,3 +150,33 @@ def test_a_robosuite_image_policy_rolls_out_on_square_with_videos(server, tmp_pa
         assert Path(video).name == f"square_ph-seed100000-failure-{SQUARE}-ddim-n10-r0-" \
                                    f"base-ddim.mp4"
         assert read_video(video) == (13, 64, 64)
+
+
+def test_the_evaluator_and_the_sweep_record_videos_of_an_image_policy(server, bundles, tmp_path):
+    """envs.evaluate feeds the bundle the task's frames in process; client.sweep passes --video
+    to each configuration's rollout (its request in the file names)."""
+    r = subprocess.run([sys.executable, "-m", "envs.evaluate", "--bundle", str(bundles["pusht"]),
+                        "--task", "pusht", "--episodes", "2", "--workers", "1", "--max-steps",
+                        "16", "--backend", "eager", "--video", str(tmp_path / "eval"),
+                        "--video-episodes", "1", "--video-size", "64", "--no-progress",
+                        "--out", str(tmp_path / "eval.json")], cwd=ROOT, capture_output=True,
+                       text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    summary = json.loads((tmp_path / "eval.json").read_text())
+    assert summary["episodes"] == 2 and summary["errors"] == 0
+    (video,) = summary["videos"]
+    assert Path(video).name.startswith("pusht-seed100000-failure-diffusion-ragdp-warm-n2-")
+    assert read_video(video) == (17, 64, 64)
+    grid = tmp_path / "grid.json"
+    grid.write_text(json.dumps([{"name": "ddim-2", "policy": PUSHT, "sampler": "ddim",
+                                 "num_steps": 2}]))
+    r = subprocess.run([sys.executable, "-m", "client.sweep", "--task", "pusht", "--grid",
+                        str(grid), "--server", server.http_url, "--episodes", "2", "--num-envs",
+                        "1", "--max-steps", "8", "--video", str(tmp_path / "sweep"),
+                        "--video-episodes", "2", "--video-size", "64", "--no-progress",
+                        "--out", str(tmp_path / "sweep-out")], cwd=ROOT, capture_output=True,
+                       text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    names = sorted(p.name for p in (tmp_path / "sweep").iterdir())
+    assert names == [f"pusht-seed{s}-failure-{PUSHT}-ddim-n2-r0-base-ddim.mp4"
+                     for s in (100000, 100001)]
