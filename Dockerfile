@@ -1,4 +1,4 @@
-# The ragdp policy server: HTTP on 8000, gRPC on 50051, serving the shipped bundle.
+# The ragdp policy server: HTTP on 8000, gRPC on 50051, serving the shipped bundles.
 #
 #   docker build --target server -t ragdp-server .
 #   docker run --rm -p 127.0.0.1:8000:8000 -p 127.0.0.1:50051:50051 ragdp-server
@@ -28,10 +28,14 @@ RUN chmod 755 / \
  && apt-get install -y --no-install-recommends python3 python3-venv libgomp1 curl \
       ca-certificates \
  && rm -rf /var/lib/apt/lists/* /usr/share/doc/* /usr/share/man/* \
- && useradd --system --uid 10001 --home-dir /app --shell /usr/sbin/nologin ragdp
+ && useradd --no-create-home --uid 10001 --home-dir /app --shell /usr/sbin/nologin ragdp
+# (a regular user, not --system: uid 10001 is outside the system range, which useradd warned
+# about; update-ca-certificates' "rehash: warning: skipping ca-certificates.crt" is about the
+# bundle file itself, harmless: its output is shown only if it fails)
 COPY docker/ca-certificates/ /tmp/ca/
 RUN (cp /tmp/ca/*.crt /usr/local/share/ca-certificates/ 2>/dev/null || true) \
- && update-ca-certificates && rm -rf /tmp/ca \
+ && (update-ca-certificates >/tmp/ca.log 2>&1 || { cat /tmp/ca.log; exit 1; }) \
+ && rm -rf /tmp/ca /tmp/ca.log \
  && python3 -m venv /opt/venv
 ENV PATH=/opt/venv/bin:$PATH
 # torch first, on its own layer: it is the big one and changes least (a local wheel in
@@ -40,7 +44,8 @@ COPY docker/wheels/ /tmp/wheels/
 RUN if ls /tmp/wheels/torch-*.whl >/dev/null 2>&1; then idx=""; \
     else idx="--extra-index-url $TORCH_INDEX_URL"; fi \
  && pip install --find-links /tmp/wheels $idx "torch==2.13.0" \
- && python -c "import torch; assert not torch.version.cuda, 'got a CUDA build of torch'" \
+ && python -W "ignore:Failed to initialize NumPy" \
+      -c "import torch; assert not torch.version.cuda, 'got a CUDA build of torch'" \
  && sp=/opt/venv/lib/python3.11/site-packages/torch \
  && rm -rf $sp/include $sp/share $sp/test $sp/lib/libtorchbind_test.so \
       $sp/lib/libaoti_custom_ops.so \
@@ -67,8 +72,8 @@ RUN cp pyproject.toml README.md /src/ \
  && (pip uninstall -y pip setuptools >/dev/null 2>&1 || true) \
  && rm -rf /src /tmp/wheels docker pyproject.toml README.md \
  && find /opt/venv -name __pycache__ -prune -exec rm -rf {} +
-# the shipped bundle(s); the server refuses to start with a clear message if models/square_ph
-# is missing and no other bundle is named (RAGDP_BUNDLES)
+# the shipped bundles, all served (RAGDP_BUNDLES below, as `python -m service` with no flag
+# does in a checkout); the server refuses to start with a clear message if one is missing
 COPY --chown=ragdp:ragdp models/ /app/models/
 # the engines' exports and measured table (docker-compose keeps them on a volume); a home the
 # server's user can write (ONNX Runtime keeps a telemetry device id there, OpenVINO its consent
@@ -77,7 +82,8 @@ RUN mkdir -p /app/cache /home/ragdp && chown ragdp:ragdp /app/cache /home/ragdp
 # OPENVINO_TELEMETRY_OPTOUT: OpenVINO's usage telemetry off
 ENV HOME=/home/ragdp PYTHONUNBUFFERED=1 PYTHONDONTWRITEBYTECODE=1 \
     RAGDP_HOST=0.0.0.0 RAGDP_HTTP_PORT=8000 RAGDP_GRPC_PORT=50051 \
-    RAGDP_BUNDLES=/app/models/square_ph RAGDP_TORCH_THREADS=1 MUJOCO_GL=disable \
+    RAGDP_BUNDLES=/app/models/square_ph,/app/models/pusht RAGDP_TORCH_THREADS=1 \
+    MUJOCO_GL=disable \
     RAGDP_CACHE_DIR=/app/cache OPENVINO_TELEMETRY_OPTOUT=1
 USER ragdp
 EXPOSE 8000 50051
@@ -97,9 +103,10 @@ RUN chmod 755 / \
  && rm -rf /var/lib/apt/lists/*
 COPY docker/ca-certificates/ /tmp/ca/
 RUN (cp /tmp/ca/*.crt /usr/local/share/ca-certificates/ 2>/dev/null || true) \
- && update-ca-certificates && rm -rf /tmp/ca \
+ && (update-ca-certificates >/tmp/ca.log 2>&1 || { cat /tmp/ca.log; exit 1; }) \
+ && rm -rf /tmp/ca /tmp/ca.log \
  && python3 -m venv /opt/venv \
- && useradd --system --uid 10001 --home-dir /app --shell /usr/sbin/nologin ragdp
+ && useradd --no-create-home --uid 10001 --home-dir /app --shell /usr/sbin/nologin ragdp
 ENV PATH=/opt/venv/bin:$PATH PYTHONUNBUFFERED=1 MUJOCO_GL=disable
 WORKDIR /app
 # robosuite without its keyboard-teleoperation dependency (pynput -> evdev: no wheel, and no

@@ -17,7 +17,7 @@ services:
     image: ragdp-server:latest
     environment:
       RAGDP_HOST: 0.0.0.0
-      RAGDP_BUNDLES: /app/models/square_ph
+      RAGDP_BUNDLES: /app/models/square_ph,/app/models/pusht    # every shipped bundle
       RAGDP_MAX_BATCH: "16"
       RAGDP_MAX_WAIT_MS: "2"
       RAGDP_QUEUE_SIZE: "64"
@@ -53,8 +53,11 @@ services:
       target: client
     image: ragdp-client:latest
     # the product's rollout command as written: the server's default policy and request
+    # (--overwrite: each run replaces the last one's results/rollout.json, which a rollout
+    # otherwise keeps once complete)
     command: ["python", "-m", "client.rollout", "--task", "square_ph", "--episodes", "10",
-              "--num-envs", "2", "--out", "/app/results/rollout.json", "--no-progress"]
+              "--num-envs", "2", "--out", "/app/results/rollout.json", "--no-progress",
+              "--overwrite"]
     environment:
       RAGDP_SERVER: ${RAGDP_SERVER:-http://server:8000}   # https://server:8000 with TLS on,
       RAGDP_CA_FILE: ${RAGDP_CA_FILE:-}                    # and the CA that signed it

@@ -20,15 +20,17 @@ RUN chmod 755 / \
  && rm -rf /var/lib/apt/lists/*
 COPY docker/ca-certificates/ /tmp/ca/
 RUN (cp /tmp/ca/*.crt /usr/local/share/ca-certificates/ 2>/dev/null || true) \
- && update-ca-certificates && rm -rf /tmp/ca \
+ && (update-ca-certificates >/tmp/ca.log 2>&1 || { cat /tmp/ca.log; exit 1; }) \
+ && rm -rf /tmp/ca /tmp/ca.log \
  && python3 -m venv /opt/venv \
- && useradd --system --uid 10001 --home-dir /app --shell /usr/sbin/nologin ragdp
+ && useradd --no-create-home --uid 10001 --home-dir /app --shell /usr/sbin/nologin ragdp
 ENV PATH=/opt/venv/bin:$PATH
 COPY docker/wheels/ /tmp/wheels/
 RUN if ls /tmp/wheels/torch-*.whl >/dev/null 2>&1; then idx=""; \
     else idx="--extra-index-url $TORCH_INDEX_URL"; fi \
  && pip install --find-links /tmp/wheels $idx "torch==2.13.0" \
- && python -c "import torch; assert not torch.version.cuda, 'got a CUDA build of torch'"
+ && python -W "ignore:Failed to initialize NumPy" \
+      -c "import torch; assert not torch.version.cuda, 'got a CUDA build of torch'"
 
 WORKDIR /app
 COPY pyproject.toml README.md ./
@@ -49,7 +51,7 @@ envs.tasks.make_env('square_ph')"
 COPY --chown=ragdp:ragdp models/ /app/models/
 ENV PYTHONUNBUFFERED=1 PYTHONDONTWRITEBYTECODE=1 MUJOCO_GL=disable HOME=/app \
     RAGDP_HOST=0.0.0.0 RAGDP_HTTP_PORT=8000 RAGDP_GRPC_PORT=50051 \
-    RAGDP_BUNDLES=/app/models/square_ph RAGDP_TORCH_THREADS=1 \
+    RAGDP_BUNDLES=/app/models/square_ph,/app/models/pusht RAGDP_TORCH_THREADS=1 \
     RAGDP_CACHE_DIR=/tmp/ragdp-cache RAY_USAGE_STATS_ENABLED=0 \
     NUMBA_CACHE_DIR=/tmp/numba-cache MPLCONFIGDIR=/tmp/matplotlib
 # (numba: robosuite's jitted helpers cache next to themselves or under $HOME, neither of

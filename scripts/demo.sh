@@ -3,7 +3,8 @@
 # models/square_ph, and roll the EDM policy out in robosuite over HTTP under the 40-step base
 # sampler, the shipped default (ragdp-warm, 2 network evaluations), DPM-Solver++ at 2 and the
 # paper's RAGDP-VE at 5, on the same seeds; prints one table (success with its 95 % interval,
-# NFE, p50 latency). A few minutes on 2 cores.
+# NFE, p50 latency). 10.5 min from a fresh clone on this project's 2-core VM, the install
+# included (issue 31's run); pip's output goes to .venv/setup.log.
 #
 #   bash scripts/demo.sh [client.demo flags]   e.g. --episodes 4, or --sampler ragdp-ve --leap-ratio 0.75
 set -euo pipefail
