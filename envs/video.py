@@ -87,11 +87,8 @@ def video_config(task: str, out_dir: str | os.PathLike, seeds: Sequence[int], ep
 
 def videos_of(config: VideoConfig) -> list[str]:
     """The videos a run with `config` has written so far, in seed order."""
-    found = []
-    for seed in config.seeds:
-        found += sorted(str(p) for p in Path(config.dir).glob(
-            f"{config.task}-seed{seed}-*-{config.tag}.mp4"))
-    return found
+    return [str(p) for seed in config.seeds for p in (config.path(seed, True),
+                                                       config.path(seed, False)) if p.exists()]
 
 
 def parse_size(text: str) -> tuple[int, int]:
@@ -205,9 +202,8 @@ class EpisodeVideo:
             self._container.mux(packet)
         self._container.close()
         final = self.config.path(self.seed, success)
-        for old in Path(self.config.dir).glob(f"{self.config.task}-seed{self.seed}-*-"
-                                              f"{self.config.tag}.mp4"):
-            old.unlink(missing_ok=True)     # the other outcome's video of a rerun seed
+        # the other outcome's video of a rerun seed
+        self.config.path(self.seed, not success).unlink(missing_ok=True)
         os.replace(self._tmp, final)
         return final
 
