@@ -30,6 +30,9 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--batch", type=int, default=64)
     ap.add_argument("--steps", type=int, default=5)
+    ap.add_argument("--resize", type=int, default=None,
+                    help="resize the 96 x 96 frames to N x N first (LeRobot's resize_shape)")
+    ap.add_argument("--crop", type=int, default=84, help="crop to N x N (default 84)")
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args()
     from lerobot.configs.types import FeatureType, PolicyFeature
@@ -42,7 +45,8 @@ def main() -> None:
         input_features={"observation.state": PolicyFeature(FeatureType.STATE, (2,)),
                         "observation.image": PolicyFeature(FeatureType.VISUAL, (3, 96, 96))},
         output_features={"action": PolicyFeature(FeatureType.ACTION, (2,))}, device="cpu",
-        n_obs_steps=2, horizon=16, n_action_steps=8, crop_shape=(84, 84),
+        n_obs_steps=2, horizon=16, n_action_steps=8, crop_shape=(args.crop, args.crop),
+        resize_shape=(args.resize, args.resize) if args.resize else None,
         vision_backbone="resnet18", pretrained_backbone_weights=None, use_group_norm=True,
         spatial_softmax_num_keypoints=32, down_dims=(64, 128, 256), kernel_size=5, n_groups=8,
         diffusion_step_embed_dim=64)
@@ -64,7 +68,8 @@ def main() -> None:
             times.append(time.perf_counter() - t)
         print(f"step {i}: {time.perf_counter() - t:.2f} s", flush=True)
     times.sort()
-    out = {"threads": args.threads, "batch": B, "steps": args.steps,
+    out = {"threads": args.threads, "batch": B, "steps": args.steps, "resize": args.resize,
+           "crop": args.crop,
            "median_s_per_step": times[len(times) // 2], "min_s": times[0], "max_s": times[-1],
            "encoder_params_M": sum(p.numel() for p in policy.diffusion.rgb_encoder.parameters())
            / 1e6, "unet_params_M": sum(p.numel() for p in policy.diffusion.unet.parameters())
