@@ -40,13 +40,15 @@ def test_the_api_docs_curl_body_is_answered(tmp_path):
 def test_the_plain_server_serves_a_pusht_rollout_with_no_other_flag(tmp_path):
     http, grpc = free_port(), free_port()
     env = {**os.environ, "MUJOCO_GL": "disable", "RAGDP_RESULTS": str(tmp_path)}
-    server = subprocess.Popen([sys.executable, "-m", "service", "--http-port", str(http),
-                               "--grpc-port", str(grpc)], cwd=ROOT, env=env,
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    log = tmp_path / "server.log"
+    with open(log, "w") as f:
+        server = subprocess.Popen([sys.executable, "-m", "service", "--http-port", str(http),
+                                   "--grpc-port", str(grpc)], cwd=ROOT, env=env,
+                                  stdout=f, stderr=subprocess.STDOUT)
     url = f"http://127.0.0.1:{http}"
 
     def ready() -> bool:
-        assert server.poll() is None, "the server exited"
+        assert server.poll() is None, f"the server exited: {log.read_text()[-3000:]}"
         try:
             return httpx.get(f"{url}/readyz", timeout=2).status_code == 200
         except httpx.TransportError:
