@@ -3,7 +3,8 @@ prediction).
 
 Both expose the same surface, so samplers, RAGDP and training never branch on the model kind:
 
-- `schedule(n)`: the decreasing sigmas of an n-step sampling run, ending in 0;
+- `schedule(n)`: the decreasing sigmas of an n-step sampling run, ending in 0 (n, like
+  `schedule_from`'s start sigma, as ragdp.sampling.resolve checked it: in `max_steps`);
 - `denoiser(net, cond)`: the network wrapped into D(x, sigma) -> x0 in VE coordinates
   (x = x0 + sigma * eps);
 - `prior(noise, sigma)`: the start sample of a plain run from standard-normal `noise`;
@@ -154,18 +155,11 @@ class VPNoiseModel:
         on a Karras ramp down to sigma(t=0) whose last point is 0 (`partial_ramp`). The
         network sees the fractional timesteps of these sigmas (`sigma_to_t`, exact on the
         trained grid), as k-diffusion evaluates a discrete epsilon model between its steps."""
-        if not 1 <= n <= self.cfg.num_train_steps:
-            raise ValueError(f"num_steps must be in [1, {self.cfg.num_train_steps}], got {n}")
-        if not self.sigma_min < sigma_hi <= self.sigma_max:
-            raise ValueError(f"start_sigma must be in ({self.sigma_min:.4g}, "
-                             f"{self.sigma_max:.4g}], got {sigma_hi}")
         return partial_ramp(n, sigma_hi, self.sigma_min, self.PARTIAL_RHO)
 
     def timesteps(self, n: int) -> torch.Tensor:
         """The n decreasing timesteps of an n-step run (diffusers' spacing conventions)."""
         T = self.cfg.num_train_steps
-        if not 1 <= n <= T:
-            raise ValueError(f"num_steps must be in [1, {T}] for this DDPM model, got {n}")
         spacing = self.cfg.timestep_spacing
         if spacing == "trailing":
             ts = torch.round(torch.arange(T, 0, -T / n, dtype=torch.float64)) - 1
@@ -259,9 +253,6 @@ class VENoiseModel:
 
     def schedule(self, n: int) -> torch.Tensor:
         """Karras sigmas: n values from sigma_max to sigma_min (rho spacing), then 0."""
-        if not 1 <= n <= self.cfg.max_steps:
-            raise ValueError(f"num_steps must be in [1, {self.cfg.max_steps}] for this EDM "
-                             f"model, got {n}")
         return self._karras(n)
 
     @property
@@ -274,11 +265,6 @@ class VENoiseModel:
 
     def schedule_from(self, n: int, sigma_hi: float) -> torch.Tensor:
         """An n-step run from `sigma_hi` down (SDEdit on a VE model, `partial_ramp`)."""
-        if not 1 <= n <= self.cfg.max_steps:
-            raise ValueError(f"num_steps must be in [1, {self.cfg.max_steps}], got {n}")
-        if not self.cfg.sigma_min < sigma_hi <= self.cfg.sigma_max:
-            raise ValueError(f"start_sigma must be in ({self.cfg.sigma_min}, "
-                             f"{self.cfg.sigma_max}], got {sigma_hi}")
         return partial_ramp(n, sigma_hi, self.cfg.sigma_min, self.cfg.rho)
 
     def preconditioning(self, sigma: torch.Tensor) -> tuple[torch.Tensor, ...]:
@@ -372,9 +358,6 @@ class CTMNoiseModel(VENoiseModel):
     def schedule(self, n: int) -> torch.Tensor:
         """n jumps: n + 1 Karras sigmas from sigma_max to sigma_min whose last is replaced by
         0, so that every jump moves (n = 1 is sigma_max -> 0, n = 2 goes through ~2.5)."""
-        if not 1 <= n <= self.cfg.max_steps:
-            raise ValueError(f"num_steps must be in [1, {self.cfg.max_steps}] for this CTM "
-                             f"model, got {n}")
         return partial_ramp(n, self.cfg.sigma_max, self.cfg.sigma_min, self.cfg.rho)
 
     def target_input(self, s: torch.Tensor) -> torch.Tensor:

@@ -1,7 +1,8 @@
 """A loaded Diffusion Policy: normalisers, network, noise model and knowledge base behind one
 call that turns raw observation windows into executable actions.
 
-`Policy.plan(...)` validates a sampling request once; `Policy.act(obs, plan, seeds)` runs a
+`Policy.plan(...)` resolves a sampling request once (ragdp.sampling.resolve, cached);
+`Policy.act(obs, plan, seeds)` chooses each row's start (ragdp.sampling.choose_start), runs the
 batch (every row its own seed, and for RAGDP its own retrieved chunk) and returns
 un-normalised actions ready to execute, the full chunks, the NFE, the retrieval result and
 where the time went. An image policy (a LeRobot one, ragdp.vision) also takes the camera
@@ -11,7 +12,6 @@ its knowledge base is keyed by the state observations alone.
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -32,19 +32,18 @@ from .quat import QuaternionCanonicalizer
 from .runtime.base import Backend
 from .runtime.eager import EagerBackend
 from .sampling import (
-    PARTIAL_SAMPLERS,
     RowNoise,
-    SamplingError,
     SamplingPlan,
-    check_request,
-    make_plan,
+    Start,
+    choose_start,
+    resolve,
     run_plan,
     samplers_for,
     sampling_request,
 )
 from .unet import ConditionalUnet1D
 from .vision import FrameFeatures, ImagePrevious
-from .warm import Previous, guess, jump_limit
+from .warm import Previous, jump_limit
 
 
 class ObservationError(ConfigError):
@@ -169,38 +168,14 @@ class Policy:
     # -- requests -----------------------------------------------------------------------------
     def plan(self, request: SamplingRequest | None = None, **settings) -> SamplingPlan:
         """The plan of a sampling request (`request` and/or its fields as keywords; unset
-        fields: this policy's defaults), validated once and cached per request."""
-        # checked as asked, before the defaults fill it (an empty name is no default)
-        request = check_request(self.noise_model, sampling_request(request, **settings))
-        d = self.spec.defaults
-        sampler = request.sampler or d.sampler
-        partial = sampler in PARTIAL_SAMPLERS
-        leap_ratio, start_sigma, retrieval_k = (request.leap_ratio, request.start_sigma,
-                                                request.retrieval_k)
-        if sampler.startswith("ragdp"):
-            if self.kb is None:
-                raise SamplingError(f"policy {self.name!r} has no knowledge base; "
-                                    f"{sampler!r} needs one")
-            if leap_ratio is None and not partial:
-                leap_ratio = d.leap_ratio
-        if sampler == d.sampler:
-            start_sigma = d.start_sigma if start_sigma is None else start_sigma
-            retrieval_k = d.retrieval_k if retrieval_k is None else retrieval_k
-        num_steps = request.num_steps
-        if num_steps is None and not (partial and sampler != d.sampler):
-            # the default's T serves the leap samplers too when the default is one of them
-            # (a leap ratio is a share of T); otherwise the model's own step count
-            leaps = ("ragdp-vp", "ragdp-ve")
-            num_steps = d.num_steps if sampler == d.sampler or (
-                sampler in leaps and d.sampler in leaps) else self.noise_model.cfg.default_steps
-        # the defaults this policy fills; every other setting passes through as asked
-        filled = dataclasses.replace(request, sampler=sampler, num_steps=num_steps,
-                                     leap_ratio=leap_ratio, start_sigma=start_sigma,
-                                     retrieval_k=retrieval_k)
-        key = filled.key()
+        fields: this policy's defaults), resolved once (ragdp.sampling.resolve) and cached per
+        request."""
+        request = sampling_request(request, **settings)
+        key = request.key()
         plan = self._plans.get(key)
         if plan is None:                        # plans are immutable: one per request kind
-            plan = make_plan(self.noise_model, filled)
+            plan = resolve(self.noise_model, request, self.spec.defaults,
+                           offered=self.samplers)
             if len(self._plans) < 512:
                 self._plans[key] = plan
         return plan
@@ -300,9 +275,11 @@ class Policy:
     @torch.inference_mode()
     def act(self, obs: np.ndarray, plan: SamplingPlan, seeds: list[int],
             previous: list[Previous | None] | None = None,
-            images: Mapping[str, np.ndarray] | None = None) -> ActResult:
+            images: Mapping[str, np.ndarray] | None = None,
+            executed: list[int | None] | None = None) -> ActResult:
         """Actions for a batch of raw observation windows (B, T_o, obs_dim), every row with its
-        own seed. `previous` (warm plans): per row the session's previous call, or None.
+        own seed. `previous` (warm plans): per row the session's previous call, or None;
+        `executed`: per row the steps the robot executed since that call (unset: T_a).
         `images` (image policies only): {camera key: (B, T_o, C, H, W)}, uint8 or float in
         [0, 1]."""
         obs = self.check_obs(obs)
@@ -313,42 +290,18 @@ class Policy:
         if len(seeds) != B:
             raise ValueError(f"{len(seeds)} seeds for {B} observations")
         t0 = time.perf_counter()
-        retrieved, retrieval, found, keys = None, None, None, None
-        starts, errors = [plan.start] * B, {}
         kb = self.kb                    # one knowledge base for the whole call
-        if plan.needs_retrieval:
-            r = kb.retrieve(obs, k=plan.retrieval_k)
-            keys = r.keys
-            found = r.found[:, 0]
-            start = blend(r.chunks, r.distances, r.found) if plan.retrieval_k > 1 \
-                else r.chunks[:, 0]
-            retrieval = [{"distance": float(r.distances[i, 0]),
-                          "demo": kb.demo_names[r.demo[i, 0]], "step": int(r.step[i, 0])}
-                         if found[i] else None for i in range(B)]
-            for i in np.flatnonzero(~found):
-                # an approximate index that finds no neighbour: a plain start from noise on the
-                # same schedule, or no answer when the plan would return the chunk itself
-                if plan.start == "retrieved-only":
-                    errors[int(i)] = ("the knowledge base found no neighbour for this "
-                                      "observation, and this leap ratio returns the retrieved "
-                                      "chunk itself; use a smaller leap_ratio")
-                starts[i] = "prior"
-            if plan.warm and previous is not None:
-                T_a = self.horizons.n_action_steps
-                for i, prev in enumerate(previous):
-                    if prev is not None and self._continues(prev, keys[i], kb):
-                        start[i] = guess(prev.chunk, start[i], T_a)
-                        found[i], starts[i] = True, "warm"
-            retrieved = torch.as_tensor(start, device=self.device)
+        start = choose_start(plan, kb, obs, previous if plan.warm else None, executed,
+                             self._jump_limit(kb), self.horizons.n_action_steps)
         t1 = time.perf_counter()
         # image policies: each frame encoded once (those of the session's previous call reused)
         frames = FrameFeatures.of(images, list(self.images), previous) \
             if pixels is not None else None
         cond = self._condition(obs, pixels, frames)
-        found_t = None if found is None else torch.as_tensor(found)
-        x, nfe = self._denoise(plan, cond, seeds, retrieved, found_t)
+        x, nfe = self._denoise(plan, cond, seeds, start)
         chunks = self.action_norm.unnormalize(x)
         t2 = time.perf_counter()
+        keys = start.keys
         if keys is None:
             keys = embed_windows(kb.embed, obs) if kb is not None else None
         if frames is not None:          # (without a knowledge base: the frames alone)
@@ -358,31 +311,20 @@ class Policy:
             nexts = None if keys is None else [Previous(x[i], keys[i]) for i in range(B)]
         return ActResult(actions=chunks[:, self.horizons.window.action_slice], chunks=chunks,
                          nfe=nfe, retrieve_ms=(t1 - t0) * 1e3, denoise_ms=(t2 - t1) * 1e3,
-                         retrieval=retrieval, starts=starts, errors=errors, previous=nexts)
+                         retrieval=start.retrieval, starts=start.kinds, errors=start.errors,
+                         previous=nexts)
 
     def _denoise(self, plan: SamplingPlan, cond: torch.Tensor, seeds: list[int],
-                 retrieved: torch.Tensor | None, found: torch.Tensor | None
-                 ) -> tuple[np.ndarray, int]:
+                 start: Start) -> tuple[np.ndarray, int]:
         shape = (self.horizons.horizon, self.action_dim)
         noise = RowNoise(seeds, shape, device=self.device, draws=plan.noise_draws)
         net = self.backend.bind(cond)
+        chunks = None if start.chunks is None else torch.as_tensor(start.chunks,
+                                                                   device=self.device)
+        found = None if start.found is None else torch.as_tensor(start.found)
         out = run_plan(plan, self.noise_model, self.noise_model.denoiser(net, cond), noise,
-                       retrieved, found)
+                       chunks, found)
         return out.x.float().cpu().numpy(), out.nfe
-
-    def _continues(self, previous: Previous, key: np.ndarray, kb: KnowledgeBase | None) -> bool:
-        return bool(np.linalg.norm(key - previous.key) <= self._jump_limit(kb))
-
-
-def blend(chunks: np.ndarray, distances: np.ndarray, found: np.ndarray) -> np.ndarray:
-    """The k retrieved chunks of each row (B, k, T, A) as one start chunk: their mean weighted
-    by exp(-(d - d_min)), so that a much closer neighbour dominates and equally close ones
-    average; neighbours the index did not find get no weight."""
-    d = np.where(found, distances, np.inf)
-    w = np.exp(-(d - d.min(axis=1, keepdims=True)))
-    w = np.where(found, w, 0.0)
-    w = w / np.maximum(w.sum(axis=1, keepdims=True), 1e-12)
-    return np.einsum("bk,bkta->bta", w, chunks).astype(np.float32)
 
 
 def plan_summary(plan: SamplingPlan) -> dict:

@@ -42,13 +42,15 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
 
+import numpy as np
 import torch
 
-from ragdp_wire.contract import SAMPLING_FIELDS, SamplingRequest
+from ragdp_wire.contract import SAMPLING_FIELDS, SamplingRequest, bound_problem
 
 from .errors import ConfigError
 from .noise import NoiseModel
 from .solvers import SOLVERS, Callback, Denoiser, SolverResult
+from .warm import guess
 
 
 @dataclass(frozen=True)
@@ -81,7 +83,6 @@ PARTIAL_SAMPLERS = ("ragdp-sde", "ragdp-warm")
 PARTIAL_DEFAULTS: dict[str, tuple[int, float]] = {"ve": (2, 2.0), "vp": (2, 0.5)}
 DEFAULT_PARTIAL_STEPS, DEFAULT_START_SIGMA = PARTIAL_DEFAULTS["ve"]
 PARTIAL_BASE = "dpmpp"   # the default solver of a partial run (at <= 2 steps it is DDIM)
-MAX_RETRIEVAL_K = 64
 SAMPLER_NAMES = (*BASE_SAMPLERS, *RAGDP_SAMPLERS)
 _EPS = 1e-9  # so that (1 - 0.9) * 100 counts as 10 steps, not 9
 
@@ -100,32 +101,53 @@ def leap_steps(leap_ratio: float, num_steps: int) -> int:
     return math.floor((1.0 - leap_ratio) * num_steps + _EPS)
 
 
+LEAP_SAMPLERS = ("ragdp-vp", "ragdp-ve")     # the samplers a leap ratio applies to
+
+
 @dataclass(frozen=True)
 class SamplingPlan:
-    sampler: str                 # as requested, e.g. "ragdp-ve"
-    base: str                    # the plain sampler whose solver runs, e.g. "dpmpp"
-    num_steps: int               # T of the schedule
-    leap_ratio: float
+    """A resolved request (`resolve`): every setting it runs, and what that makes of the
+    model's schedule. Immutable; equal requests give equal plans (`key`)."""
+    request: SamplingRequest     # resolved: start_sigma set for the partial samplers,
+    #                              retrieval_k for the ones that retrieve, else unset
     sigmas: torch.Tensor         # the sigmas actually run (decreasing, last is 0)
     start: Literal["prior", "retrieved", "retrieved-only"]
-    start_sigma: float           # sigma of the start sample's noise
-    retrieval_k: int = 1         # neighbours averaged into the start chunk
-    warm: bool = False           # start from the session's previous chunk where there is one
+    start_sigma: float           # the std of the noise added to the start sample
+
+    @property
+    def sampler(self) -> str:
+        return self.request.sampler
+
+    @property
+    def base(self) -> str:
+        """The plain sampler whose solver runs (the sampler itself for a plain one)."""
+        return self.request.base
+
+    @property
+    def num_steps(self) -> int:
+        return self.request.num_steps
+
+    @property
+    def leap_ratio(self) -> float:
+        return self.request.leap_ratio
+
+    @property
+    def retrieval_k(self) -> int:
+        return self.request.retrieval_k or 1
+
+    @property
+    def warm(self) -> bool:
+        """Starts from the session's previous chunk where there is one (`choose_start`)."""
+        return self.sampler == "ragdp-warm"
+
+    @property
+    def key(self) -> tuple:
+        """Hashable: plans with equal keys sample alike (the server's batching key)."""
+        return self.request.key()
 
     @property
     def needs_retrieval(self) -> bool:
         return self.start != "prior"
-
-    @property
-    def request(self) -> SamplingRequest:
-        """The request this plan runs, every setting resolved (start_sigma for the partial
-        samplers, retrieval_k for the retrieving ones, else unset): equal requests, equal
-        plans."""
-        return SamplingRequest(
-            sampler=self.sampler, num_steps=self.num_steps, leap_ratio=self.leap_ratio,
-            base=self.base,
-            start_sigma=self.start_sigma if self.sampler in PARTIAL_SAMPLERS else None,
-            retrieval_k=self.retrieval_k if self.needs_retrieval else None)
 
     @property
     def noise_draws(self) -> int:
@@ -156,118 +178,209 @@ def sampling_request(request: SamplingRequest | None = None, **settings) -> Samp
     return dataclasses.replace(request, **settings) if settings else request
 
 
-def check_request(model: NoiseModel, request: SamplingRequest) -> SamplingRequest:
-    """The contract's bounds of `request` (SamplingRequest.check), num_steps against this
-    model's range; a SamplingError that says what is wrong."""
-    if request.num_steps is not None and not 1 <= request.num_steps <= model.max_steps:
-        raise SamplingError(f"num_steps must be in [1, {model.max_steps}] for this model, got "
-                            f"{request.num_steps}")     # the model's range, more than >= 1
-    try:
-        request.check()
-    except ValueError as e:
-        raise SamplingError(str(e)) from None
-    return request
+# -- the pipeline: resolve (check_bounds, fill_defaults, the schedule), then choose_start ------
+def check_bounds(model: NoiseModel, request: SamplingRequest) -> None:
+    """Every sampling field of `request` within its bounds: the contract's
+    (ragdp_wire.contract.bound_problem), narrowed by this model's (num_steps up to its
+    max_steps, start_sigma inside its sigma range). The one bounds check of the sampling
+    fields; the noise schedules trust a resolved plan."""
+    kind = f" for this {model.kind.upper()} model"
+    narrower = {"num_steps": {"le": model.max_steps},
+                "start_sigma": {"gt": model.sigma_min, "le": model.sigma_max}}
+    for f in dataclasses.fields(SamplingRequest):
+        problem = bound_problem(f, getattr(request, f.name), narrower.get(f.name),
+                                kind if f.name in narrower else "")
+        if problem:
+            raise SamplingError(problem)
+
+
+def fill_defaults(model: NoiseModel, request: SamplingRequest,
+                  defaults: SamplingRequest | None = None) -> SamplingRequest:
+    """`request` with every setting its sampler uses and it leaves unset filled in: the one
+    place defaults are decided. In order: the policy's `defaults` (a bundle's stored default
+    request) for its own sampler (its leap ratio for either leap sampler, its T for the other
+    one when it is a leap sampler itself), then
+    the model's (its native step count and default base sampler), then PARTIAL_DEFAULTS for
+    ragdp-sde / ragdp-warm. Settings the sampler does not use stay as asked, for `resolve` to
+    refuse."""
+    d = defaults or SamplingRequest()
+    sampler = request.sampler or d.sampler
+    if sampler is None or sampler not in SAMPLER_NAMES:
+        return request              # resolve says what is wrong
+    own = sampler == d.sampler
+    leaps = sampler in LEAP_SAMPLERS and d.sampler in LEAP_SAMPLERS
+    partial = sampler in PARTIAL_SAMPLERS
+    steps, sigma = PARTIAL_DEFAULTS.get(model.kind, PARTIAL_DEFAULTS["ve"])
+
+    def first(name: str, *fallbacks):
+        value = getattr(request, name)
+        for v in ((getattr(d, name) if own else None), *fallbacks):
+            if value is not None:
+                break
+            value = v
+        return value
+
+    if sampler in BASE_SAMPLERS:
+        return dataclasses.replace(request, sampler=sampler, base=request.base or sampler,
+                                   num_steps=first("num_steps", model.cfg.default_steps),
+                                   leap_ratio=request.leap_ratio or 0.0)
+    if partial:
+        # a default start beyond a model's range (a short linear-beta DDPM) starts at its top
+        return dataclasses.replace(
+            request, sampler=sampler, num_steps=first("num_steps", steps),
+            base=first("base", PARTIAL_BASE), leap_ratio=request.leap_ratio or 0.0,
+            start_sigma=first("start_sigma", min(sigma, model.sigma_max)),
+            retrieval_k=first("retrieval_k", 1))
+    return dataclasses.replace(
+        request, sampler=sampler,
+        num_steps=first("num_steps", d.num_steps if leaps else None, model.cfg.default_steps),
+        leap_ratio=first("leap_ratio", d.leap_ratio, 0.0),
+        base=first("base", model.cfg.default_sampler), retrieval_k=first("retrieval_k", 1))
+
+
+def resolve(model: NoiseModel, request: SamplingRequest | None = None,
+            defaults: SamplingRequest | None = None, *, offered: list[str] | None = None,
+            ve_noise_scale: float | None = None) -> SamplingPlan:
+    """A sampling request, validated once and resolved against `model` and the policy's
+    `defaults` into the plan that runs it: its bounds (`check_bounds`, as asked: an empty name
+    is no default), its defaults (`fill_defaults`), what its sampler takes, and the schedule.
+    `offered`: the samplers the policy serves (default: every one valid for the model; a
+    policy without a knowledge base offers no ragdp sampler), named in a refusal.
+    `ve_noise_scale` (an ablation's, not a request's) overrides RAGDP-VE's start noise
+    (default sigma_max, as in Algorithm 2). A SamplingError says what is wrong."""
+    request = SamplingRequest() if request is None else request.sampling
+    check_bounds(model, request)
+    kind = model.kind
+    offered = samplers_for(kind) if offered is None else offered
+    r = fill_defaults(model, request, defaults)
+    sampler = r.sampler
+    if sampler is None:
+        raise SamplingError(f"sampler: required; offered: {', '.join(offered)}")
+    if sampler not in SAMPLER_NAMES:
+        raise SamplingError(f"unknown sampler {sampler!r}; this policy offers: "
+                            f"{', '.join(offered)}")
+    if sampler not in samplers_for(kind):
+        raise SamplingError(f"sampler {sampler!r} is not valid for a {kind.upper()} model; "
+                            f"valid: {', '.join(offered)}")
+    if sampler not in offered:
+        raise SamplingError(f"this policy has no knowledge base; {sampler!r} needs one "
+                            f"(offered: {', '.join(offered)})")
+    if r.leap_ratio and sampler not in LEAP_SAMPLERS:
+        raise SamplingError(f"{sampler!r} starts at start_sigma, not at a leap ratio"
+                            if sampler in PARTIAL_SAMPLERS else
+                            f"leap_ratio applies to ragdp samplers only, not {sampler!r}")
+    if r.start_sigma is not None and sampler not in PARTIAL_SAMPLERS:
+        raise SamplingError(f"start_sigma and retrieval_k do not apply to {sampler!r}"
+                            if sampler in BASE_SAMPLERS else
+                            f"start_sigma applies to {' and '.join(PARTIAL_SAMPLERS)} only")
+    if sampler in BASE_SAMPLERS:
+        if r.base != sampler:
+            raise SamplingError("'base' applies to ragdp samplers only")
+        if r.retrieval_k not in (None, 1):
+            raise SamplingError(f"start_sigma and retrieval_k do not apply to {sampler!r}")
+        sigmas = model.schedule(r.num_steps)
+        return SamplingPlan(_resolved(r, "prior"), sigmas, "prior", float(sigmas[0]))
+    valid = [b for b, i in BASE_SAMPLERS.items() if kind in i.models and b != "ctm"]
+    if r.base not in valid:
+        what = f"for {sampler!r} " if sampler in PARTIAL_SAMPLERS else ""
+        raise SamplingError(f"base sampler {r.base!r} is not valid {what}on a {kind.upper()} "
+                            f"model; valid: {', '.join(valid)}")
+    if sampler in PARTIAL_SAMPLERS:
+        sigmas = model.schedule_from(r.num_steps, r.start_sigma)
+        return SamplingPlan(_resolved(r, "retrieved"), sigmas, "retrieved", r.start_sigma)
+    T, n = r.num_steps, leap_steps(r.leap_ratio, r.num_steps)
+    full = model.schedule(T)
+    if sampler == "ragdp-vp":
+        sigmas = full[T - n:]
+        start = "retrieved-only" if n == 0 else "prior" if n == T else "retrieved"
+        return SamplingPlan(_resolved(r, start), sigmas, start, float(sigmas[0]))
+    # ragdp-ve: n coarse steps spread over the full schedule, always from sigma_max
+    if n == 0:
+        return SamplingPlan(_resolved(r, "retrieved-only"), full[-1:], "retrieved-only", 0.0)
+    sigmas = full[torch.round(torch.linspace(0, T, n + 1, dtype=torch.float64)).long()]
+    scale = float(sigmas[0]) if ve_noise_scale is None else float(ve_noise_scale)
+    return SamplingPlan(_resolved(r, "retrieved"), sigmas, "retrieved", scale)
+
+
+def _resolved(r: SamplingRequest, start: str) -> SamplingRequest:
+    """The request a plan runs, as the listing shows it and the batching key compares it:
+    start_sigma only for the partial samplers, retrieval_k only where a chunk is retrieved."""
+    return dataclasses.replace(
+        r, start_sigma=r.start_sigma if r.sampler in PARTIAL_SAMPLERS else None,
+        retrieval_k=(r.retrieval_k or 1) if start != "prior" else None)
 
 
 def make_plan(model: NoiseModel, request: SamplingRequest | None = None, *,
               ve_noise_scale: float | None = None, **settings) -> SamplingPlan:
-    """Validate a request (`request` and/or its fields as keywords) against `model` and
-    resolve it: first the contract's bounds (SamplingRequest.check), then what this model
-    allows. Defaults come from the model config: its native step count, and its default base
-    sampler for RAGDP. `ve_noise_scale` (an ablation's, not a request's) overrides RAGDP-VE's
-    start noise scale (default sigma_max, as in Algorithm 2). `start_sigma` and `retrieval_k`
-    belong to ragdp-sde / ragdp-warm (k also to every retrieving sampler)."""
-    request = check_request(model, sampling_request(request, **settings))
-    sampler, num_steps, leap_ratio, base, start_sigma, retrieval_k = request.key()
-    kind = model.kind
-    if sampler is None:
-        raise SamplingError(f"sampler: required; valid: {', '.join(samplers_for(kind))}")
-    if sampler not in SAMPLER_NAMES:
-        raise SamplingError(f"unknown sampler {sampler!r}; known: {', '.join(SAMPLER_NAMES)}")
-    allowed = samplers_for(kind)
-    if sampler not in allowed:
-        raise SamplingError(f"sampler {sampler!r} is not valid for a {kind.upper()} model; "
-                            f"valid: {', '.join(allowed)}")
-    T = model.cfg.default_steps if num_steps is None else int(num_steps)
-    if not 1 <= T <= model.max_steps:
-        raise SamplingError(f"num_steps must be in [1, {model.max_steps}] for this model, got {T}")
-
-    if sampler in BASE_SAMPLERS:
-        if leap_ratio not in (None, 0, 0.0):
-            raise SamplingError(f"leap_ratio applies to ragdp samplers only, not {sampler!r}")
-        if base is not None and base != sampler:
-            raise SamplingError("'base' applies to ragdp samplers only")
-        if start_sigma is not None or retrieval_k not in (None, 1):
-            raise SamplingError(f"start_sigma and retrieval_k do not apply to {sampler!r}")
-        sigmas = model.schedule(T)
-        return SamplingPlan(sampler, sampler, T, 0.0, sigmas, "prior", float(sigmas[0]))
-
-    k = 1 if retrieval_k is None else int(retrieval_k)
-    if not 1 <= k <= MAX_RETRIEVAL_K:
-        raise SamplingError(f"retrieval_k must be in [1, {MAX_RETRIEVAL_K}], got {retrieval_k}")
-    if sampler in PARTIAL_SAMPLERS:
-        return _partial_plan(model, sampler, num_steps, leap_ratio, base, start_sigma, k)
-    if start_sigma is not None:
-        raise SamplingError(f"start_sigma applies to {' and '.join(PARTIAL_SAMPLERS)} only")
-
-    r = 0.0 if leap_ratio is None else float(leap_ratio)     # in [0, 1): request.check()
-    base = base or model.cfg.default_sampler
-    if base not in BASE_SAMPLERS:
-        raise SamplingError(f"unknown base sampler {base!r}; known: {', '.join(BASE_SAMPLERS)}")
-    if kind not in BASE_SAMPLERS[base].models:
-        raise SamplingError(f"base sampler {base!r} is not valid for a {kind.upper()} model")
-    full = model.schedule(T)
-    n = leap_steps(r, T)
-
-    if sampler == "ragdp-vp":
-        start_index = T - n
-        sigmas = full[start_index:]
-        if n == 0:
-            start = "retrieved-only"
-        else:
-            start = "prior" if start_index == 0 else "retrieved"
-        return SamplingPlan(sampler, base, T, r, sigmas, start, float(sigmas[0]), k)
-
-    # ragdp-ve: n coarse steps spread over the full schedule, always from sigma_max
-    if n == 0:
-        return SamplingPlan(sampler, base, T, r, full[-1:], "retrieved-only", 0.0, k)
-    idx = torch.round(torch.linspace(0, T, n + 1, dtype=torch.float64)).long()
-    sigmas = full[idx]
-    scale = float(sigmas[0]) if ve_noise_scale is None else float(ve_noise_scale)
-    return SamplingPlan(sampler, base, T, r, sigmas, "retrieved", scale, k)
+    """`resolve` on the model's own defaults, the request's settings also as keywords."""
+    return resolve(model, sampling_request(request, **settings), ve_noise_scale=ve_noise_scale)
 
 
-def _partial_plan(model: NoiseModel, sampler: str, num_steps: int | None,
-                  leap_ratio: float | None, base: str | None, start_sigma: float | None,
-                  k: int) -> SamplingPlan:
-    """ragdp-sde / ragdp-warm: `num_steps` steps of a Karras ramp from start_sigma down, on
-    any noise model (a DDPM model through its sigma view, `VPNoiseModel.schedule_from`)."""
-    if leap_ratio not in (None, 0, 0.0):
-        raise SamplingError(f"{sampler!r} starts at start_sigma, not at a leap ratio")
-    steps, sigma = PARTIAL_DEFAULTS.get(model.kind, PARTIAL_DEFAULTS["ve"])
-    lo, hi = model.sigma_min, model.sigma_max
-    n = steps if num_steps is None else int(num_steps)
-    # a default start beyond a model's range (a short linear-beta DDPM) starts at its top
-    s = min(sigma, hi) if start_sigma is None else float(start_sigma)
-    if not (lo < s <= hi) or math.isnan(s):
-        raise SamplingError(f"start_sigma must be in ({lo:.4g}, {hi:.4g}] for this "
-                            f"{model.kind.upper()} model, got {start_sigma}")
-    base = base or PARTIAL_BASE
-    valid = [b for b, i in BASE_SAMPLERS.items() if model.kind in i.models and b != "ctm"]
-    if base not in valid:
-        raise SamplingError(f"base sampler {base!r} is not valid for {sampler!r} on a "
-                            f"{model.kind.upper()} model; valid: {', '.join(valid)}")
-    sigmas = model.schedule_from(n, s)
-    return SamplingPlan(sampler, base, n, 0.0, sigmas, "retrieved", s, k,
-                        warm=sampler == "ragdp-warm")
+def check_default(model: NoiseModel, defaults: SamplingRequest) -> SamplingPlan:
+    """The plan of a policy's stored default request (PolicySpec.defaults): a SamplingError
+    when the model cannot run it. Its leap ratio, kept for the leap samplers whatever the
+    default sampler is, is checked against its bounds."""
+    check_bounds(model, defaults)
+    return resolve(model, SamplingRequest(), defaults)
 
 
-def check_default(model: NoiseModel, request: SamplingRequest) -> SamplingPlan:
-    """The plan of a policy's stored default request (PolicySpec.defaults), whose leap ratio
-    is kept for the leap samplers (ragdp-vp, ragdp-ve) whatever the default sampler is:
-    SamplingError when the model cannot run it."""
-    leaps = request.sampler in ("ragdp-vp", "ragdp-ve")
-    return make_plan(model, request, leap_ratio=request.leap_ratio if leaps else None)
+@dataclass
+class Start:
+    """Where each row of a batch starts (`choose_start`), for `run_plan`."""
+    chunks: np.ndarray | None        # (B, T_p, A) network units; None: every row from the prior
+    found: np.ndarray | None         # (B,) rows that start from `chunks` (else: the prior)
+    kinds: list[str]                 # per row: prior, retrieved, retrieved-only or warm
+    retrieval: list[dict | None] | None = None   # per row {distance, demo, step}
+    keys: np.ndarray | None = None   # (B, key) the windows embedded, when retrieved
+    errors: dict[int, str] = dataclasses.field(default_factory=dict)   # rows without answer
+
+
+def choose_start(plan: SamplingPlan, kb, obs: np.ndarray, previous: Sequence | None = None,
+                 executed: Sequence[int | None] | None = None,
+                 jump_limit: float = float("inf"), default_executed: int = 0) -> Start:
+    """Where each row of a batch of (canonicalised) observation windows starts: the one place
+    the start is chosen. A plan that starts from the prior needs nothing; one that retrieves
+    takes each row's nearest chunk from `kb` (or with retrieval_k > 1 the distance-weighted
+    blend of the k nearest). A row without a neighbour (an approximate index can miss) starts
+    from the prior on the same schedule, or has no answer when the plan would return the
+    chunk itself. A warm plan (ragdp-warm) starts a row from its session's `previous` call
+    where the episode continues (its window within `jump_limit` of the previous one's),
+    shifted by the steps the robot executed since (`executed`, per row; unset:
+    `default_executed`, the policy's T_a), its missing tail from the retrieved chunk."""
+    B = len(obs)
+    if not plan.needs_retrieval:
+        return Start(None, None, [plan.start] * B)
+    r = kb.retrieve(obs, k=plan.retrieval_k)
+    found = r.found[:, 0].copy()
+    start = blend(r.chunks, r.distances, r.found) if plan.retrieval_k > 1 else r.chunks[:, 0]
+    retrieval = [{"distance": float(r.distances[i, 0]), "demo": kb.demo_names[r.demo[i, 0]],
+                  "step": int(r.step[i, 0])} if found[i] else None for i in range(B)]
+    kinds, errors = [plan.start] * B, {}
+    for i in np.flatnonzero(~found):
+        if plan.start == "retrieved-only":
+            errors[int(i)] = ("the knowledge base found no neighbour for this observation, "
+                              "and this leap ratio returns the retrieved chunk itself; use a "
+                              "smaller leap_ratio")
+        kinds[i] = "prior"
+    if plan.warm and previous is not None:
+        for i, prev in enumerate(previous):
+            if prev is not None and np.linalg.norm(r.keys[i] - prev.key) <= jump_limit:
+                shift = default_executed if executed is None or executed[i] is None \
+                    else int(executed[i])
+                start[i] = guess(prev.chunk, start[i], shift)
+                found[i], kinds[i] = True, "warm"
+    return Start(start, found, kinds, retrieval, r.keys, errors)
+
+
+def blend(chunks: np.ndarray, distances: np.ndarray, found: np.ndarray) -> np.ndarray:
+    """The k retrieved chunks of each row (B, k, T, A) as one start chunk: their mean weighted
+    by exp(-(d - d_min)), so that a much closer neighbour dominates and equally close ones
+    average; neighbours the index did not find get no weight."""
+    d = np.where(found, distances, np.inf)
+    w = np.exp(-(d - d.min(axis=1, keepdims=True)))
+    w = np.where(found, w, 0.0)
+    w = w / np.maximum(w.sum(axis=1, keepdims=True), 1e-12)
+    return np.einsum("bk,bkta->bta", w, chunks).astype(np.float32)
 
 
 class RowNoise:

@@ -39,6 +39,7 @@ ImageWindow = list[Frame]
 (T_o, C, H, W); on gRPC a `Tensor8` of that shape (raw uint8 pixels, never PNG/JPEG)."""
 
 SEED_LIMIT = 1 << 64            # seeds are uint64
+MAX_RETRIEVAL_K = 64            # nearest chunks one request may blend
 API_VERSION = "ragdp.v1"
 # The server's default image limits (RAGDP_MAX_IMAGE_PIXELS, RAGDP_MAX_IMAGE_BYTES)
 MAX_IMAGE_PIXELS = 1 << 20      # H x W of one frame
@@ -73,7 +74,8 @@ class SamplingRequest:
     start_sigma: float | None = opt("ragdp-sde / ragdp-warm: the noise level the start chunk "
                                     "is noised to before the last num_steps steps.", gt=0.0)
     retrieval_k: int | None = opt("ragdp samplers: how many nearest chunks are averaged "
-                                  "(weighted by distance) into the start chunk.", ge=1)
+                                  "(weighted by distance) into the start chunk.", ge=1,
+                                  le=MAX_RETRIEVAL_K)
 
     @property
     def sampling(self) -> SamplingRequest:
@@ -106,12 +108,20 @@ SAMPLING_FIELDS = tuple(f.name for f in dataclasses.fields(SamplingRequest))
 """SamplingRequest's fields, in order: the one list, read off the dataclass."""
 
 
-def bound_problem(f: dataclasses.Field, value: Any) -> str | None:
+def bound_problem(f: dataclasses.Field, value: Any, narrower: dict[str, Any] | None = None,
+                  where: str = "") -> str | None:
     """What is wrong with `value` for the contract field `f` (a finite number within its
-    metadata bounds, a string of its minimum length), or None."""
+    metadata bounds, a string of its minimum length), or None: the one bounds check of a
+    field. `narrower`: bounds that replace the contract's (a model's range: ragdp.sampling
+    check_bounds), `where` says whose they are in the message ("for this VP model")."""
     if value is None:
         return None
-    md, name = f.metadata, f.name
+    md, name = dict(f.metadata), f.name
+    for pair in (("ge", "gt"), ("lt", "le")):        # a narrower side replaces the contract's
+        if narrower and any(k in narrower for k in pair):
+            for k in pair:
+                md.pop(k, None)
+    md.update(narrower or {})
     if "min_length" in md and len(value) < md["min_length"]:
         return f"{name}: must not be empty (leave it out for the default)"
     if not isinstance(value, (int, float)) or isinstance(value, bool):
@@ -127,7 +137,7 @@ def bound_problem(f: dataclasses.Field, value: Any) -> str | None:
         rule = "a finite number"
     ok = math.isfinite(value) and (lo is None or (value >= lo if "ge" in md else value > lo)) \
         and (hi is None or (value < hi if "lt" in md else value <= hi))
-    return None if ok else f"{name} must be {rule}, got {value}"
+    return None if ok else f"{name} must be {rule}{where}, got {value}"
 
 
 def add_sampling_arguments(parser: Any) -> None:

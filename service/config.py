@@ -100,6 +100,12 @@ class Settings(BaseModel):
                                          "closes the one that has waited longest)", ge=1)
     max_connections_per_client: int = setting(128, "open HTTP connections per client address",
                                               ge=1)
+    # a client whose requests keep being refused for its own fault (bad input, no key, too
+    # large: service.front.RefusalPacer) gets its further refusals later, on both transports
+    refusal_rate: float = setting(20.0, "refusals per second a client address gets at once, "
+                                        "past the burst (more wait, up to 1 s each)", gt=0)
+    refusal_burst: int = setting(100, "refusals a client address gets at once before the rate "
+                                      "applies", ge=1)
     # TLS (both transports): certificate chain and key files (PEM); with a client CA file,
     # clients must present a certificate it signed (mutual TLS)
     tls_cert_file: Path | None = setting(None, "TLS: the PEM certificate chain (with the key: "

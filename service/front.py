@@ -19,15 +19,17 @@ import hmac
 import json
 import re
 import secrets
+import time
+from collections import OrderedDict
 from collections.abc import Iterable, Mapping
 
 from ragdp_wire.contract import ERROR_CODE_KEY, REQUEST_ID_KEY, Code
 
 from .errors import bounded
 
-__all__ = ["ERROR_CODE_KEY", "REQUEST_ID_KEY", "RETRY_AFTER_S", "caller", "error_body",
-           "error_headers", "key_matches", "lower_keys", "missing_key", "new_request_id",
-           "presented_key", "request_id_from", "retry_after"]
+__all__ = ["ERROR_CODE_KEY", "FAULTS", "REQUEST_ID_KEY", "RETRY_AFTER_S", "RefusalPacer",
+           "caller", "error_body", "error_headers", "key_matches", "lower_keys", "missing_key",
+           "new_request_id", "presented_key", "request_id_from", "retry_after"]
 
 RETRY_AFTER_S = 1
 _ID_OK = re.compile(r"^[A-Za-z0-9._:-]{1,64}$")
@@ -99,3 +101,41 @@ def error_headers(code: Code, rid: str | None,
     if rid:
         headers["X-Request-Id"] = rid
     return headers
+
+
+FAULTS = frozenset({Code.MALFORMED_JSON, Code.BAD_REQUEST, Code.UNAUTHENTICATED,
+                    Code.PERMISSION_DENIED, Code.NOT_FOUND, Code.METHOD_NOT_ALLOWED,
+                    Code.PAYLOAD_TOO_LARGE, Code.HEADERS_TOO_LARGE, Code.INVALID_ARGUMENT})
+"""Refusals for the client's own fault: what `RefusalPacer` paces (never the server's state:
+busy, not ready, a deadline, an internal error)."""
+
+
+class RefusalPacer:
+    """Paces the refusals of a client address whose requests keep being refused for its own
+    fault (FAULTS): a token bucket per address, `burst` refusals at once, then `rate` per
+    second; past that a refusal is answered after the wait its bucket needs to refill (up to
+    `max_delay_s`). A closed-loop attacker sending bad requests as fast as the server refuses
+    them then gets ~`rate` refusals a second per connection instead of hundreds, and leaves the
+    event loop to the robots; a client that sends a bad request now and then never waits, and
+    nothing that succeeds is ever delayed. At most `clients` addresses are remembered (the
+    least recently refused forgotten)."""
+
+    def __init__(self, rate: float = 20.0, burst: int = 100, max_delay_s: float = 1.0,
+                 clients: int = 4096):
+        self.rate, self.burst, self.max_delay_s, self.clients = rate, burst, max_delay_s, clients
+        self._buckets: OrderedDict[str, tuple[float, float]] = OrderedDict()   # tokens, when
+
+    def delay(self, code: Code, client: str | None, now: float | None = None) -> float:
+        """Seconds to wait before answering a refusal with `code` to `client` (0: at once)."""
+        if code not in FAULTS:
+            return 0.0
+        now = time.monotonic() if now is None else now
+        key = client or ""
+        tokens, then = self._buckets.pop(key, (float(self.burst), now))
+        tokens = min(float(self.burst), tokens + (now - then) * self.rate) - 1.0
+        # a debt of more than max_delay_s is not kept: waiting longer would only hold sockets
+        tokens = max(tokens, -self.max_delay_s * self.rate)
+        self._buckets[key] = (tokens, now)
+        if len(self._buckets) > self.clients:
+            self._buckets.popitem(last=False)
+        return 0.0 if tokens >= 0 else min(self.max_delay_s, -tokens / self.rate)

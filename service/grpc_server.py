@@ -77,9 +77,13 @@ def _metadata_id(context) -> str:
     return request_id_from(lower_keys(context.invocation_metadata()).get(REQUEST_ID_KEY))
 
 
-async def abort(context, code: Code, message: str, rid: str) -> None:
+async def abort(context, code: Code, message: str, rid: str, service=None) -> None:
     """End the call with the code's gRPC status, the message (bounded) in its details and the
-    trailing metadata ragdp-code and x-request-id."""
+    trailing metadata ragdp-code and x-request-id; with a `service` that paces refusals
+    (PolicyService.pace), after the wait the peer's recent refusals call for."""
+    pace = getattr(service, "pace", None)
+    if pace is not None:
+        await pace(code, peer_host(context.peer()))
     context.set_trailing_metadata(((ERROR_CODE_KEY, code.label), (REQUEST_ID_KEY, rid)))
     await context.abort(grpc.StatusCode[code.grpc_name], bounded(message))
 
@@ -114,7 +118,7 @@ class PolicyServicer(pb_grpc.PolicyServiceServicer):
                                          caller=_caller(context, self.authenticated))
             return req, to_message(out)
         except ServiceError as e:
-            await abort(context, e.code, e.message, rid)
+            await abort(context, e.code, e.message, rid, self.service)
         except grpc.aio.AbortError:
             raise
         except Exception as e:  # noqa: BLE001 - a bug: INTERNAL, logged, never UNKNOWN
@@ -206,14 +210,15 @@ class FrontInterceptor(grpc.aio.ServerInterceptor):
         self.service.refused("grpc", refused.code)
         if refused.log:
             self.malformed_log.warning("%s from %s: %s", method, context.peer(), refused.detail)
-        await abort(context, refused.code, f"{method}: {refused.detail}", _metadata_id(context))
+        await abort(context, refused.code, f"{method}: {refused.detail}", _metadata_id(context),
+                    self.service)
 
 
 def _deny(service: PolicyService) -> Callable:
     async def refuse(context) -> None:
         service.refused("grpc", Code.UNAUTHENTICATED)
         await abort(context, Code.UNAUTHENTICATED, missing_key(metadata=True),
-                    _metadata_id(context))
+                    _metadata_id(context), service)
     return lambda handler: _refusing(refuse, handler.response_streaming)
 
 

@@ -61,6 +61,11 @@ def _request_id(scope: Scope) -> str:
     return scope.get(REQUEST_ID) or ""
 
 
+def _host(scope: Scope) -> str | None:
+    client = scope.get("client")
+    return client[0] if client else None
+
+
 def caller_of(scope: Scope, authenticated: bool) -> str:
     """Who is asking, for the session store (service.front.caller): the authenticated key at
     the client's address."""
@@ -86,10 +91,12 @@ class GuardMiddleware:
         headers = {k.decode("latin-1").lower(): v.decode("latin-1")
                    for k, v in scope.get("headers", [])}
         rid = scope[REQUEST_ID] = request_id_from(headers.get("x-request-id"))
+        host = _host(scope)
         admin = scope["path"].startswith(ADMIN_PREFIX)
         if admin and not (self.admin_key and key_matches(
                 self.admin_key, headers.get("authorization"), headers.get("x-admin-key"))):
             self.service.refused("http", Code.PERMISSION_DENIED)
+            await self.service.pace(Code.PERMISSION_DENIED, host)
             return await _error(Code.PERMISSION_DENIED, (
                 "missing or wrong admin key: send 'Authorization: Bearer <admin key>' or "
                 "'x-admin-key: <admin key>'") if self.admin_key else (
@@ -103,6 +110,7 @@ class GuardMiddleware:
         if self.api_key and not admin and scope["path"] not in OPEN_PATHS and not key_matches(
                 self.api_key, headers.get("authorization"), headers.get("x-api-key")):
             self.service.refused("http", Code.UNAUTHENTICATED)
+            await self.service.pace(Code.UNAUTHENTICATED, host)
             return await _error(Code.UNAUTHENTICATED, missing_key(), rid,
                                 headers={"WWW-Authenticate": "Bearer"})(scope, receive, send)
         length = headers.get("content-length")
@@ -137,7 +145,7 @@ class GuardMiddleware:
             # the hot path, straight to the handler: FastAPI's routing and request objects
             # cost a lone request ~0.3 ms (docs/serving.md)
             caller = caller_of(scope, self.api_key is not None)
-            r = await act_response(self.service, headers, body, receive, rid, caller)
+            r = await act_response(self.service, headers, body, receive, rid, caller, host)
             return await r(scope, receive, send)
         scope[CALLER] = caller_of(scope, self.api_key is not None)
         replayed = False
@@ -153,6 +161,7 @@ class GuardMiddleware:
 
     async def _too_large(self, scope: Scope, receive: Receive, send: Send, limit: int) -> None:
         self.service.refused("http", Code.PAYLOAD_TOO_LARGE)
+        await self.service.pace(Code.PAYLOAD_TOO_LARGE, _host(scope))
         r = _error(Code.PAYLOAD_TOO_LARGE, f"request body over the {limit}-byte limit",
                    _request_id(scope))
         r.headers["Connection"] = "close"
@@ -232,10 +241,12 @@ async def _client_gone(receive: Receive) -> None:
 
 
 async def act_response(service: PolicyService, headers: Mapping[str, str], body: bytes,
-                       receive: Receive, rid: str, caller: str | None = None) -> Response:
+                       receive: Receive, rid: str, caller: str | None = None,
+                       host: str | None = None) -> Response:
     """POST /act: the whole exchange, every outcome a response (an error is counted and
-    answered in the contract's form; a client that went away gets 499, its queued job
-    dropped). `headers` lower-cased."""
+    answered in the contract's form, paced for a client `host` whose requests keep being
+    refused; a client that went away gets 499, its queued job dropped). `headers`
+    lower-cased."""
     try:
         try:
             timeout_ms = header_timeout(headers.get("x-request-timeout-ms"))
@@ -258,6 +269,7 @@ async def act_response(service: PolicyService, headers: Mapping[str, str], body:
             return Response(status_code=499)
         out = work.result()
     except ServiceError as e:
+        await service.pace(e.code, host)
         return _error(e.code, e.message, rid)
     except Exception as e:  # noqa: BLE001 - a bug: 500 internal, logged, counted
         log.error("request %s: unhandled %s", rid, type(e).__name__, exc_info=e)
@@ -303,6 +315,7 @@ def create_app(service: PolicyService) -> FastAPI:
     async def _on_http_error(request: Request, e: StarletteHTTPException) -> Response:
         code = _STATUS_CODE.get(e.status_code, Code.INVALID_ARGUMENT)
         service.refused("http", code)
+        await service.pace(code, _host(request.scope))
         return _error(code, str(e.detail), _request_id(request.scope), status=e.status_code,
                       headers=e.headers)       # 405 keeps its Allow
 
@@ -324,7 +337,7 @@ def create_app(service: PolicyService) -> FastAPI:
         # only by an app stack without the guard
         return await act_response(service, request.headers, await request.body(),
                                   request.receive, _request_id(request.scope),
-                                  request.scope.get(CALLER))
+                                  request.scope.get(CALLER), _host(request.scope))
 
     @app.get("/v1/policies", response_model=PolicyListModel,
              summary="The policies being served")

@@ -44,7 +44,7 @@ class Job:
     @property
     def key(self) -> tuple:
         """Jobs with equal keys (policy, resolved sampling request) may share a batch."""
-        return (self.entry.name, *self.plan.request.key())
+        return (self.entry.name, *self.plan.key)
 
     @staticmethod
     def stack_images(jobs: list[Job]) -> dict[str, np.ndarray] | None:

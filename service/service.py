@@ -25,7 +25,7 @@ from .batching import Batcher
 from .config import Settings
 from .engines import EngineBuilder, build
 from .errors import Code, ServiceError
-from .front import new_request_id
+from .front import RefusalPacer, new_request_id
 from .images import ImageLimits
 from .metrics import Metrics
 from .registry import Loader, Registry, bundle_loader, warm_up
@@ -70,6 +70,7 @@ class PolicyService:
         self.sessions = SessionStore(settings.max_sessions, settings.session_ttl_s,
                                      settings.max_sessions_per_caller)
         self.image_limits = ImageLimits.of(settings)
+        self.pacer = RefusalPacer(settings.refusal_rate, settings.refusal_burst)
         self.state = "loading"           # loading -> ready | failed; -> stopping
         self.error: str | None = None
         self.failure: BaseException | None = None     # what made loading fail
@@ -178,6 +179,14 @@ class PolicyService:
         sampler = req.sampler if req.sampler in SAMPLER_NAMES else \
             ("default" if req.sampler is None else "invalid")
         return (entry.name if entry else "unknown"), sampler
+
+    async def pace(self, code: Code, client: str | None) -> None:
+        """Before a refusal is answered: wait as long as `client`'s recent refusals say
+        (service.front.RefusalPacer; no wait for most clients and for the server's own
+        refusals)."""
+        delay = self.pacer.delay(code, client)
+        if delay > 0:
+            await asyncio.sleep(delay)
 
     def refused(self, transport: str, code: Code, req: ActRequest | None = None) -> None:
         """Count a request refused before it reached `act` (schema, decoding, size, auth)."""

@@ -120,3 +120,36 @@ def test_invalid_requests_say_what_is_wrong(model, kw, match):
 def test_retrieval_samplers_need_a_chunk():
     with pytest.raises(SamplingError, match="needs a retrieved chunk"):
         run(VE, "ragdp-ve", None, leap_ratio=0.5)
+
+
+def test_defaults_bounds_and_the_start_are_each_decided_in_one_function():
+    """The sampling pipeline's single points of decision (issue 31): default filling only in
+    fill_defaults, a sampling field's bounds only in bound_problem (check_bounds narrows them
+    per model), the start only in choose_start; the noise schedules check nothing."""
+    import ast
+    import pathlib
+    root = pathlib.Path(__file__).resolve().parents[1]
+    calls: dict[str, set[str]] = {"fill_defaults": set(), "bound_problem": set(),
+                                  "choose_start": set(), "guess": set(), "retrieve": set()}
+    for path in [*root.glob("ragdp/**/*.py"), *root.glob("service/**/*.py"),
+                 root / "ragdp_wire/contract.py"]:
+        tree = ast.parse(path.read_text())
+        for fn in ast.walk(tree):
+            if not isinstance(fn, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                continue
+            for node in ast.walk(fn):
+                if isinstance(node, ast.Call):
+                    name = getattr(node.func, "id", getattr(node.func, "attr", None))
+                    if name in calls:
+                        calls[name].add(f"{path.relative_to(root)}:{fn.name}")
+    assert calls["fill_defaults"] == {"ragdp/sampling.py:resolve"}
+    assert calls["bound_problem"] == {"ragdp_wire/contract.py:check",
+                                      "ragdp/sampling.py:check_bounds"}
+    assert calls["choose_start"] == {"ragdp/policy.py:act"}
+    assert calls["guess"] == {"ragdp/sampling.py:choose_start"}
+    # the knowledge base is searched for a start only there (the admin and CLI tools search
+    # it to report, not to start)
+    assert {c for c in calls["retrieve"] if c.startswith(("ragdp/policy", "ragdp/sampling"))} \
+        == {"ragdp/sampling.py:choose_start"}
+    noise = (root / "ragdp/noise.py").read_text()
+    assert "num_steps must be" not in noise and "start_sigma must be" not in noise

@@ -275,3 +275,38 @@ def test_sigterm_while_the_engines_build_exits_within_the_grace(tiny_bundle, tmp
     assert proc.returncode == 0, err[-2000:]
     assert "exiting with an engine still being built" in err
     assert took < grace + 3.0, took            # the grace, and the interpreter's exit
+
+
+def test_a_client_that_keeps_being_refused_is_paced(tiny_bundle, window):
+    """Past its burst, a client's refusals come at the refusal rate; another client (here
+    127.0.0.2) and the first client's good requests are answered at once."""
+    from service.front import RefusalPacer
+    pacer = RefusalPacer(rate=10, burst=3)
+    waits = [pacer.delay(c.Code.INVALID_ARGUMENT, "a", now=0.0) for _ in range(6)]
+    assert waits[:3] == [0.0] * 3 and waits[3:] == pytest.approx([0.1, 0.2, 0.3])
+    assert pacer.delay(c.Code.UNAVAILABLE, "a", now=0.0) == 0.0       # the server's state
+    assert pacer.delay(c.Code.INVALID_ARGUMENT, "b", now=0.0) == 0.0  # another client
+    assert pacer.delay(c.Code.INVALID_ARGUMENT, "a", now=10.0) == 0.0  # refilled
+
+    with running(tiny_bundle, refusal_rate=5.0, refusal_burst=5) as srv:
+        bad = {"policy": EDM, "observation": [[0.0]]}
+        with httpx.Client(base_url=srv.http_url, timeout=30) as client:
+            t = time.monotonic()
+            for _ in range(10):
+                assert client.post("/act", json=bad).status_code == 422
+            assert time.monotonic() - t >= 0.8          # 5 at once, then 5 at 5 per second
+            ok = client.post("/act", json={"policy": EDM, "observation": window.tolist()})
+            assert ok.status_code == 200
+        port = int(srv.http_url.rsplit(":", 1)[1])
+        transport = httpx.HTTPTransport(local_address="127.0.0.2")
+        with httpx.Client(base_url=f"http://127.0.0.1:{port}", transport=transport,
+                          timeout=30) as other:
+            t = time.monotonic()
+            assert other.post("/act", json=bad).status_code == 422
+            assert time.monotonic() - t < 0.5
+        with grpc.insecure_channel(srv.grpc_target) as ch:       # gRPC's refusals alike
+            t = time.monotonic()
+            for _ in range(10):
+                code, _ = _status(lambda: _raw(ch, ACT)(GARBAGE, timeout=10))
+                assert code == grpc.StatusCode.INVALID_ARGUMENT
+            assert time.monotonic() - t >= 0.8

@@ -55,7 +55,7 @@ def test_the_partial_schedule_moves_at_every_step():
     for bad, words in (({"start_sigma": 0.001}, "start_sigma must be in"),
                        ({"start_sigma": 81.0}, "start_sigma must be in"),
                        ({"leap_ratio": 0.5}, "not at a leap ratio"),
-                       ({"retrieval_k": 0}, "retrieval_k must be >= 1")):
+                       ({"retrieval_k": 0}, r"retrieval_k must be in \[1, 64\]")):
         with pytest.raises(SamplingError, match=words):
             make_plan(model, sampler="ragdp-sde", num_steps=1, **bad)
     with pytest.raises(SamplingError, match="start_sigma and retrieval_k do not apply"):
@@ -156,7 +156,7 @@ def test_almost_no_start_noise_returns_the_start_chunk(edm, wins):
 
 
 def test_top_k_blends_the_nearest_chunks_by_distance(edm, wins):
-    from ragdp.policy import blend
+    from ragdp.sampling import blend
     chunks = np.stack([np.full((1, 2), v, np.float32) for v in (0.0, 1.0, 5.0)])[None]
     d = np.array([[0.0, 0.0, 50.0]])
     out = blend(chunks, d, np.array([[True, True, True]]))
@@ -191,6 +191,29 @@ def test_warm_start_shifts_the_previous_chunk_and_fills_from_retrieval(edm, wins
     r = edm.act(nxt[:1], low, [9], previous=[first.previous[0]])
     np.testing.assert_allclose(r.chunks[0][:8], edm.action_norm.unnormalize(
         first.previous[0].chunk[8:]), atol=_tolerance(edm))
+
+
+def test_the_warm_start_shifts_by_the_steps_actually_executed(edm, wins):
+    """choose_start continues from the previous chunk shifted by what the robot executed since
+    (3 or 5 steps here), not by a fixed T_a; unset, by T_a."""
+    from ragdp.sampling import choose_start
+    plan = edm.plan(sampler="ragdp-warm", num_steps=1, start_sigma=0.5)
+    first = edm.act(np.stack(wins[:2]), plan, [7, 8])
+    obs = np.stack(wins[1:3])
+    obs = edm.quat.apply(obs) if edm.quat is not None else obs
+    retrieved = edm.kb.retrieve(obs).chunks[:, 0]
+    T_a = edm.horizons.n_action_steps
+    for executed in ([3, 5], [None, None]):
+        start = choose_start(plan, edm.kb, obs, first.previous, executed, float("inf"), T_a)
+        assert start.kinds == ["warm", "warm"]
+        for i, n in enumerate(executed):
+            np.testing.assert_array_equal(start.chunks[i], guess(
+                first.previous[i].chunk, retrieved[i], T_a if n is None else n))
+    # the same through Policy.act, with almost no noise: the shifted chunk comes back
+    low = edm.plan(sampler="ragdp-warm", num_steps=1, start_sigma=_lowest(edm))
+    r = edm.act(obs[:1], low, [9], previous=[first.previous[0]], executed=[3])
+    np.testing.assert_allclose(r.chunks[0][:-3], edm.action_norm.unnormalize(
+        first.previous[0].chunk[3:]), atol=_tolerance(edm))
 
 
 def test_a_jump_in_the_observation_is_a_new_episode(edm, wins):
