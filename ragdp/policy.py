@@ -32,6 +32,7 @@ from .quat import QuaternionCanonicalizer
 from .runtime.base import Backend
 from .runtime.eager import EagerBackend
 from .sampling import (
+    Committed,
     RowNoise,
     SamplingPlan,
     Start,
@@ -158,6 +159,7 @@ class Policy:
             "obs_dim": self.observation.dim, "action_dim": self.action_dim,
             "n_obs_steps": self.horizons.n_obs_steps, "horizon": self.horizons.horizon,
             "n_action_steps": self.horizons.n_action_steps,
+            "max_committed": self.max_committed,
             "samplers": self.samplers, "max_steps": self.noise_model.max_steps,
             "defaults": plan_summary(self.plan()),
             "sampler_defaults": {s: plan_summary(self.plan(sampler=s)) for s in self.samplers},
@@ -276,10 +278,13 @@ class Policy:
     def act(self, obs: np.ndarray, plan: SamplingPlan, seeds: list[int],
             previous: list[Previous | None] | None = None,
             images: Mapping[str, np.ndarray] | None = None,
-            executed: list[int | None] | None = None) -> ActResult:
+            executed: list[int | None] | None = None,
+            committed: list[np.ndarray | None] | None = None) -> ActResult:
         """Actions for a batch of raw observation windows (B, T_o, obs_dim), every row with its
         own seed. `previous` (warm plans): per row the session's previous call, or None;
         `executed`: per row the steps the robot executed since that call (unset: T_a).
+        `committed`: per row the raw actions (k, A), k <= `max_committed`, the robot executes
+        from the window's last step on: held fixed in the chunk (ragdp.sampling.Inpainted).
         `images` (image policies only): {camera key: (B, T_o, C, H, W)}, uint8 or float in
         [0, 1]."""
         obs = self.check_obs(obs)
@@ -298,7 +303,7 @@ class Policy:
         frames = FrameFeatures.of(images, list(self.images), previous) \
             if pixels is not None else None
         cond = self._condition(obs, pixels, frames)
-        x, nfe = self._denoise(plan, cond, seeds, start)
+        x, nfe = self._denoise(plan, cond, seeds, start, self._committed(committed, B))
         chunks = self.action_norm.unnormalize(x)
         t2 = time.perf_counter()
         keys = start.keys
@@ -314,8 +319,34 @@ class Policy:
                          retrieval=start.retrieval, starts=start.kinds, errors=start.errors,
                          previous=nexts)
 
+    @property
+    def max_committed(self) -> int:
+        """The most actions a call may hold fixed: the chunk's steps from the window's last."""
+        return self.horizons.horizon - self.horizons.n_obs_steps + 1
+
+    def _committed(self, rows: list[np.ndarray | None] | None, batch: int) -> Committed | None:
+        """Rows' committed actions (raw (k, A)) as the chunk entries they fix, normalised."""
+        if rows is None or all(r is None for r in rows):
+            return None
+        if len(rows) != batch:
+            raise ValueError(f"{len(rows)} committed rows for {batch} observations")
+        T, A, first = self.horizons.horizon, self.action_dim, self.horizons.n_obs_steps - 1
+        values = np.zeros((batch, T, A), np.float32)
+        mask = np.zeros((batch, T, 1), bool)
+        for i, r in enumerate(rows):
+            if r is None:
+                continue
+            r = np.asarray(r, np.float32)
+            if r.ndim != 2 or r.shape[1] != A or not 1 <= len(r) <= self.max_committed:
+                raise ObservationError(f"committed: 1 to {self.max_committed} actions of "
+                                       f"{A} values, got shape {r.shape}")
+            values[i, first:first + len(r)] = self.action_norm.normalize(r)
+            mask[i, first:first + len(r)] = True
+        return Committed(torch.as_tensor(values, device=self.device),
+                         torch.as_tensor(mask, device=self.device))
+
     def _denoise(self, plan: SamplingPlan, cond: torch.Tensor, seeds: list[int],
-                 start: Start) -> tuple[np.ndarray, int]:
+                 start: Start, committed: Committed | None = None) -> tuple[np.ndarray, int]:
         shape = (self.horizons.horizon, self.action_dim)
         noise = RowNoise(seeds, shape, device=self.device, draws=plan.noise_draws)
         net = self.backend.bind(cond)
@@ -323,7 +354,7 @@ class Policy:
                                                                    device=self.device)
         found = None if start.found is None else torch.as_tensor(start.found)
         out = run_plan(plan, self.noise_model, self.noise_model.denoiser(net, cond), noise,
-                       chunks, found)
+                       chunks, found, committed=committed)
         return out.x.float().cpu().numpy(), out.nfe
 
 

@@ -414,16 +414,54 @@ class RowNoise:
         return torch.stack(rows).to(self.device)
 
 
+@dataclass(frozen=True)
+class Committed:
+    """The actions a batch's rows hold fixed (a real-time robot's committed prefix), in the
+    network's units: `values` (B, T_p, A), where `mask` (B, T_p, 1) is True."""
+    values: torch.Tensor
+    mask: torch.Tensor
+
+    def hold(self, x: torch.Tensor, noise: torch.Tensor | None = None,
+             sigma: torch.Tensor | float = 0.0) -> torch.Tensor:
+        """`x` with the committed entries replaced by their values (plus `sigma` x `noise`)."""
+        held = self.values.to(x.dtype) if noise is None else \
+            self.values.to(x.dtype) + sigma * noise
+        return torch.where(self.mask, held, x)
+
+
+class Inpainted:
+    """A denoiser whose estimate of the clean chunk is the committed actions where they are
+    committed (inpainting by replacement: every solver's step then keeps those entries at
+    value + sigma x their start noise, and returns exactly the values at sigma 0, while the
+    network sees them and denoises the rest to agree); a CTM student's jump likewise."""
+
+    def __init__(self, denoiser: Denoiser, committed: Committed):
+        self.denoiser, self.committed = denoiser, committed
+        if hasattr(denoiser, "jump"):
+            self.jump = self._jump
+
+    def __call__(self, x: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:
+        return self.committed.hold(self.denoiser(x, sigma))
+
+    def _jump(self, x: torch.Tensor, t: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
+        values = self.committed.values.to(x.dtype)
+        kept = values + (s / t).to(x.dtype) * (x - values)     # the same noise, scaled to s
+        return torch.where(self.committed.mask, kept, self.denoiser.jump(x, t, s))
+
+
 def run_plan(plan: SamplingPlan, model: NoiseModel, denoiser: Denoiser, noise: RowNoise,
              retrieved: torch.Tensor | None = None, found: torch.Tensor | None = None,
-             callback: Callback | None = None) -> SolverResult:
+             callback: Callback | None = None,
+             committed: Committed | None = None) -> SolverResult:
     """Run `plan` for a batch. `retrieved` (B, T_p, A) is required when the plan starts from
     retrieval; rows where the boolean `found` (B,) is False had no neighbour and start from
-    the prior on the same sigmas. Rows of `noise` give the per-row randomness."""
+    the prior on the same sigmas. Rows of `noise` give the per-row randomness. `committed`:
+    entries held fixed (`Inpainted`); rows without any run exactly as without it."""
     if plan.needs_retrieval and retrieved is None:
         raise SamplingError(f"sampler {plan.sampler!r} needs a retrieved chunk per row")
     if plan.start == "retrieved-only":
-        return SolverResult(retrieved.clone(), 0)
+        x = retrieved.clone()
+        return SolverResult(x if committed is None else committed.hold(x), 0)
     sigmas = plan.sigmas
     eps = noise()
     if plan.start == "prior":
@@ -433,5 +471,8 @@ def run_plan(plan: SamplingPlan, model: NoiseModel, denoiser: Denoiser, noise: R
         if found is not None and not bool(found.all()):
             missing = ~found.to(x.device)
             x[missing] = model.prior(eps[missing], sigmas[0])
+    if committed is not None:
+        x = committed.hold(x, eps, sigmas[0].to(eps.dtype))
+        denoiser = Inpainted(denoiser, committed)
     solve = SOLVERS[BASE_SAMPLERS[plan.base].solver]
     return solve(denoiser, x, sigmas.to(eps.dtype).to(eps.device), noise, callback)

@@ -140,6 +140,11 @@ def bound_problem(f: dataclasses.Field, value: Any, narrower: dict[str, Any] | N
     return None if ok else f"{name} must be {rule}{where}, got {value}"
 
 
+def field_of(cls: type, name: str) -> dataclasses.Field:
+    """The contract field `name` of `cls` (for bound_problem)."""
+    return next(f for f in dataclasses.fields(cls) if f.name == name)
+
+
 def add_sampling_arguments(parser: Any) -> None:
     """The sampling flags of a command line (`--sampler`, `--num-steps`, ...), one per
     SamplingRequest field, with its doc as help; `sampling_from_args` reads them back."""
@@ -191,6 +196,17 @@ class ActRequest(SamplingRequest):
         "is a session by itself.", min_length=1)
     reset: bool = field(default=False, metadata=meta(
         "A new episode in this session: start without the previous chunk."))
+    committed: Matrix | None = opt(
+        "Real-time execution (docs/api.md, Real time): the actions, in raw units, one row per "
+        "control step, that the robot will execute from the observation's last step on "
+        "before this chunk takes over (the head of its action queue while the call is in "
+        "flight), at most `max_committed` rows. The chunk is sampled with them held fixed "
+        "(inpainting by replacement at every step): its first rows are these, the rest "
+        "continues from them.")
+    executed_steps: int | None = opt(
+        "ragdp-warm: the control steps the robot executed since the session's previous call's "
+        "observation; the previous chunk is shifted by them. Unset: `n_action_steps` (a robot "
+        "that executes T_a actions per call and waits for the next).", ge=0)
     timeout_ms: float | None = opt(
         "Deadline in ms from arrival: a request still queued when it passes is dropped, not "
         "computed (504). Also accepted as the X-Request-Timeout-Ms header; gRPC uses the call's "
@@ -283,6 +299,9 @@ class PolicyInfo:
         "`eager` (on the reference network, as the server was told: RAGDP_BACKEND=eager), "
         "`failed` or `stopped` (building ended without an engine: eager from then on); empty "
         "from a server older than this field. The rollout tools wait while it is `building`."))
+    max_committed: int = field(default=0, metadata=meta(
+        "The most actions a request's `committed` may hold: the chunk's steps from the "
+        "observation's last one on, T_p - T_o + 1."))
 
 
 @dataclass

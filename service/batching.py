@@ -226,7 +226,9 @@ class Batcher:
         try:
             res = entry.policy.act(np.stack([j.obs for j in jobs]), plan, [j.seed for j in jobs],
                                    previous=[j.previous for j in jobs] if plan.warm else None,
-                                   images=Job.stack_images(jobs))
+                                   images=Job.stack_images(jobs),
+                                   executed=Job.rows(jobs, "executed"),
+                                   committed=Job.rows(jobs, "committed"))
         except Exception as e:
             ids = ", ".join(j.request_id for j in jobs)
             log.exception("inference failed for %s (batch of %d: %s)", entry.name, len(jobs),

@@ -175,8 +175,8 @@ other fields, a data URL's, a session id's."""
 
 def body_budget(service: PolicyService) -> int | None:
     """Twice the most commas a valid /act body to any served policy holds (one between every
-    two numbers of its observation, in either form, and for an image policy of its camera
-    frames sent as nested lists), and `BUDGET_SLACK`; None while nothing is loaded. Every JSON
+    two numbers of its observation, in either form, of its committed actions, and for an
+    image policy of its camera frames sent as nested lists), and `BUDGET_SLACK`; None while nothing is loaded. Every JSON
     value but the first of a list or object follows a comma, and lists nested without commas
     stop at the parser's depth limit, so this bounds what a body costs to parse; the factor
     leaves a request that is wrong in a small way (a camera too many) to the checks that name
@@ -185,7 +185,8 @@ def body_budget(service: PolicyService) -> int | None:
     for e in service.registry.entries():
         p = e.policy
         T = p.horizons.n_obs_steps
-        n = T * (p.observation.dim + len(p.observation.keys) + 1)
+        n = T * (p.observation.dim + len(p.observation.keys) + 1) \
+            + p.max_committed * (p.action_dim + 1)
         for spec in p.images.values():
             C, H, W = spec.shape
             n += T * (C * H * W + C * H + C + 1)

@@ -16,7 +16,7 @@ import numpy as np
 from ragdp.policy import ObservationError, Policy
 from ragdp.sampling import SamplingError, SamplingPlan
 from ragdp.warm import Previous
-from ragdp_wire.contract import SEED_LIMIT, ActRequest
+from ragdp_wire.contract import SEED_LIMIT, ActRequest, bound_problem, field_of
 
 from .errors import invalid
 from .images import ImageLimits, image_windows
@@ -24,6 +24,7 @@ from .registry import Entry, Registry
 from .sessions import MAX_SESSION_ID
 
 DRAWN_SEED_LIMIT = 1 << 32      # drawn seeds stay exact in JSON clients (doubles)
+EXECUTED_STEPS = field_of(ActRequest, "executed_steps")
 
 
 @dataclass(eq=False)
@@ -40,11 +41,20 @@ class Job:
     reset: bool = False                 # a new episode in that session
     previous: Previous | None = None    # warm plans: the session's last chunk (set by the service)
     images: dict[str, np.ndarray] | None = None   # image policies: camera -> (T_o, C, H, W) uint8
+    committed: np.ndarray | None = None  # (k, A) raw actions held fixed in the chunk
+    executed: int | None = None         # warm plans: steps executed since the previous call
 
     @property
     def key(self) -> tuple:
         """Jobs with equal keys (policy, resolved sampling request) may share a batch."""
         return (self.entry.name, *self.plan.key)
+
+    @staticmethod
+    def rows(jobs: list[Job], name: str) -> list | None:
+        """A batch's per-row `name` (committed, executed) for Policy.act; None when no row
+        has one."""
+        values = [getattr(j, name) for j in jobs]
+        return None if all(v is None for v in values) else values
 
     @staticmethod
     def stack_images(jobs: list[Job]) -> dict[str, np.ndarray] | None:
@@ -65,8 +75,12 @@ def resolve_entry(registry: Registry, name: str | None) -> Entry:
     raise invalid(f"policy: unknown policy {name!r}; loaded: {loaded}")
 
 
-def _as_matrix(value: Any, what: str, rows: int, cols: int) -> np.ndarray:
-    """`value` as a (rows, cols) float32 array, or a message naming `what`."""
+def _as_matrix(value: Any, what: str, rows: int | None, cols: int,
+               max_rows: int | None = None) -> np.ndarray:
+    """`value` as a (rows, cols) float32 array (rows None: 1 to `max_rows` of them), or a
+    message naming `what`."""
+    shape = f"{rows} steps x {cols} values" if rows is not None else \
+        f"1 to {max_rows} steps x {cols} values"
     if isinstance(value, np.ndarray):
         arr = value
     else:
@@ -75,15 +89,16 @@ def _as_matrix(value: Any, what: str, rows: int, cols: int) -> np.ndarray:
             for t, n in enumerate(lengths):
                 if n is not None and n != cols:
                     raise invalid(f"{what}: step {t} has {n} values, expected {cols} "
-                                  f"(must be {rows} steps x {cols} values)")
+                                  f"(must be {shape})")
         try:
             with np.errstate(over="ignore"):     # too large for float32: inf, reported below
                 arr = np.asarray(value, dtype=np.float32)
         except (TypeError, ValueError) as e:
-            raise invalid(f"{what}: not a {rows} x {cols} array of numbers ({e})") from None
-    if arr.shape != (rows, cols):
-        raise invalid(f"{what}: must be {rows} steps x {cols} values, got shape "
-                      f"{tuple(arr.shape)}")
+            raise invalid(f"{what}: not a {shape} array of numbers ({e})") from None
+    ok = arr.shape == (rows, cols) if rows is not None else \
+        arr.ndim == 2 and arr.shape[1] == cols and 1 <= len(arr) <= max_rows
+    if not ok:
+        raise invalid(f"{what}: must be {shape}, got shape {tuple(arr.shape)}")
     with np.errstate(over="ignore"):
         return arr.astype(np.float32, copy=False)
 
@@ -136,6 +151,15 @@ def prepare(registry: Registry, req: ActRequest, timeout_s: float | None = None,
                       f"server's cap of {max_nfe} (RAGDP_MAX_NFE); use fewer num_steps")
     obs = observation_window(entry.policy, req.observation)
     images = image_windows(entry.policy, req.images, limits)
+    committed = None
+    if req.committed is not None:
+        p = entry.policy
+        committed = _as_matrix(req.committed, "committed", None, p.action_dim, p.max_committed)
+        if not np.isfinite(committed).all():
+            raise invalid("committed: NaN and infinity are not allowed")
+    problem = bound_problem(EXECUTED_STEPS, req.executed_steps)
+    if problem:
+        raise invalid(problem)
     if req.seed is None:
         seed = secrets.randbelow(DRAWN_SEED_LIMIT)
     elif not 0 <= req.seed < SEED_LIMIT:
@@ -149,4 +173,5 @@ def prepare(registry: Registry, req: ActRequest, timeout_s: float | None = None,
             raise invalid(f"timeout must be a positive number, got {timeout_s}")
         deadline = now + timeout_s
     return Job(entry, plan, obs, seed, bool(req.return_chunk), deadline, request_id,
-               arrived=now, session=req.session, reset=bool(req.reset), images=images)
+               arrived=now, session=req.session, reset=bool(req.reset), images=images,
+               committed=committed, executed=req.executed_steps)

@@ -209,7 +209,8 @@ def test_health_metrics_openapi(client, window):
     props = schema["components"]["schemas"]["ActRequest"]["properties"]
     assert set(props) == {"observation", "policy", "sampler", "leap_ratio", "num_steps",
                           "base", "seed", "return_chunk", "timeout_ms", "start_sigma",
-                          "retrieval_k", "session", "reset", "images"}
+                          "retrieval_k", "session", "reset", "images",
+                          "committed", "executed_steps"}
     assert props["num_steps"]["minimum"] == 1 and props["leap_ratio"]["exclusiveMaximum"] == 1
     assert {"200", "400", "422", "500", "503", "504"} <= set(act["responses"])
     assert set(schema["paths"]["/metrics"]["get"]["responses"]["200"]["content"]) == \

@@ -42,7 +42,7 @@ class KeyedObservation(_message.Message):
     def __init__(self, keys: _Optional[_Mapping[str, Tensor]] = ...) -> None: ...
 
 class ActRequest(_message.Message):
-    __slots__ = ("policy", "flat", "keyed", "sampler", "num_steps", "leap_ratio", "base", "seed", "return_chunk", "start_sigma", "retrieval_k", "session", "reset", "images")
+    __slots__ = ("policy", "flat", "keyed", "sampler", "num_steps", "leap_ratio", "base", "seed", "return_chunk", "start_sigma", "retrieval_k", "session", "reset", "images", "committed", "executed_steps")
     class ImagesEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -64,6 +64,8 @@ class ActRequest(_message.Message):
     SESSION_FIELD_NUMBER: _ClassVar[int]
     RESET_FIELD_NUMBER: _ClassVar[int]
     IMAGES_FIELD_NUMBER: _ClassVar[int]
+    COMMITTED_FIELD_NUMBER: _ClassVar[int]
+    EXECUTED_STEPS_FIELD_NUMBER: _ClassVar[int]
     policy: str
     flat: Tensor
     keyed: KeyedObservation
@@ -78,7 +80,9 @@ class ActRequest(_message.Message):
     session: str
     reset: bool
     images: _containers.MessageMap[str, Tensor8]
-    def __init__(self, policy: _Optional[str] = ..., flat: _Optional[_Union[Tensor, _Mapping]] = ..., keyed: _Optional[_Union[KeyedObservation, _Mapping]] = ..., sampler: _Optional[str] = ..., num_steps: _Optional[int] = ..., leap_ratio: _Optional[float] = ..., base: _Optional[str] = ..., seed: _Optional[int] = ..., return_chunk: _Optional[bool] = ..., start_sigma: _Optional[float] = ..., retrieval_k: _Optional[int] = ..., session: _Optional[str] = ..., reset: _Optional[bool] = ..., images: _Optional[_Mapping[str, Tensor8]] = ...) -> None: ...
+    committed: Tensor
+    executed_steps: int
+    def __init__(self, policy: _Optional[str] = ..., flat: _Optional[_Union[Tensor, _Mapping]] = ..., keyed: _Optional[_Union[KeyedObservation, _Mapping]] = ..., sampler: _Optional[str] = ..., num_steps: _Optional[int] = ..., leap_ratio: _Optional[float] = ..., base: _Optional[str] = ..., seed: _Optional[int] = ..., return_chunk: _Optional[bool] = ..., start_sigma: _Optional[float] = ..., retrieval_k: _Optional[int] = ..., session: _Optional[str] = ..., reset: _Optional[bool] = ..., images: _Optional[_Mapping[str, Tensor8]] = ..., committed: _Optional[_Union[Tensor, _Mapping]] = ..., executed_steps: _Optional[int] = ...) -> None: ...
 
 class Timing(_message.Message):
     __slots__ = ("queue", "retrieve", "denoise", "total")
@@ -157,7 +161,7 @@ class SamplerDefaults(_message.Message):
     def __init__(self, sampler: _Optional[str] = ..., num_steps: _Optional[int] = ..., leap_ratio: _Optional[float] = ..., base: _Optional[str] = ..., nfe: _Optional[int] = ..., start_sigma: _Optional[float] = ..., retrieval_k: _Optional[int] = ...) -> None: ...
 
 class PolicyInfo(_message.Message):
-    __slots__ = ("name", "task", "model", "observation_keys", "observation_dims", "obs_dim", "action_dim", "n_obs_steps", "horizon", "n_action_steps", "samplers", "max_steps", "defaults", "knowledge_base_entries", "bundle", "fingerprint", "policy", "is_default", "max_nfe", "sampler_defaults", "image_shapes", "engine")
+    __slots__ = ("name", "task", "model", "observation_keys", "observation_dims", "obs_dim", "action_dim", "n_obs_steps", "horizon", "n_action_steps", "samplers", "max_steps", "defaults", "knowledge_base_entries", "bundle", "fingerprint", "policy", "is_default", "max_nfe", "sampler_defaults", "image_shapes", "engine", "max_committed")
     class ObservationDimsEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -201,6 +205,7 @@ class PolicyInfo(_message.Message):
     SAMPLER_DEFAULTS_FIELD_NUMBER: _ClassVar[int]
     IMAGE_SHAPES_FIELD_NUMBER: _ClassVar[int]
     ENGINE_FIELD_NUMBER: _ClassVar[int]
+    MAX_COMMITTED_FIELD_NUMBER: _ClassVar[int]
     name: str
     task: str
     model: str
@@ -223,7 +228,8 @@ class PolicyInfo(_message.Message):
     sampler_defaults: _containers.MessageMap[str, SamplerDefaults]
     image_shapes: _containers.MessageMap[str, Shape]
     engine: str
-    def __init__(self, name: _Optional[str] = ..., task: _Optional[str] = ..., model: _Optional[str] = ..., observation_keys: _Optional[_Iterable[str]] = ..., observation_dims: _Optional[_Mapping[str, int]] = ..., obs_dim: _Optional[int] = ..., action_dim: _Optional[int] = ..., n_obs_steps: _Optional[int] = ..., horizon: _Optional[int] = ..., n_action_steps: _Optional[int] = ..., samplers: _Optional[_Iterable[str]] = ..., max_steps: _Optional[int] = ..., defaults: _Optional[_Union[SamplerDefaults, _Mapping]] = ..., knowledge_base_entries: _Optional[int] = ..., bundle: _Optional[str] = ..., fingerprint: _Optional[str] = ..., policy: _Optional[str] = ..., is_default: _Optional[bool] = ..., max_nfe: _Optional[int] = ..., sampler_defaults: _Optional[_Mapping[str, SamplerDefaults]] = ..., image_shapes: _Optional[_Mapping[str, Shape]] = ..., engine: _Optional[str] = ...) -> None: ...
+    max_committed: int
+    def __init__(self, name: _Optional[str] = ..., task: _Optional[str] = ..., model: _Optional[str] = ..., observation_keys: _Optional[_Iterable[str]] = ..., observation_dims: _Optional[_Mapping[str, int]] = ..., obs_dim: _Optional[int] = ..., action_dim: _Optional[int] = ..., n_obs_steps: _Optional[int] = ..., horizon: _Optional[int] = ..., n_action_steps: _Optional[int] = ..., samplers: _Optional[_Iterable[str]] = ..., max_steps: _Optional[int] = ..., defaults: _Optional[_Union[SamplerDefaults, _Mapping]] = ..., knowledge_base_entries: _Optional[int] = ..., bundle: _Optional[str] = ..., fingerprint: _Optional[str] = ..., policy: _Optional[str] = ..., is_default: _Optional[bool] = ..., max_nfe: _Optional[int] = ..., sampler_defaults: _Optional[_Mapping[str, SamplerDefaults]] = ..., image_shapes: _Optional[_Mapping[str, Shape]] = ..., engine: _Optional[str] = ..., max_committed: _Optional[int] = ...) -> None: ...
 
 class ListPoliciesResponse(_message.Message):
     __slots__ = ("policies",)
