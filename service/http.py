@@ -176,11 +176,11 @@ other fields, a data URL's, a session id's."""
 def body_budget(service: PolicyService) -> int | None:
     """Twice the most commas a valid /act body to any served policy holds (one between every
     two numbers of its observation, in either form, of its committed actions, and for an
-    image policy of its camera frames sent as nested lists), and `BUDGET_SLACK`; None while nothing is loaded. Every JSON
-    value but the first of a list or object follows a comma, and lists nested without commas
-    stop at the parser's depth limit, so this bounds what a body costs to parse; the factor
-    leaves a request that is wrong in a small way (a camera too many) to the checks that name
-    what is wrong."""
+    image policy of its camera frames sent as nested lists), and `BUDGET_SLACK`; None while
+    nothing is loaded. Every JSON value but the first of a list or object follows a comma,
+    and lists nested without commas stop at the parser's depth limit, so this bounds what a
+    body costs to parse; the factor leaves a request that is wrong in a small way (a camera
+    too many) to the checks that name what is wrong."""
     most = None
     for e in service.registry.entries():
         p = e.policy
