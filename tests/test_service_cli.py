@@ -43,7 +43,7 @@ def test_every_setting_is_a_flag_but_the_keys_and_the_docs_list_them(capsys):
     table = (ROOT / "docs" / "serving.md").read_text()
     for name in Settings.model_fields:
         var = f"RAGDP_{name.upper()}"
-        assert f"`{var}`" in table, var
+        assert f"`{var}`" in table, f"{var}: give it a row in docs/serving.md's settings table"
         if name in SECRETS:
             assert f"{flag(name)} " not in text and var in text     # named, environment only
         else:
