@@ -191,6 +191,7 @@ def test_default_names_hold_the_request_and_a_complete_result_is_kept(server, tm
     assert json.loads(first.read_text())["seeds"] == [100001, 100001]
 
 
+@pytest.mark.slow
 def test_a_rollout_waits_for_its_policys_fast_engine(tiny_bundle, tmp_path):
     """A server that has just become ready serves on the eager network while its engines
     build (fast start): the rollout's episodes run once its policy's engine is in."""
