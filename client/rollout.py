@@ -48,6 +48,7 @@ import numpy as np
 from envs.base import EVAL_SEED_START
 from envs.episode import Chunk, call_seed
 from envs.ray_pool import ray_executor
+from envs.realtime import Realtime, add_realtime_arguments, realtime_from_args, realtime_tag
 from envs.runner import (
     add_max_steps_argument,
     begin_run,
@@ -124,8 +125,11 @@ class RemoteAct:
     def __init__(self, server: str, api_key: str | None, timeout_s: float, budget_s: float,
                  policy: str, request: SamplingRequest, grow: GrowKB | None = None,
                  index: tuple[int, ...] | None = None,
-                 cameras: dict[str, str] | None = None):
+                 cameras: dict[str, str] | None = None, n_obs_steps: int = 2,
+                 max_committed: int = 0):
         self.transport = connect(server, api_key, timeout_s, RetryPolicy(budget_s=budget_s))
+        # real time (envs.realtime): the chunk from the window's last step, the prefix cap
+        self.n_obs_steps, self.max_committed = n_obs_steps, max_committed
         self.policy, self.request, self.grow = policy, request, grow
         self.index = None if index is None else np.asarray(index)
         self.cameras = dict(cameras or {})
@@ -137,7 +141,11 @@ class RemoteAct:
         self.episode_seed, self.calls = seed, 0
         self.session = f"rollout-{uuid.uuid4().hex[:12]}-{seed}"
 
-    def __call__(self, obs, images: dict[str, np.ndarray] | None = None) -> Chunk:
+    def __call__(self, obs, images: dict[str, np.ndarray] | None = None,
+                 committed: np.ndarray | None = None, executed_steps: int | None = None,
+                 ahead: bool = False) -> Chunk:
+        """One call. Real time (envs.realtime): `committed` and `executed_steps` go with the
+        request, and with `ahead` the chunk's actions from the window's last step come back."""
         if self.index is not None:
             obs = obs[..., self.index]
         frames = ({key: images[camera] for key, camera in self.cameras.items()}
@@ -145,10 +153,14 @@ class RemoteAct:
         r = self.transport.act(ActRequest(observation=obs, images=frames, policy=self.policy,
                                           seed=call_seed(self.episode_seed, self.calls),
                                           session=self.session, reset=self.calls == 0,
+                                          return_chunk=ahead, committed=committed,
+                                          executed_steps=executed_steps,
                                           **self.request.as_dict()))
         self.calls += 1
         info = {k: v for k, v in to_json(r).items() if k not in ("actions", "chunk", "policy")}
-        return Chunk(r.actions, info)
+        return Chunk(r.actions, info,
+                     ahead=r.chunk[self.n_obs_steps - 1:] if ahead and r.chunk is not None
+                     else None)
 
     def end_episode(self, seed: int, success: bool, observations, actions) -> None:
         if self.grow is not None and success:
@@ -316,6 +328,25 @@ def format_summary(s: dict[str, Any]) -> str:
         rows.append((label, f"p50 {ms(d, 'p50')}  p95 {ms(d, 'p95')}  p99 {ms(d, 'p99')}"))
     aps = s.get("actions_per_s")
     rows.append(("actions per second", "-" if aps is None else f"{aps:.1f}"))
+    rt = s.get("realtime")
+    if rt:
+        cfg = s.get("realtime_config") or {}
+        d = rt["delay_steps"]
+
+        def f(v, spec=".2f"):
+            return "-" if v is None else format(v, spec)
+        rows += [
+            ("real time", f"{rt['mode']} (delay {cfg.get('delay_steps', '-')} steps / "
+                          f"+{cfg.get('delay_ms', 0):g} ms, aggregate {cfg.get('aggregate')})"),
+            ("delay steps per call", f"p50 {f(d.get('p50'), '.0f')}  p99 "
+                                     f"{f(d.get('p99'), '.0f')}"),
+            ("stalls / idle steps", f"{f(rt['stalls'], '.1f')} / {f(rt['idle_steps'], '.1f')} "
+                                    f"per episode ({rt['stall_episodes']} episodes stalled)"),
+            ("jerk boundary / within", f"{f(rt['boundary_jerk'], '.4f')} / "
+                                       f"{f(rt['within_jerk'], '.4f')} (ratio "
+                                       f"{f(rt['jerk_ratio'])})"),
+            ("time to success s", f(rt["time_to_success_s"])),
+        ]
     width = max(len(k) for k, _ in rows)
     return "\n".join(f"{k:<{width}}  {v}" for k, v in rows)
 
@@ -368,7 +399,7 @@ def wait_for_engine(server: str, policy: PolicyInfo, api_key: str | None = None,
 
 
 def default_out(task: str, policy: PolicyInfo, request: SamplingRequest, seed: int,
-                max_steps: int | None) -> Path:
+                max_steps: int | None, realtime: Realtime | None = None) -> Path:
     """Where a rollout writes without --out: under $RAGDP_RESULTS (envs.runner.
     default_results_dir) rollouts/, named by the task, the policy, every setting of the
     resolved request and a first seed or episode cap that is not the default, so that runs
@@ -379,6 +410,8 @@ def default_out(task: str, policy: PolicyInfo, request: SamplingRequest, seed: i
         parts.append(f"seed{seed}")
     if max_steps is not None:
         parts.append(f"max{max_steps}")
+    if realtime is not None:
+        parts.append(realtime_tag(realtime))
     return default_results_dir() / "rollouts" / f"{'-'.join(parts)}.json"
 
 
@@ -402,14 +435,17 @@ def rollout(task: str, server: str, request: SamplingRequest, episodes: int, see
             progress: bool = True, ray: str | None = None, grow_kb: bool = False,
             policy: str | None = None, video: str | Path | None = None,
             video_episodes: int = 4, video_size: tuple[int, int] | None = None,
-            overwrite: bool = False, engine_wait_s: float = ENGINE_WAIT_S) -> dict[str, Any]:
+            overwrite: bool = False, engine_wait_s: float = ENGINE_WAIT_S,
+            realtime: Realtime | None = None) -> dict[str, Any]:
     """Run a rollout and return (and write) its summary. KeyboardInterrupt carries the partial
     summary in its args. `grow_kb`: every successful episode is added to the server's
     knowledge base as it ends (the admin call; RAGDP_ADMIN_KEY), so later episodes retrieve
     from it. `video`: a directory for MP4s of the first `video_episodes` episodes
     (envs/video.py), listed in the summary's `videos`. A complete result in `out` is replaced
     only with `overwrite` (or continued with `resume`). Before the first episode it waits up
-    to `engine_wait_s` for the policy's fast engine (`wait_for_engine`)."""
+    to `engine_wait_s` for the policy's fast engine (`wait_for_engine`). `realtime`: the
+    episodes run on the simulated clock (envs.realtime), the robot moving while calls are in
+    flight."""
     policy, request = plan_run(task, server, request, api_key, timeout_s, budget_s, policy)
     if out and not resume and not overwrite:
         refuse_complete(out)            # before waiting for anything
@@ -432,7 +468,13 @@ def rollout(task: str, server: str, request: SamplingRequest, episodes: int, see
                       index)
     cameras, env = policy_cameras(policy, task)
     factory = functools.partial(_make_remote, server, api_key, timeout_s, budget_s,
-                                policy.name, request, grow, index, cameras)
+                                policy.name, request, grow, index, cameras,
+                                policy.n_obs_steps, policy.max_committed)
+    if realtime is not None:
+        if realtime.mode == "prefix" and not policy.max_committed:
+            raise ConfigError(f"--realtime prefix: the server's policy {policy.name!r} takes no "
+                              "committed actions (an older server); use --realtime async")
+        env = dataclasses.replace(env, realtime=realtime)
     seeds = list(range(seed, seed + episodes))
     if video is not None:
         try:
@@ -448,6 +490,7 @@ def rollout(task: str, server: str, request: SamplingRequest, episodes: int, see
               "max_steps": max_steps or get_task(task).max_steps,
               "seeds": [seeds[0], seeds[-1]], "num_envs": num_envs,
               "engine": policy.engine or None,        # what ran the network at the start
+              "realtime_config": realtime.as_dict() if realtime else None,
               **({"grow_kb": True} if grow_kb else {})}
     if out:
         begin_run(out, header, resume, overwrite)
@@ -521,24 +564,26 @@ def main(argv: list[str] | None = None) -> int:
                     help="add every successful episode to the server's knowledge base as it "
                          "ends (its admin call: RAGDP_ADMIN_KEY; HTTP; not resumable)")
     add_video_arguments(ap)
+    add_realtime_arguments(ap)
     args = ap.parse_args(argv)
     if args.ray:
         require("python -m client.rollout --ray", "ray")
     try:
         request = sampling_from_args(args)
+        realtime = realtime_from_args(args)
     except ValueError as e:
         raise ConfigError(str(e)) from None
     out = args.out
     if out is None:
         info, resolved = plan_run(args.task, args.server, request, args.api_key, args.timeout,
                                   args.retry_budget, args.policy, check=False)
-        out = default_out(args.task, info, resolved, args.seed, args.max_steps)
+        out = default_out(args.task, info, resolved, args.seed, args.max_steps, realtime)
     try:
         s = rollout(args.task, args.server, request, args.episodes, args.seed, args.num_envs,
                     out, args.resume, args.api_key, args.timeout, args.retry_budget,
                     args.max_steps, not args.no_progress, args.ray, args.grow_kb, args.policy,
                     args.video, args.video_episodes, args.video_size, args.overwrite,
-                    args.engine_wait)
+                    args.engine_wait, realtime)
     except KeyboardInterrupt as e:
         s = e.args[0] if e.args and isinstance(e.args[0], dict) else None
         if s:

@@ -12,8 +12,11 @@ The paper grid, per task (policies "<task>-ddpm" and "<task>-edm"):
   EDM policy:  dpmpp-40 (base); dpmpp at 10, 4, 2 steps; ragdp-ve at r = 0.75, 0.875, 0.95
   CTM policy:  ctm at 1..4 steps, when the server offers a "<task>-ctm" policy
 A custom grid is a YAML or JSON list of {name, policy, sampler, num_steps?, leap_ratio?,
-base?, reference?}: `policy` is a full name or a suffix after "<task>-"; `reference` names the
-config whose success is the recovery-rate denominator (a config without one is its own).
+base?, start_sigma?, retrieval_k?, reference?, realtime?}: `policy` is a full name or a suffix
+after "<task>-"; `reference` names the config whose success is the recovery-rate denominator
+(a config without one is its own); `realtime` ({mode, delay_steps?, delay_ms?, threshold?,
+aggregate?}, envs/realtime.py) runs that configuration on the simulated clock (`--realtime`
+and its flags: every configuration without one of its own).
 
 Every configuration is one rollout with its own result file in OUT/, so a sweep resumes
 configuration by configuration (and inside an unfinished one, episode by episode). At the end
@@ -33,6 +36,7 @@ from pathlib import Path
 from typing import Any
 
 from envs.base import EVAL_SEED_START
+from envs.realtime import Realtime, add_realtime_arguments, realtime_from_args
 from envs.runner import add_max_steps_argument, check_same_run, default_results_dir
 from envs.tasks import get_task, task_names
 from envs.video import add_video_arguments
@@ -127,6 +131,16 @@ def resolve_grid(grid: list[dict], task: str, offered: dict[str, PolicyInfo]) ->
     return out
 
 
+def config_realtime(c: dict, default: Realtime | None) -> Realtime | None:
+    """A configuration's real-time settings: its own `realtime` entry, else `default`."""
+    if "realtime" not in c:
+        return default
+    try:
+        return Realtime(**c["realtime"]) if c["realtime"] else None
+    except (TypeError, ValueError) as e:
+        raise ConfigError(f"configuration {c['name']!r}: realtime: {e}") from None
+
+
 def table_rows(configs: list[dict], results: dict[str, dict]) -> list[dict[str, Any]]:
     rows = []
     for c in configs:
@@ -142,8 +156,21 @@ def table_rows(configs: list[dict], results: dict[str, dict]) -> list[dict[str, 
             "nfe": s["nfe_per_call"], "latency_p50_ms": s["call_latency_ms"]["p50"],
             "latency_per_action_ms": s["latency_per_action_ms"],
             "coverage": s.get("mean_max_coverage"),
+            **realtime_columns(s),
         })
     return rows
+
+
+def realtime_columns(s: dict) -> dict[str, Any]:
+    """A real-time result's columns (none for a result of the waiting simulator)."""
+    rt, cfg = s.get("realtime"), s.get("realtime_config")
+    if not rt or not cfg:
+        return {}
+    return {"mode": cfg["mode"], "delay_steps": cfg.get("delay_steps"),
+            "delay_ms": cfg.get("delay_ms"), "aggregate": cfg.get("aggregate"),
+            "delay_p50": rt["delay_steps"]["p50"], "stalls": rt["stalls"],
+            "idle_steps": rt["idle_steps"], "jerk_ratio": rt["jerk_ratio"],
+            "time_to_success_s": rt["time_to_success_s"]}
 
 
 def _fmt(v: Any, pct: bool = False) -> str:
@@ -156,7 +183,8 @@ def _fmt(v: Any, pct: bool = False) -> str:
 
 def write_table(rows: list[dict], out: Path) -> None:
     with open(out / "table.csv", "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        fields = list(dict.fromkeys(k for r in rows for k in r))
+        w = csv.DictWriter(f, fieldnames=fields)
         w.writeheader()
         w.writerows(rows)
     lines = ["| config | sampler | NFE | success | 95% CI | recovery | latency p50 (ms/call) | "
@@ -169,6 +197,16 @@ def write_table(rows: list[dict], out: Path) -> None:
                      f"{_fmt(r['recovery'], True)} | "
                      f"{_fmt(r['latency_p50_ms'])} | {_fmt(r['latency_per_action_ms'])} | "
                      f"{r['episodes']} ({r['errors']}) |")
+    timed = [r for r in rows if "mode" in r]
+    if timed:
+        lines += ["", "| config | real time | delay steps (p50) | stalls / episode | idle steps "
+                  "/ episode | boundary / within jerk | time to success (s) |",
+                  "|---|---|---|---|---|---|---|"]
+        for r in timed:
+            lines.append(f"| {r['config']} | {r['mode']} {r['aggregate']} | "
+                         f"{_fmt(r['delay_p50'])} | {_fmt(r['stalls'])} | "
+                         f"{_fmt(r['idle_steps'])} | {_fmt(r['jerk_ratio'])} | "
+                         f"{_fmt(r['time_to_success_s'])} |")
     (out / "table.md").write_text("\n".join(lines) + "\n")
 
 
@@ -216,7 +254,8 @@ def run_grid(task: str, configs: list[dict], out: Path, *, server: str, episodes
              timeout_s: float = 60.0, budget_s: float = 20.0,
              progress: bool = True, ray: str | None = None, video: Path | None = None,
              video_episodes: int = 4, video_size: tuple[int, int] | None = None,
-             overwrite: bool = False) -> list[dict[str, Any]]:
+             overwrite: bool = False,
+             realtime: Realtime | None = None) -> list[dict[str, Any]]:
     """Run every configuration (reusing finished rows of the same configuration; with
     `overwrite`, running each again from scratch), then write the table and the plots into
     `out`; returns the rows."""
@@ -226,13 +265,15 @@ def run_grid(task: str, configs: list[dict], out: Path, *, server: str, episodes
     for i, c in enumerate(configs, 1):
         path = out / f"{c['name']}.json"
         request = SamplingRequest(**{k: c.get(k) for k in SAMPLING_FIELDS})
+        rt = config_realtime(c, realtime)
         if path.exists() and not overwrite:
             prev = json.loads(path.read_text())
             policy, resolved = plan_run(task, server, request, api_key, timeout_s, budget_s,
                                         c["policy"], check=False)
             header = {"task": task, "policy": policy.name,
                       "policy_fingerprint": policy.fingerprint or None, **resolved.as_dict(),
-                      "max_steps": max_steps or get_task(task).max_steps, "seeds": [seed]}
+                      "max_steps": max_steps or get_task(task).max_steps, "seeds": [seed],
+                      "realtime_config": rt.as_dict() if rt else None}
             check_same_run(path, prev, header)
             if prev.get("complete") and prev["episodes"] == episodes:
                 results[c["name"]] = prev
@@ -246,7 +287,7 @@ def run_grid(task: str, configs: list[dict], out: Path, *, server: str, episodes
                                          budget_s=budget_s, max_steps=max_steps, progress=progress,
                                          ray=ray, policy=c["policy"], video=video,
                                          video_episodes=video_episodes,
-                                         video_size=video_size)
+                                         video_size=video_size, realtime=rt)
         except KeyboardInterrupt:
             print(f"interrupted in {c['name']}: rerun the same command to resume",
                   file=sys.stderr)
@@ -275,9 +316,14 @@ def main(argv: list[str] | None = None) -> int:
                     help="run every configuration again, replacing its finished result")
     ap.add_argument("--no-progress", action="store_true")
     add_video_arguments(ap)
+    add_realtime_arguments(ap)
     args = ap.parse_args(argv)
     if args.ray:
         require("python -m client.sweep --ray", "ray")
+    try:
+        realtime = realtime_from_args(args)
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
     offered = {p.name: p for p in server_policies(args.server, args.api_key, args.timeout,
                                                    args.retry_budget)}
     configs = resolve_grid(load_grid(args.grid), args.task, offered)
@@ -287,7 +333,8 @@ def main(argv: list[str] | None = None) -> int:
                     seed=args.seed, num_envs=args.num_envs, max_steps=args.max_steps,
                     api_key=args.api_key, timeout_s=args.timeout, budget_s=args.retry_budget,
                     progress=not args.no_progress, ray=args.ray, video=args.video,
-                    video_episodes=args.video_episodes, video_size=args.video_size)
+                    video_episodes=args.video_episodes, video_size=args.video_size,
+                    overwrite=args.overwrite, realtime=realtime)
     print((out / "table.md").read_text())
     print(f"sweep results in {out}", file=sys.stderr)
     if any(r["errors"] for r in rows):

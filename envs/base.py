@@ -41,6 +41,20 @@ class TaskSpec(TaskFeatures):
     control_freq: int                      # Hz
     action_normalization: str = "identity"  # "identity" (delta actions in [-1,1]) or "minmax"
     env_kwargs: dict[str, Any] = field(default_factory=dict, hash=False, compare=False)
+    # what holding still means while the robot waits for a chunk (real time: envs.realtime):
+    # "zero_delta" (robosuite's OSC takes motion deltas) or "last_target" (Push-T's action is
+    # the agent's target position)
+    hold: str = "zero_delta"
+
+    def hold_action(self, last: np.ndarray | None, obs: dict[str, np.ndarray]) -> np.ndarray:
+        """The action that holds the robot still: zero motion with the last gripper command
+        (open before the first) for a delta controller; the last target (the agent's position
+        before the first) for a position target."""
+        if self.hold == "last_target":
+            return np.asarray(last if last is not None else obs["agent_pos"], np.float64).copy()
+        a = np.zeros(self.action_dim)
+        a[-1] = -1.0 if last is None else last[-1]
+        return a
 
     def flatten_obs(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         """Concatenate an observation dict into the flat vector in `obs_keys` order."""

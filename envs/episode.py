@@ -30,6 +30,8 @@ from .base import TaskEnv
 class Chunk:
     actions: np.ndarray                       # (n, action_dim), n >= 1, executed in order
     info: dict[str, Any] = field(default_factory=dict)   # nfe, server timing, retrieval, ...
+    # real time (envs.realtime): every action of the chunk from the window's last step on
+    ahead: np.ndarray | None = None
 
 
 ActFn = Callable[[np.ndarray], Chunk]
@@ -53,6 +55,9 @@ class EpisodeRecord:
     call_info: list[dict[str, Any]]           # what each call reported (nfe, timing_ms, ...)
     wall_s: float
     error: str | None = None                  # set when the episode could not be finished
+    # real time (envs.realtime): mode, stalls, idle_steps, delay_steps (per call), jerks,
+    # time_to_success_s
+    realtime: dict[str, Any] | None = None
 
     def to_json(self) -> dict[str, Any]:
         """As recorded: times rounded to 0.01 ms (call_ms, every `*_ms` of call_info) and
@@ -195,8 +200,27 @@ def summarize(records: list[EpisodeRecord]) -> dict[str, Any]:
     if milestones:  # share of episodes that passed each sub-task milestone
         out["milestones"] = {k: float(np.mean([r.score.get(k, 0.0) for r in done]))
                              for k in milestones}
+    if any(r.realtime for r in done):
+        out["realtime"] = summarize_realtime([r.realtime for r in done if r.realtime])
     if done and "coverage" in done[0].score:
         out["mean_max_coverage"] = float(np.mean([r.score["coverage"] for r in done]))
         out["mean_score"] = float(np.mean([r.score.get("reward", r.score["coverage"])
                                            for r in done]))
     return out
+
+
+def summarize_realtime(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    """The real-time numbers of a run's episodes (envs.realtime): means per episode, the
+    delay per call, and the boundary jerk against the within-chunk jerk."""
+    def mean(key: str) -> float | None:
+        v = [r[key] for r in runs if r.get(key) is not None]
+        return float(np.mean(v)) if v else None
+    delays = [d for r in runs for d in r["delay_steps"]]
+    boundary, within = mean("boundary_jerk"), mean("within_jerk")
+    return {"mode": runs[0]["mode"], "stalls": mean("stalls"),
+            "stall_episodes": sum(1 for r in runs if r["stalls"]),
+            "idle_steps": mean("idle_steps"), "start_wait_steps": mean("start_wait_steps"),
+            "delay_steps": _percentiles(delays), "boundary_jerk": boundary,
+            "within_jerk": within,
+            "jerk_ratio": boundary / within if boundary is not None and within else None,
+            "time_to_success_s": mean("time_to_success_s")}

@@ -14,6 +14,7 @@ work as in client.rollout (envs/video.py, TaskSpec.cameras).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import functools
 import json
 import sys
@@ -25,6 +26,7 @@ from ragdp_wire.contract import SamplingRequest, add_sampling_arguments, samplin
 
 from .base import EVAL_SEED_START
 from .episode import Chunk, call_seed
+from .realtime import Realtime, add_realtime_arguments, realtime_from_args
 from .runner import (
     add_max_steps_argument,
     begin_run,
@@ -68,20 +70,30 @@ class InProcessPolicy:
         """A new episode: new per-call seeds, and no warm start from the last one."""
         self.episode_seed, self.calls, self.previous = seed, 0, None
 
-    def __call__(self, obs, images=None):
+    @property
+    def max_committed(self) -> int:
+        return self.policy.max_committed
+
+    def __call__(self, obs, images=None, committed=None, executed_steps=None, ahead=False):
+        """One call; real time (envs.realtime): `committed` held fixed, the previous chunk
+        shifted by `executed_steps`, and with `ahead` the chunk from the window's last step."""
         if self.index is not None:
             obs = obs[..., self.index]
         frames = ({key: images[camera][None] for key, camera in self.cameras.items()}
                   if self.cameras else None)
         r = self.policy.act(obs[None], self.plan, [call_seed(self.episode_seed, self.calls)],
-                            previous=[self.previous] if self.plan.warm else None, images=frames)
+                            previous=[self.previous] if self.plan.warm else None, images=frames,
+                            executed=None if executed_steps is None else [executed_steps],
+                            committed=None if committed is None else [committed])
         self.calls += 1
         if r.errors:
             raise RuntimeError(r.errors[0])
         self.previous = r.previous[0] if r.previous else None
+        first = self.policy.horizons.n_obs_steps - 1
         return Chunk(r.actions[0], {"nfe": r.nfe,
                                     "start": r.starts[0],
-                                    "retrieve_ms": r.retrieve_ms, "denoise_ms": r.denoise_ms})
+                                    "retrieve_ms": r.retrieve_ms, "denoise_ms": r.denoise_ms},
+                     ahead=r.chunks[0][first:] if ahead else None)
 
 
 def _make_policy(*args, **kwargs) -> InProcessPolicy:
@@ -133,7 +145,8 @@ def describe(bundle: str, policy: str | None, task: str | None = None) -> dict:
 def evaluate(task: str, bundle: str, info: dict, factory, seeds: list[int], config: dict, *,
              workers: int, max_steps: int | None = None, out: Path | None = None,
              resume: bool = False, progress: bool = True, video: Path | None = None,
-             video_episodes: int = 4, video_size: tuple[int, int] | None = None) -> dict:
+             video_episodes: int = 4, video_size: tuple[int, int] | None = None,
+             realtime: Realtime | None = None) -> dict:
     """Run `factory`'s act-function over `seeds` and summarise; `config` describes the run in
     the summary. With `out`, episodes go to out.jsonl.gz as they end and the summary to out.
     `video`: MP4s of the first `video_episodes` episodes there (envs/video.py); an image
@@ -150,9 +163,12 @@ def evaluate(task: str, bundle: str, info: dict, factory, seeds: list[int], conf
                 video_size, get_task(task).control_freq))
         except ValueError as e:
             raise ConfigError(str(e)) from None
+    if realtime is not None:        # episodes on the simulated clock (envs.realtime)
+        env = dataclasses.replace(env, realtime=realtime)
     header = {"task": task, "bundle": bundle, "policy": info["policy"],
               "policy_fingerprint": info.get("fingerprint"), **config,
-              "max_steps": max_steps or get_task(task).max_steps, "seeds": [seeds[0], seeds[-1]]}
+              "max_steps": max_steps or get_task(task).max_steps, "seeds": [seeds[0], seeds[-1]],
+              "realtime_config": realtime.as_dict() if realtime else None}
     existed = out is not None and out.exists()
     if out:
         begin_run(out, header, resume)
@@ -192,7 +208,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--resume", action="store_true")
     ap.add_argument("--no-progress", action="store_true")
     add_video_arguments(ap)
+    add_realtime_arguments(ap)
     args = ap.parse_args(argv)
+    try:
+        realtime = realtime_from_args(args)
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
     try:
         get_task(args.task)
     except KeyError as e:
@@ -209,7 +230,8 @@ def main(argv: list[str] | None = None) -> int:
                        list(range(args.seed, args.seed + args.episodes)), request.as_dict(),
                        workers=args.workers, max_steps=args.max_steps, out=args.out,
                        resume=args.resume, progress=not args.no_progress, video=args.video,
-                       video_episodes=args.video_episodes, video_size=args.video_size)
+                       video_episodes=args.video_episodes, video_size=args.video_size,
+                       realtime=realtime)
     lo, hi = summary["ci95"]
     rate, ms = summary["success_rate"], summary["latency_per_action_ms"]
     print(f"{args.task} {info['policy']} {args.sampler or 'default'}: success "

@@ -193,7 +193,7 @@ class ResumeMismatch(ConfigError):
 
 
 # What makes two runs' episodes the same experiment; a summary's header records them all.
-RUN_KEYS = ("task", "policy", *SAMPLING_FIELDS, "max_steps")
+RUN_KEYS = ("task", "policy", *SAMPLING_FIELDS, "max_steps", "realtime_config")
 
 
 def add_max_steps_argument(ap: argparse.ArgumentParser) -> None:

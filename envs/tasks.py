@@ -38,7 +38,7 @@ TASKS: Mapping[str, TaskSpec] = MappingProxyType({
     "pusht": TaskSpec(
         **TASK_FEATURES["pusht"].features_fields(), env_name="gym_pusht/PushT-v0", env_type=2,
         max_steps=300, control_freq=10, action_normalization="minmax",
-        env_kwargs={"obs_type": "environment_state_agent_pos"}),
+        env_kwargs={"obs_type": "environment_state_agent_pos"}, hold="last_target"),
 })
 
 # task name -> (module, class) of its env and expert; imported only when asked for.

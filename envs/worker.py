@@ -22,6 +22,7 @@ from typing import Any, Protocol
 from ragdp.errors import ConfigError
 
 from .episode import ActFn, EpisodeRecord, run_episode
+from .realtime import Realtime, run_realtime_episode
 from .video import VideoConfig
 
 _STATE: dict[str, Any] = {}
@@ -30,9 +31,11 @@ _STATE: dict[str, Any] = {}
 @dataclass(frozen=True)
 class EpisodeEnv:
     """What a worker's env renders: `cameras` ((camera key, (H, W)) pairs) into every
-    observation, for an image policy; `video`: the run's videos (its recorded seeds only)."""
+    observation, for an image policy; `video`: the run's videos (its recorded seeds only);
+    `realtime`: the run's episodes on the simulated clock (envs.realtime)."""
     cameras: tuple[tuple[str, tuple[int, int]], ...] = ()
     video: VideoConfig | None = None
+    realtime: Realtime | None = None        # run on the simulated clock (envs.realtime)
 
 
 class WorkerSetupError(ConfigError):
@@ -58,6 +61,7 @@ def setup(task: str, make_act: Callable[[], ActFn], env: EpisodeEnv | None = Non
     _STATE.clear()
     env = env or EpisodeEnv()
     _STATE["video"] = env.video
+    _STATE["realtime"] = env.realtime
     try:
         from .tasks import make_env
         _STATE["env"] = make_env(task, cameras=dict(env.cameras),
@@ -77,8 +81,13 @@ def run_one(seed: int, n_obs_steps: int, n_action_steps: int, max_steps: int | N
         if config is not None and config.records(seed):
             from .video import EpisodeVideo
             video = EpisodeVideo(config, seed)
-        rec = run_episode(_STATE["env"], seed, _STATE["act"], n_obs_steps, n_action_steps,
-                          max_steps, video=video)
+        rt: Realtime | None = _STATE.get("realtime")
+        if rt is None:
+            rec = run_episode(_STATE["env"], seed, _STATE["act"], n_obs_steps, n_action_steps,
+                              max_steps, video=video)
+        else:
+            rec = run_realtime_episode(_STATE["env"], seed, _STATE["act"], n_obs_steps,
+                                       n_action_steps, rt, max_steps, video=video)
         if video is not None:
             video.close(rec.success)
     except Exception as e:  # noqa: BLE001 - recorded, not swallowed

@@ -37,6 +37,7 @@ from .sampling import (
     SamplingPlan,
     Start,
     choose_start,
+    commitment,
     resolve,
     run_plan,
     samplers_for,
@@ -303,7 +304,10 @@ class Policy:
         frames = FrameFeatures.of(images, list(self.images), previous) \
             if pixels is not None else None
         cond = self._condition(obs, pixels, frames)
-        x, nfe = self._denoise(plan, cond, seeds, start, self._committed(committed, B))
+        held = commitment(self._committed(committed, B), start,
+                          self.horizons.n_obs_steps - 1, self.horizons.horizon,
+                          device=self.device)
+        x, nfe = self._denoise(plan, cond, seeds, start, held)
         chunks = self.action_norm.unnormalize(x)
         t2 = time.perf_counter()
         keys = start.keys
@@ -324,26 +328,25 @@ class Policy:
         """The most actions a call may hold fixed: the chunk's steps from the window's last."""
         return self.horizons.horizon - self.horizons.n_obs_steps + 1
 
-    def _committed(self, rows: list[np.ndarray | None] | None, batch: int) -> Committed | None:
-        """Rows' committed actions (raw (k, A)) as the chunk entries they fix, normalised."""
+    def _committed(self, rows: list[np.ndarray | None] | None,
+                   batch: int) -> list[np.ndarray | None] | None:
+        """Rows' committed actions (raw (k, A)), checked and normalised."""
         if rows is None or all(r is None for r in rows):
             return None
         if len(rows) != batch:
             raise ValueError(f"{len(rows)} committed rows for {batch} observations")
-        T, A, first = self.horizons.horizon, self.action_dim, self.horizons.n_obs_steps - 1
-        values = np.zeros((batch, T, A), np.float32)
-        mask = np.zeros((batch, T, 1), bool)
-        for i, r in enumerate(rows):
+        out: list[np.ndarray | None] = []
+        for r in rows:
             if r is None:
+                out.append(None)
                 continue
             r = np.asarray(r, np.float32)
-            if r.ndim != 2 or r.shape[1] != A or not 1 <= len(r) <= self.max_committed:
+            if r.ndim != 2 or r.shape[1] != self.action_dim or \
+                    not 1 <= len(r) <= self.max_committed:
                 raise ObservationError(f"committed: 1 to {self.max_committed} actions of "
-                                       f"{A} values, got shape {r.shape}")
-            values[i, first:first + len(r)] = self.action_norm.normalize(r)
-            mask[i, first:first + len(r)] = True
-        return Committed(torch.as_tensor(values, device=self.device),
-                         torch.as_tensor(mask, device=self.device))
+                                       f"{self.action_dim} values, got shape {r.shape}")
+            out.append(np.asarray(self.action_norm.normalize(r), np.float32))
+        return out
 
     def _denoise(self, plan: SamplingPlan, cond: torch.Tensor, seeds: list[int],
                  start: Start, committed: Committed | None = None) -> tuple[np.ndarray, int]:

@@ -333,6 +333,7 @@ class Start:
     retrieval: list[dict | None] | None = None   # per row {distance, demo, step}
     keys: np.ndarray | None = None   # (B, key) the windows embedded, when retrieved
     errors: dict[int, str] = dataclasses.field(default_factory=dict)   # rows without answer
+    shifts: list[int | None] | None = None   # warm rows: the steps their previous was shifted
 
 
 def choose_start(plan: SamplingPlan, kb, obs: np.ndarray, previous: Sequence | None = None,
@@ -362,14 +363,48 @@ def choose_start(plan: SamplingPlan, kb, obs: np.ndarray, previous: Sequence | N
                               "and this leap ratio returns the retrieved chunk itself; use a "
                               "smaller leap_ratio")
         kinds[i] = "prior"
+    shifts: list[int | None] = [None] * B
     if plan.warm and previous is not None:
         for i, prev in enumerate(previous):
             if prev is not None and np.linalg.norm(r.keys[i] - prev.key) <= jump_limit:
                 shift = default_executed if executed is None or executed[i] is None \
                     else int(executed[i])
                 start[i] = guess(prev.chunk, start[i], shift)
-                found[i], kinds[i] = True, "warm"
-    return Start(start, found, kinds, retrieval, r.keys, errors)
+                found[i], kinds[i], shifts[i] = True, "warm", shift
+    return Start(start, found, kinds, retrieval, r.keys, errors, shifts)
+
+
+def commitment(committed: Sequence[np.ndarray | None] | None, start: Start, first: int,
+               horizon: int, dtype=torch.float32, device="cpu") -> Committed | None:
+    """What each row holds while it is denoised (`Inpainted`), from its committed actions
+    (normalised, (k, A), for the chunk's steps first .. first + k - 1: first = T_o - 1, the
+    window's last step): those entries exactly; and for a warm row (its previous chunk
+    shifted, `start.shifts`) the steps after them that the previous chunk still covers,
+    softly, towards the previous plan, with RTC's weights (Black, Galliker, Levine 2025):
+    c (e^c - 1) / (e - 1), c falling from 1 to 0 over that overlap. The new chunk then takes
+    over from the old plan gradually instead of jumping to its own at the prefix's end.
+    None when no row commits anything."""
+    if committed is None or all(c is None for c in committed):
+        return None
+    B = len(committed)
+    A = next(c for c in committed if c is not None).shape[1]
+    values = np.zeros((B, horizon, A), np.float32)
+    mask = np.zeros((B, horizon, 1), np.float32)
+    for i, c in enumerate(committed):
+        if c is None:
+            continue
+        k = len(c)
+        values[i, first:first + k], mask[i, first:first + k] = c, 1.0
+        shift = start.shifts[i] if start.shifts is not None else None
+        if shift is None:
+            continue
+        end = horizon - shift                   # the previous chunk covers steps < end
+        for j in range(first + k, end):
+            x = (end - j) / (end - (first + k) + 1)
+            values[i, j] = start.chunks[i, j]
+            mask[i, j] = x * math.expm1(x) / math.expm1(1.0)
+    return Committed(torch.as_tensor(values, dtype=dtype, device=device),
+                     torch.as_tensor(mask, dtype=dtype, device=device))
 
 
 def blend(chunks: np.ndarray, distances: np.ndarray, found: np.ndarray) -> np.ndarray:
@@ -416,24 +451,28 @@ class RowNoise:
 
 @dataclass(frozen=True)
 class Committed:
-    """The actions a batch's rows hold fixed (a real-time robot's committed prefix), in the
-    network's units: `values` (B, T_p, A), where `mask` (B, T_p, 1) is True."""
+    """What a batch's rows hold, in the network's units: `values` (B, T_p, A) with `mask`
+    (B, T_p, 1) weights in [0, 1]: 1 where an action is committed (replaced), between 0 and 1
+    where the chunk is drawn towards a target (RTC's soft mask), 0 where it is free."""
     values: torch.Tensor
     mask: torch.Tensor
 
     def hold(self, x: torch.Tensor, noise: torch.Tensor | None = None,
              sigma: torch.Tensor | float = 0.0) -> torch.Tensor:
-        """`x` with the committed entries replaced by their values (plus `sigma` x `noise`)."""
+        """`x` with the held entries replaced by their values (plus `sigma` x `noise`), the
+        softly held ones moved that far towards them; the free ones untouched."""
         held = self.values.to(x.dtype) if noise is None else \
             self.values.to(x.dtype) + sigma * noise
-        return torch.where(self.mask, held, x)
+        w = self.mask.to(x.dtype)
+        return torch.where(w >= 1, held, torch.where(w > 0, x + w * (held - x), x))
 
 
 class Inpainted:
     """A denoiser whose estimate of the clean chunk is the committed actions where they are
     committed (inpainting by replacement: every solver's step then keeps those entries at
     value + sigma x their start noise, and returns exactly the values at sigma 0, while the
-    network sees them and denoises the rest to agree); a CTM student's jump likewise."""
+    network sees them and denoises the rest to agree), and moved towards a soft target by its
+    weight where there is one (`commitment`); a CTM student's jump likewise."""
 
     def __init__(self, denoiser: Denoiser, committed: Committed):
         self.denoiser, self.committed = denoiser, committed
@@ -446,7 +485,7 @@ class Inpainted:
     def _jump(self, x: torch.Tensor, t: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
         values = self.committed.values.to(x.dtype)
         kept = values + (s / t).to(x.dtype) * (x - values)     # the same noise, scaled to s
-        return torch.where(self.committed.mask, kept, self.denoiser.jump(x, t, s))
+        return Committed(kept, self.committed.mask).hold(self.denoiser.jump(x, t, s))
 
 
 def run_plan(plan: SamplingPlan, model: NoiseModel, denoiser: Denoiser, noise: RowNoise,

@@ -102,18 +102,24 @@ class RemotePolicy:
         return self.info.name
 
     def request(self, observation: Any, seed: int | None = None,
-                return_chunk: bool = False, images: Mapping[str, Any] | None = None
-                ) -> ActResponse:
+                return_chunk: bool = False, images: Mapping[str, Any] | None = None,
+                committed: Any = None, executed_steps: int | None = None) -> ActResponse:
         """One call; the whole response (actions, nfe, timing, retrieval, ...). `images` (image
         policies, `info.image_shapes`): per camera its last T_o frames, a uint8 array
-        (T_o, C, H, W); over HTTP a frame may also be a base64 PNG / JPEG string."""
+        (T_o, C, H, W); over HTTP a frame may also be a base64 PNG / JPEG string. Real-time
+        execution (ragdp_client.realtime): `committed`, the actions the robot executes from
+        the observation's last step on while this call is in flight (held fixed in the
+        chunk); `executed_steps`, the steps executed since the previous call's observation."""
         if isinstance(observation, Mapping):
             obs: Any = {k: np.asarray(v, dtype=np.float32) for k, v in observation.items()}
         else:
             obs = np.asarray(observation, dtype=np.float32)
         req = ActRequest(observation=obs, policy=self.info.name, seed=seed,
                          return_chunk=return_chunk, session=self.session, reset=self._reset,
-                         images=dict(images) if images else None, **self.sampling.as_dict())
+                         images=dict(images) if images else None,
+                         committed=None if committed is None else np.asarray(committed,
+                                                                             np.float32),
+                         executed_steps=executed_steps, **self.sampling.as_dict())
         self.last = self.transport.act(req)
         self._reset = False
         return self.last
