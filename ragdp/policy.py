@@ -69,6 +69,7 @@ class ActResult:
     starts: list[str]              # per row: "prior", "retrieved", "retrieved-only" or "warm"
     errors: dict[int, str]         # rows that have no answer, with the reason
     previous: list[Previous] | None = None   # per row, what a warm start of its next call uses
+    row_nfe: list[int] | None = None   # per row when rows of one batch spent different NFE
 
 
 class Policy:
@@ -148,7 +149,9 @@ class Policy:
     @property
     def samplers(self) -> list[str]:
         names = samplers_for(self.noise_model.kind)
-        return names if self.kb is not None else [n for n in names if not n.startswith("ragdp")]
+        # without a knowledge base only ragdp-warm, whose cold calls use the own scheduler
+        return names if self.kb is not None else \
+            [n for n in names if not n.startswith("ragdp") or n == "ragdp-warm"]
 
     def describe(self) -> dict:
         """What the policy is and what it offers (the listing's per-policy fields)."""
@@ -307,12 +310,17 @@ class Policy:
         held = commitment(self._committed(committed, B), start,
                           self.horizons.n_obs_steps - 1, self.horizons.horizon,
                           device=self.device)
-        x, nfe = self._denoise(plan, cond, seeds, start, held)
+        if "cold" in start.kinds:       # ragdp-warm without a knowledge base (choose_start)
+            x, nfe, row_nfe = self._denoise_cold(plan, cond, seeds, start, held)
+        else:
+            x, nfe = self._denoise(plan, cond, seeds, start, held)
+            row_nfe = None
         chunks = self.action_norm.unnormalize(x)
         t2 = time.perf_counter()
         keys = start.keys
         if keys is None:
-            keys = embed_windows(kb.embed, obs) if kb is not None else None
+            keys = embed_windows(kb.embed, obs) if kb is not None else \
+                (np.zeros((B, 0), np.float32) if plan.warm else None)
         if frames is not None:          # (without a knowledge base: the frames alone)
             nexts = [ImagePrevious(x[i], keys[i] if keys is not None else np.zeros(0, np.float32),
                                    frames.row(i)) for i in range(B)]
@@ -320,8 +328,9 @@ class Policy:
             nexts = None if keys is None else [Previous(x[i], keys[i]) for i in range(B)]
         return ActResult(actions=chunks[:, self.horizons.window.action_slice], chunks=chunks,
                          nfe=nfe, retrieve_ms=(t1 - t0) * 1e3, denoise_ms=(t2 - t1) * 1e3,
-                         retrieval=start.retrieval, starts=start.kinds, errors=start.errors,
-                         previous=nexts)
+                         retrieval=start.retrieval, starts=[
+                             "prior" if k == "cold" else k for k in start.kinds],
+                         errors=start.errors, previous=nexts, row_nfe=row_nfe)
 
     @property
     def max_committed(self) -> int:
@@ -347,6 +356,28 @@ class Policy:
                                        f"{self.action_dim} values, got shape {r.shape}")
             out.append(np.asarray(self.action_norm.normalize(r), np.float32))
         return out
+
+    def _denoise_cold(self, plan: SamplingPlan, cond: torch.Tensor, seeds: list[int],
+                      start: Start, held: Committed | None
+                      ) -> tuple[np.ndarray, int, list[int]]:
+        """A warm batch on a policy without a knowledge base: its warm rows on `plan`, its cold
+        rows (no previous chunk) on the policy's own scheduler (the model's default sampler
+        and step count), each row with its own seed and committed actions as alone."""
+        own = self.plan(sampler=self.noise_model.cfg.default_sampler,
+                        num_steps=self.noise_model.cfg.default_steps)
+        x = np.zeros((len(seeds), self.horizons.horizon, self.action_dim), np.float32)
+        nfes = [0] * len(seeds)
+        for rows, p in (([i for i, k in enumerate(start.kinds) if k == "cold"], own),
+                        ([i for i, k in enumerate(start.kinds) if k != "cold"], plan)):
+            if not rows:
+                continue
+            sub = Start(None if p is own else start.chunks[rows],
+                        None if p is own else start.found[rows], [start.kinds[i] for i in rows])
+            part = None if held is None else Committed(held.values[rows], held.mask[rows])
+            x[rows], n = self._denoise(p, cond[rows], [seeds[i] for i in rows], sub, part)
+            for i in rows:
+                nfes[i] = n
+        return x, max(nfes), nfes
 
     def _denoise(self, plan: SamplingPlan, cond: torch.Tensor, seeds: list[int],
                  start: Start, committed: Committed | None = None) -> tuple[np.ndarray, int]:

@@ -351,6 +351,8 @@ def choose_start(plan: SamplingPlan, kb, obs: np.ndarray, previous: Sequence | N
     B = len(obs)
     if not plan.needs_retrieval:
         return Start(None, None, [plan.start] * B)
+    if kb is None:
+        return _start_without_knowledge_base(plan, previous, executed, default_executed, B)
     r = kb.retrieve(obs, k=plan.retrieval_k)
     found = r.found[:, 0].copy()
     start = blend(r.chunks, r.distances, r.found) if plan.retrieval_k > 1 else r.chunks[:, 0]
@@ -372,6 +374,33 @@ def choose_start(plan: SamplingPlan, kb, obs: np.ndarray, previous: Sequence | N
                 start[i] = guess(prev.chunk, start[i], shift)
                 found[i], kinds[i], shifts[i] = True, "warm", shift
     return Start(start, found, kinds, retrieval, r.keys, errors, shifts)
+
+
+def _start_without_knowledge_base(plan: SamplingPlan, previous: Sequence | None,
+                                  executed: Sequence[int | None] | None, default_executed: int,
+                                  B: int) -> Start:
+    """ragdp-warm on a policy without a knowledge base: a row whose session has a previous
+    chunk continues from it, shifted, its missing tail holding the previous chunk's last
+    action; a row without one is `cold` (kinds "cold"): it is sampled with the policy's own
+    scheduler (`Policy.act`). The session alone says whether the episode continues (no
+    demonstrations to tell a jump from a step): a robot sends `reset` at an episode's start."""
+    if not plan.warm:
+        raise SamplingError(f"{plan.sampler!r} needs a knowledge base")
+    rows = [p for p in (previous or [None] * B)]
+    shape = next((p.chunk.shape for p in rows if p is not None), None)
+    if shape is None:
+        return Start(None, None, ["cold"] * B, shifts=[None] * B)
+    chunks = np.zeros((B, *shape), np.float32)
+    found = np.zeros(B, bool)
+    kinds, shifts = ["cold"] * B, [None] * B
+    for i, prev in enumerate(rows):
+        if prev is None:
+            continue
+        shift = default_executed if executed is None or executed[i] is None else int(executed[i])
+        held = np.repeat(prev.chunk[-1:], len(prev.chunk), axis=0)
+        chunks[i] = guess(prev.chunk, held, shift)
+        found[i], kinds[i], shifts[i] = True, "warm", shift
+    return Start(chunks, found, kinds, shifts=shifts)
 
 
 def commitment(committed: Sequence[np.ndarray | None] | None, start: Start, first: int,

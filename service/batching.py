@@ -255,7 +255,7 @@ class Batcher:
                 continue
             q.future.set_result(JobResult(
                 actions=res.actions[i], chunk=res.chunks[i],
-                nfe=res.nfe,
+                nfe=res.nfe if res.row_nfe is None else res.row_nfe[i],
                 retrieval=None if res.retrieval is None else res.retrieval[i],
                 start=res.starts[i], previous=res.previous[i] if res.previous else None,
                 queue_ms=(start - q.job.arrived) * 1e3,

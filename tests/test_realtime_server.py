@@ -105,3 +105,29 @@ def test_committed_and_executed_over_both_transports(tiny_bundle, bundle, wins):
         finally:
             http.close()
             grpc_.close()
+
+
+def test_ragdp_warm_serves_a_policy_without_a_knowledge_base(bundle, wins):
+    """Without a knowledge base ragdp-warm is the only ragdp sampler offered: a session's first
+    call samples with the policy's own scheduler (same actions as asking for it), its later
+    calls warm-start from the previous chunk at the request's NFE; a batch mixing both answers
+    each row as alone."""
+    import copy
+    p = copy.copy(bundle.policies["ddpm"])
+    p.kb, p._plans, p._jump = None, {}, None
+    assert [s for s in p.samplers if s.startswith("ragdp")] == ["ragdp-warm"]
+    own = p.plan(sampler=p.noise_model.cfg.default_sampler,
+                 num_steps=p.noise_model.cfg.default_steps)
+    warm = p.plan(sampler="ragdp-warm", num_steps=2)
+    obs = np.stack(wins[:2])
+    first = p.act(obs, warm, [1, 2])
+    np.testing.assert_allclose(first.chunks, p.act(obs, own, [1, 2]).chunks, atol=1e-6)
+    assert first.starts == ["prior", "prior"] and first.row_nfe == [own.expected_nfe] * 2
+    nxt = np.stack(wins[1:3])
+    both = p.act(nxt, warm, [3, 4], previous=[first.previous[0], None], executed=[3, None])
+    assert both.starts == ["warm", "prior"] and both.row_nfe == [2, own.expected_nfe]
+    alone = p.act(nxt[:1], warm, [3], previous=[first.previous[0]], executed=[3])
+    np.testing.assert_allclose(both.chunks[0], alone.chunks[0], atol=1e-5)
+    np.testing.assert_allclose(both.chunks[1], p.act(nxt[1:], own, [4]).chunks[0], atol=1e-5)
+    with pytest.raises(Exception, match="knowledge base"):
+        p.plan(sampler="ragdp-sde")
