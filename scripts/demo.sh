@@ -4,7 +4,8 @@
 # sampler, the shipped default (ragdp-warm, 2 network evaluations), DPM-Solver++ at 2 and the
 # paper's RAGDP-VE at 5, on the same seeds; prints one table (success with its 95 % interval,
 # NFE, p50 latency). 10.5 min from a fresh clone on this project's 2-core VM, the install
-# included (issue 31's run); pip's output goes to .venv/setup.log.
+# included (issue 31's run); 5.4 min once installed (2026-12-23, nice 10, load 0.6 -> 4.9: the
+# server ready in 32 s, the table 4.9 min later). pip's output goes to .venv/setup.log.
 #
 #   bash scripts/demo.sh [client.demo flags]   e.g. --episodes 4, or --sampler ragdp-ve --leap-ratio 0.75
 set -euo pipefail
