@@ -403,16 +403,28 @@ def _start_without_knowledge_base(plan: SamplingPlan, previous: Sequence | None,
     return Start(chunks, found, kinds, shifts=shifts)
 
 
+SOFT_STEPS = 3
+"""How many steps after a committed prefix are drawn towards the previous plan (`commitment`).
+Chosen on development seeds (Push-T, 30 episodes from seed 300000 at d = 4, the EDM and DDPM
+policies' default request; docs/results.md "Real time"): over the whole overlap the chunk
+switched smoothly but held on to the old plan (EDM 16 / 30 successes, boundary / within jerk
+1.2) where a hard prefix alone succeeded in 23 / 30 and jumped (2.8); over 3 steps, 19 / 30 and
+1.4 (DDPM: 15 / 30 and 1.4 against 12 / 30 and 14 / 30)."""
+
+
 def commitment(committed: Sequence[np.ndarray | None] | None, start: Start, first: int,
-               horizon: int, dtype=torch.float32, device="cpu") -> Committed | None:
+               horizon: int, dtype=torch.float32, device="cpu",
+               soft_steps: int = SOFT_STEPS) -> Committed | None:
     """What each row holds while it is denoised (`Inpainted`), from its committed actions
     (normalised, (k, A), for the chunk's steps first .. first + k - 1: first = T_o - 1, the
     window's last step): those entries exactly; and for a warm row (its previous chunk
-    shifted, `start.shifts`) the steps after them that the previous chunk still covers,
-    softly, towards the previous plan, with RTC's weights (Black, Galliker, Levine 2025):
-    c (e^c - 1) / (e - 1), c falling from 1 to 0 over that overlap. The new chunk then takes
-    over from the old plan gradually instead of jumping to its own at the prefix's end.
-    None when no row commits anything."""
+    shifted, `start.shifts`) the next `soft_steps` steps that the previous chunk still covers,
+    softly, towards the previous plan, with Real-Time Chunking's soft-mask weights (Black,
+    Galliker, Levine 2025): c (e^c - 1) / (e - 1), c falling from 1 to 0 over them. The new
+    chunk then takes over from the old plan over a few steps instead of jumping to its own at
+    the prefix's end (RTC draws it over the whole overlap: here that held on to a plan made
+    from an observation d steps older for too long; SOFT_STEPS). None when no row commits
+    anything."""
     if committed is None or all(c is None for c in committed):
         return None
     B = len(committed)
@@ -427,8 +439,8 @@ def commitment(committed: Sequence[np.ndarray | None] | None, start: Start, firs
         shift = start.shifts[i] if start.shifts is not None else None
         if shift is None:
             continue
-        end = horizon - shift                   # the previous chunk covers steps < end
-        for j in range(first + k, end):
+        end = min(horizon - shift, first + k + soft_steps)   # the previous chunk covers
+        for j in range(first + k, end):                        # steps < horizon - shift
             x = (end - j) / (end - (first + k) + 1)
             values[i, j] = start.chunks[i, j]
             mask[i, j] = x * math.expm1(x) / math.expm1(1.0)
