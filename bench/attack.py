@@ -305,9 +305,16 @@ def scenario(kind: str, proc: Process, target: str, body: bytes, message, second
         t.join()
     log_mb_per_min = (log.stat().st_size - log0) / 1e6 / ((time.monotonic() - t0) / 60)
     stop.set()
-    sent = [results.get(timeout=120) for _ in procs]
+    sent = []
+    for _ in procs:
+        try:
+            sent.append(results.get(timeout=90))
+        except Exception:  # noqa: BLE001 - an attacker that did not report: its count unknown
+            sent.append(None)
     for p in procs:
         p.join(30)
+        if p.is_alive():
+            p.terminate()
     time.sleep(1.0)
     return {"http_robot": robot, "grpc_robot": grobot, "healthz": probe["healthz"],
             "server": {"fds_start": fds0, "fds_max": probe["fds_max"], "rss_start_mib": rss0,

@@ -75,9 +75,12 @@ class ConnectionGuard:
                  body_timeout_s: float = 10.0, max_body_bytes: int = 1 << 20,
                  admin_body_timeout_s: float = 120.0, max_admin_body_bytes: int = 64 << 20,
                  on_event: Callable[[str], None] | None = None,
-                 client_cert_required: bool = False):
+                 client_cert_required: bool = False,
+                 pace: Callable[[Code, str | None], float] | None = None):
         self.max_connections, self.max_per_client = max_connections, max_per_client
         self.client_cert_required = client_cert_required
+        # seconds to wait before refusing a client (service.front.RefusalPacer.delay)
+        self.pace = pace or (lambda code, client: 0.0)
         self.header_timeout_s, self.max_header_bytes = header_timeout_s, max_header_bytes
         self.body_limits = {False: (body_timeout_s, max_body_bytes),
                             True: (admin_body_timeout_s, max_admin_body_bytes)}
@@ -147,7 +150,7 @@ class GuardedProtocol(HttpToolsProtocol):
         super().connection_made(transport)
         self.host = self.client[0] if self.client else ""
         self._header_bytes, self._in_headers, self._refused, self._tail = 0, True, False, b""
-        self._in_message = False
+        self._in_message = self._refusing = False
         self._header_timer = self._deferred = self._body_timer = None
         # mutual TLS: the handshake lets a client without a certificate through (CERT_OPTIONAL),
         # so that its request gets a 401 it can read, not a closed socket it would retry
@@ -189,6 +192,8 @@ class GuardedProtocol(HttpToolsProtocol):
 
     # -- parsing ------------------------------------------------------------------------------
     def data_received(self, data: bytes) -> None:
+        if self._refusing:                  # answered (or about to be): nothing more is read
+            return
         self._unset_keepalive_if_required()
         if self._in_headers:
             room = self.guard.max_header_bytes - self._header_bytes
@@ -215,13 +220,25 @@ class GuardedProtocol(HttpToolsProtocol):
                      f"{self.guard.max_header_bytes}-byte limit")
 
     def _refuse(self, code: Code, detail: str) -> None:
-        """Answer in the contract's JSON and close (no request cycle runs)."""
-        if self.transport.is_closing():
+        """Answer in the contract's JSON and close (no request cycle runs): at once, or, for
+        a client whose requests keep being refused, after the refusal pacer's wait (reading
+        paused, the connection still counted: an attacker that reconnects as fast as it is
+        cut waits for its answers like everyone else's refusals)."""
+        if self.transport.is_closing() or self._refusing:
             return
+        self._refusing = True
         self.guard.event(code.label)
+        delay = self.guard.pace(code, self.host)
+        if delay <= 0:
+            return self._write_refusal(code, detail)
+        self.transport.pause_reading()
+        self.loop.call_later(delay, self._write_refusal, code, detail)
+
+    def _write_refusal(self, code: Code, detail: str) -> None:
         self.guard.forget(self)
-        self.transport.write(raw_error(code, detail))
-        self.transport.close()
+        if not self.transport.is_closing():
+            self.transport.write(raw_error(code, detail))
+            self.transport.close()
 
     def on_message_begin(self) -> None:
         super().on_message_begin()

@@ -115,7 +115,8 @@ class Server:
             s.header_timeout_s, s.max_header_bytes, s.body_timeout_s, s.max_body_bytes,
             s.admin_body_timeout_s, s.max_admin_body_bytes,
             on_event=lambda e: metrics.connection_events.labels(e).inc(),
-            client_cert_required=s.tls_client_ca_file is not None)
+            client_cert_required=s.tls_client_ca_file is not None,
+            pace=self.service.pacer.delay)
         metrics.connections.set_function(lambda: len(self.guard.open))
         config = uvicorn.Config(
             create_app(self.service), log_level=s.log_level.lower(), access_log=False,
