@@ -374,6 +374,26 @@ def _pki(d: Path) -> dict:
             "RAGDP_TLS_KEY_FILE": str(d / "server.key")}
 
 
+def table(result: dict) -> str:
+    """The runs as the Markdown table docs/serving.md shows."""
+    rows = ["| scenario | HTTP robot: answers/s, vs baseline | p50 / p99 ms (p99 x) | gRPC robot: "
+            "answers/s, vs baseline | p50 / p99 ms (p99 x) | `/healthz` fails | fds / RSS MiB "
+            "peak | log MB/min | ok |", "|" + "---|" * 9]
+    for kind, r in result["runs"].items():
+        v, cells = r["verdict"], []
+        for robot in ("http_robot", "grpc_robot"):
+            x, w = r[robot], v[robot]
+            rate = w["answer_rate_vs_baseline"]
+            cells.append(f"{x['per_s']:.1f} ({100 * rate:.1f} %)" if rate is not None else "0")
+            p99x = w["p99_over_baseline"]
+            cells.append(f"{x['p50_ms']:.1f} / {x['p99_ms']:.1f} ({p99x:.2f}x)"
+                         if x.get("p99_ms") and p99x else "-")
+        rows.append(f"| {kind} | {' | '.join(cells)} | {v['healthz_failures']} | "
+                    f"{r['server']['fds_max']} / {r['server']['rss_max_mib']:.0f} | "
+                    f"{r['server']['log_mb_per_min']:.3f} | {'yes' if v['ok'] else '**no**'} |")
+    return "\n".join(rows) + "\n"
+
+
 @cli("python -m bench.attack")
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(prog="python -m bench.attack", description=__doc__,
@@ -429,6 +449,9 @@ def main(argv: list[str] | None = None) -> None:
             proc.close()
     result["all_ok"] = all(r["verdict"]["ok"] for r in result["runs"].values())
     write_json(args.out, result)
+    md = args.out.with_suffix(".md")
+    md.write_text(table(result))
+    print(f"wrote {args.out} and {md}")
 
 
 if __name__ == "__main__":

@@ -83,9 +83,23 @@ def _inputs(policy, batch: int, seed: int = 0):
     return sample, step, cond
 
 
-@pytest.mark.parametrize("kind", KINDS)
-@pytest.mark.parametrize("bundle", BUNDLES)
-@pytest.mark.parametrize("name", ["ddpm", "edm"])
+def _shipped_cases() -> list:
+    """Every engine on both Square policies (whose builds the later tests reuse); Push-T's
+    (another observation and action size, the same engines) in the slow run, but for the one
+    build a later test reuses (edm, openvino): fewer engine builds in the default run."""
+    out = []
+    for kind in KINDS:
+        marks = list(getattr(kind, "marks", ()))
+        kind = getattr(kind, "values", (kind,))[0]
+        for bundle in BUNDLES:
+            for name in ("ddpm", "edm"):
+                slow = bundle != "square_ph" and (name, kind) != ("edm", "openvino")
+                out.append(pytest.param(name, bundle, kind, id=f"{name}-{bundle}-{kind}",
+                                        marks=marks + ([pytest.mark.slow] if slow else [])))
+    return out
+
+
+@pytest.mark.parametrize("name,bundle,kind", _shipped_cases())
 def test_backend_equals_eager_on_shipped_policies(policies, cache, bundle, name, kind):
     _needs(kind)
     policy = policies[(bundle, name)]
@@ -324,6 +338,7 @@ def test_a_backend_that_fails_its_check_against_eager_is_not_used(policies, monk
         make_backend(net, "torch", strict=True)
 
 
+@pytest.mark.slow
 def test_auto_picks_per_bucket_and_stores_its_table(policies, tmp_path):
     policy = policies[("square_ph", "edm")]
     buckets = (1, 4, 16)

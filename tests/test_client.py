@@ -163,6 +163,7 @@ def test_bad_request_fails_fast_with_a_message(server, tmp_path):
     assert json.loads((tmp_path / "h.json").read_text())["policy"] == "square_ph-edm"
 
 
+@pytest.mark.slow
 def test_default_names_hold_the_request_and_a_complete_result_is_kept(server, tmp_path):
     """Without --out: two runs that differ only in start_sigma write two results; the same
     run again without --resume or --overwrite is refused and leaves the result as it was;

@@ -98,6 +98,7 @@ def one_thread():
     torch.set_num_threads(n)
 
 
+@pytest.mark.slow
 def test_distillation_brings_one_jump_towards_the_teachers_ode(one_thread):
     """Teacher: a tiny EDM net trained for nothing -- still a fixed ODE. After distillation the
     student's single jump from sigma_max lands closer to the teacher's 40-step Heun solution

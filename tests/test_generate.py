@@ -126,6 +126,7 @@ def test_existing_output_is_refused(square_run):
     assert r.returncode == 2 and "exists" in r.stderr
 
 
+@pytest.mark.slow
 def test_square_mh_profiles_get_masks(tmp_path):
     out = tmp_path / "square_mh.hdf5"
     r = _generate("square_mh", out, 3)

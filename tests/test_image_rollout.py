@@ -133,6 +133,7 @@ def test_an_image_policy_rolls_out_on_pusht_with_videos(server, tmp_path, transp
         assert again[seed].score["coverage"] == pytest.approx(rec.score["coverage"], abs=1e-4)
 
 
+@pytest.mark.slow
 def test_a_robosuite_image_policy_rolls_out_on_square_with_videos(server, tmp_path):
     """robosuite renders the agentview camera offscreen (MUJOCO_GL=egl, set by the env where
     the tests' `disable` is) for the policy and the video, over both transports."""

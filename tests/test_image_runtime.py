@@ -187,6 +187,7 @@ def test_a_served_session_keeps_its_frames_features(bundles):
     np.testing.assert_allclose(answers[1].actions, second.actions[0], rtol=1e-6, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_bench_runtime_large_runs_on_a_small_image_policy(bundles, tmp_path):
     """bench.runtime_large's sections on the fixture image policy (the real run takes LeRobot's
     default size): it writes its table and targets."""

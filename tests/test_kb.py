@@ -58,6 +58,7 @@ def test_bad_queries_are_refused():
         kb.search(np.zeros((1, 10), np.float32), k=101)
 
 
+@pytest.mark.slow
 def test_hnsw_recall_at_1_on_100k_random_keys():
     n, d = 100_000, 46   # Square's key size: 23 obs dims x T_o = 2
     keys = RNG.standard_normal((n, d)).astype(np.float32)

@@ -215,6 +215,7 @@ def test_the_kb_cli_adds_a_file_to_a_running_server(bundle, square_demos):
         assert out.returncode == 2 and "403" in out.stderr and "admin key" in out.stderr
 
 
+@pytest.mark.slow
 def test_a_rollout_grows_the_knowledge_base_with_its_successful_episodes(tmp_path, monkeypatch):
     from client.rollout import rollout
     from ragdp.errors import ConfigError

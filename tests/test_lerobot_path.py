@@ -195,8 +195,9 @@ def test_a_converted_policy_rolls_out_on_pusht_as_written(dataset, tmp_path):
 
 
 def test_a_sampler_no_policy_serves_is_refused_with_what_they_serve(tmp_path):
-    """Without a knowledge base a converted policy serves no ragdp sampler: the refusal says
-    why and suggests commands that would run, never the refused one again."""
+    """Without a knowledge base a converted policy serves no retrieval sampler (ragdp-vp;
+    ragdp-warm it serves, from its previous chunk): the refusal says why and suggests commands
+    that would run, never the refused one again."""
     bundle = tmp_path / "plain"
     conv = run("ragdp.convert", "lerobot", "--checkpoint", str(CHECKPOINT), "--out", str(bundle),
                "--task", "pusht")
@@ -204,10 +205,10 @@ def test_a_sampler_no_policy_serves_is_refused_with_what_they_serve(tmp_path):
     server = ServerProcess(bundle)
     try:
         ro = run("client.rollout", "--task", "pusht", "--server", server.http, "--sampler",
-                 "ragdp-warm", "--episodes", "1", "--out", str(tmp_path / "r.json"))
+                 "ragdp-vp", "--episodes", "1", "--out", str(tmp_path / "r.json"))
     finally:
         server.kill()
     assert ro.returncode == 2
-    assert "offers sampler 'ragdp-warm'" in ro.stderr and "needs a knowledge base" in ro.stderr
-    assert "--sampler {ddpm,ddim,dpmpp}" in ro.stderr
-    assert "--sampler ragdp-warm\n" not in ro.stderr + "\n"
+    assert "offers sampler 'ragdp-vp'" in ro.stderr and "needs a knowledge base" in ro.stderr
+    assert "--sampler {ddpm,ddim,dpmpp,ragdp-warm}" in ro.stderr
+    assert "--sampler ragdp-vp\n" not in ro.stderr + "\n"

@@ -130,7 +130,8 @@ def test_defaults_bounds_and_the_start_are_each_decided_in_one_function():
     import pathlib
     root = pathlib.Path(__file__).resolve().parents[1]
     calls: dict[str, set[str]] = {"fill_defaults": set(), "bound_problem": set(),
-                                  "choose_start": set(), "guess": set(), "retrieve": set()}
+                                  "choose_start": set(), "guess": set(), "retrieve": set(),
+                                  "_start_without_knowledge_base": set()}
     for path in [*root.glob("ragdp/**/*.py"), *root.glob("service/**/*.py"),
                  root / "ragdp_wire/contract.py"]:
         tree = ast.parse(path.read_text())
@@ -144,9 +145,16 @@ def test_defaults_bounds_and_the_start_are_each_decided_in_one_function():
                         calls[name].add(f"{path.relative_to(root)}:{fn.name}")
     assert calls["fill_defaults"] == {"ragdp/sampling.py:resolve"}
     assert calls["bound_problem"] == {"ragdp_wire/contract.py:check",
-                                      "ragdp/sampling.py:check_bounds"}
+                                      "ragdp/sampling.py:check_bounds",
+                                      "service/requests.py:prepare"}   # executed_steps only
+    prepare = (root / "service/requests.py").read_text()
+    assert prepare.count("bound_problem(") == 1 and "bound_problem(EXECUTED_STEPS" in prepare
     assert calls["choose_start"] == {"ragdp/policy.py:act"}
-    assert calls["guess"] == {"ragdp/sampling.py:choose_start"}
+    # a warm row continues its previous chunk only in choose_start (and its own helper for a
+    # policy without a knowledge base, called from there alone)
+    assert calls["guess"] == {"ragdp/sampling.py:choose_start",
+                              "ragdp/sampling.py:_start_without_knowledge_base"}
+    assert calls["_start_without_knowledge_base"] == {"ragdp/sampling.py:choose_start"}
     # the knowledge base is searched for a start only there (the admin and CLI tools search
     # it to report, not to start)
     assert {c for c in calls["retrieve"] if c.startswith(("ragdp/policy", "ragdp/sampling"))} \

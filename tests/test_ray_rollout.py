@@ -67,7 +67,7 @@ def test_rollout_on_ray_gives_the_same_episodes_as_local_workers(server, tmp_pat
     for k in ("complete", "episodes", "errors", "successes", "success_rate", "ci95",
               "policy", "policy_fingerprint", "sampler", "num_steps", "leap_ratio", "seeds"):
         assert a[k] == b[k], k
-    assert "success" in r.stderr
+    assert "success" in r.stdout          # the summary goes to stdout
     # --resume on Ray continues the same file without repeating finished seeds
     run("client.rollout", *base, "--episodes", 5, "--out", tmp_path / "ray.json", "--ray",
         "local", "--resume")

@@ -230,6 +230,7 @@ def test_admin_calls_are_refused_with_the_offline_recipe(ray_dep):
     assert "ragdp.kb build --extend" in r.json()["detail"]
 
 
+@pytest.mark.slow
 def test_a_killed_replica_costs_only_retryable_errors_and_is_replaced(ray_dep):
     before = replica_pids(ray_dep.proc.pid)
     assert len(before) == 2

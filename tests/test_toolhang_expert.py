@@ -40,6 +40,7 @@ def _episode(env, seed: int, max_steps: int | None = None):
     return success, np.stack(actions), expert, env.score()
 
 
+@pytest.mark.slow
 def test_expert_solves_toolhang_on_most_seeds(env):
     # The expert succeeds on about 95 % of seeds (docs/data.md), and a single seed can flip
     # between machines (seed 100002 succeeded on the earlier sessions' CPUs and fails on an

@@ -129,6 +129,7 @@ def test_an_edited_manifest_is_refused_until_sealed(trained, tmp_path):
     assert r.returncode == 0 and "OK" in r.stdout
 
 
+@pytest.mark.slow
 def test_resume_refuses_changed_flags(square_demos, tmp_path):
     out = tmp_path / "run"
 

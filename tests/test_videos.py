@@ -121,6 +121,7 @@ def test_an_episode_video_has_a_frame_per_step_and_the_reset(tmp_path):
     assert not list(tmp_path.glob(".*partial"))
 
 
+@pytest.mark.slow
 def test_generated_demos_with_camera_frames_are_the_same_demos(tmp_path):
     def generate(out, *extra):
         subprocess.run([sys.executable, "-m", "envs.generate", "--task", "pusht", "--demos",

@@ -2,8 +2,10 @@
 # Success against delay (issue 32): the shipped EDM and DDPM policies of square_ph and pusht,
 # 50 episodes from seed 100000 per configuration, over HTTP, on the simulated clock with a
 # fixed delay (--delay-steps: per-seed outcomes that do not depend on this machine's speed).
-# Grids: {pusht,square_ph}-delay.json (every mode at d = 0, 1, 2, 4, 8 with the default
-# request; DDIM/Euler-10 and DPM++-2 at d = 4). Resumable: rerun the same command.
+# Grids: pusht-delay.json (every mode at d = 0, 1, 2, 4, 8 with the default
+# request; DDIM/Euler-10 and DPM++-2 at d = 4; 62 configurations, ~1.3 min each here) and
+# square_ph-delay.json (the default request: sync at d = 0, every mode at d = 4, prefix and
+# async at d = 8; 12 configurations, ~3.6 min each). Resumable: rerun the same command.
 #   bash docs/sweeps/realtime/run.sh [OUT_DIR]      (default runs/realtime)
 set -euo pipefail
 cd "$(dirname "$0")/../../.."
