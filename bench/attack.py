@@ -40,6 +40,7 @@ import contextlib
 import json
 import multiprocessing as mp
 import os
+import socket
 import tempfile
 import threading
 import time
@@ -88,14 +89,26 @@ def _big_body(stop, out, url: str) -> None:
         chunk = b" " * (1 << 20)
         for _ in range(50):
             yield chunk
+    def declared() -> str:
+        """Headers that declare 50 MB, then 1 KB of it: the server's answer's status (httpx
+        would refuse to send a body shorter than its length)."""
+        host, port = url.split("://")[1].rsplit(":", 1)
+        with socket.create_connection((host, int(port)), timeout=30) as sock:
+            sock.sendall(f"POST /act HTTP/1.1\r\nhost: {host}\r\ncontent-type: "
+                         f"application/json\r\ncontent-length: {mb50}\r\n\r\n".encode()
+                         + b" " * 1024)
+            line = sock.makefile("rb").readline().split()
+            return line[1].decode() if len(line) > 1 else "closed"
     with httpx.Client(base_url=url, timeout=30) as client:
         while not stop.is_set():
-            for kw in ({"content": b" " * 1024, "headers": {"content-length": str(mb50)}},
-                       {"content": stream()}):
-                try:
-                    got[client.post("/act", **kw).status_code] += 1
-                except httpx.HTTPError as e:
-                    got[type(e).__name__] += 1
+            try:
+                got[declared()] += 1
+            except OSError as e:
+                got[type(e).__name__] += 1
+            try:
+                got[str(client.post("/act", content=stream()).status_code)] += 1
+            except httpx.HTTPError as e:
+                got[type(e).__name__] += 1
     out.put(dict(got))
 
 

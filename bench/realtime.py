@@ -97,6 +97,11 @@ def tables(rows: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+MODES = (("prefix", "latest"), ("async", "latest"), ("async", "average"), ("async", "weighted"),
+         ("sync", "latest"))
+"""The plotted modes (mode, aggregate), in their colour order."""
+
+
 def plots(rows: list[dict], out: Path) -> None:
     import matplotlib
     matplotlib.use("Agg")
@@ -107,8 +112,7 @@ def plots(rows: list[dict], out: Path) -> None:
     if panels:
         fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.6), squeeze=False)
         for ax, (task, policy) in zip(axes[0], panels):
-            for mode, agg in (("prefix", "latest"), ("async", "latest"), ("async", "average"),
-                              ("async", "weighted"), ("sync", "latest")):
+            for i, (mode, agg) in enumerate(MODES):
                 rs = sorted((r for r in fixed if (r["task"], r["policy"]) == (task, policy)
                              and r["mode"] == mode and r["aggregate"] == agg),
                             key=lambda r: r["delay_steps"])
@@ -117,13 +121,17 @@ def plots(rows: list[dict], out: Path) -> None:
                     err = [[max(0, y - r["ci95"][0]) for y, r in zip(ys, rs)],
                            [max(0, r["ci95"][1] - y) for y, r in zip(ys, rs)]]
                     ax.errorbar([r["delay_steps"] for r in rs], ys, yerr=err, marker="o",
-                                capsize=2, label=mode if agg == "latest" else f"{mode} {agg}")
+                                capsize=2, color=f"C{i}")
             ax.set_title(policy, fontsize=9)
             ax.set_xlabel("delay d (control steps)")
             ax.set_ylim(-0.02, 1.02)
             ax.grid(alpha=0.3)
         axes[0][0].set_ylabel("success (95 % Wilson CI)")
-        axes[0][-1].legend(fontsize=7)
+        # one legend for every panel, the same colour per mode in each
+        handles = [plt.Line2D([], [], color=f"C{i}", marker="o",
+                              label=mode if agg == "latest" else f"{mode} {agg}")
+                   for i, (mode, agg) in enumerate(MODES)]
+        axes[0][-1].legend(handles=handles, fontsize=7)
         fig.tight_layout()
         fig.savefig(out.with_name(out.name + "-delay.png"), dpi=120)
         plt.close(fig)

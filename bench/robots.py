@@ -12,10 +12,12 @@ action it sends the next request (the bundle's default request, ragdp-warm in a 
 own, with the committed prefix in `prefix` mode) on its own kept-alive HTTP connection, and
 merges the answer when it comes. Robots start at phases spread over one control period.
 
-Reported per R, after a 3 s ramp, over `--seconds`: requests/s, call latency p50 / p99,
-**deadline misses** (answers that came after the robot's queue ran out: the robot stalled
-waiting for them) as a share of the calls, stalled steps per robot-second, the mean batch the
-server reported, and the serving process's CPU (cores busy). The capacity model of
+Reported per R, after a 3 s ramp, over `--seconds`: answers/s, call latency p50 / p99 of
+the answered calls, **deadline misses** (answers that came after the robot's queue ran out:
+the robot stalled waiting for them; and calls refused at the server's capacity or cut, which
+count as missed and are asked again at the robot's next step) as a share of the calls,
+stalled steps per robot-second, the mean batch the server reported, and the serving
+process's CPU (cores busy). The capacity model of
 docs/scaling.md is checked against it: from the per-request CPU the server spends at the
 smallest R, the largest R one core could take (1000 ms / CPU ms per request x T_a / hz),
 beside the largest R measured with under 1 % misses, per core the server used.
@@ -31,6 +33,7 @@ import argparse
 import asyncio
 import os
 import time
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -87,6 +90,7 @@ class Connection:
     def close(self) -> None:
         if self.writer is not None:
             self.writer.close()
+        self.reader = self.writer = None
 
 
 class Robot:
@@ -100,6 +104,7 @@ class Robot:
         self.last_sent: int | None = None
         self.session = f"robot-{i}-{os.getpid()}"
         self.stalls = 0
+        self.refused: Counter = Counter()    # calls that got no chunk, by why
         self.log: list[tuple[float, float, bool, int]] = []   # (sent, latency s, missed, batch)
 
     async def run(self, until: float) -> None:
@@ -137,6 +142,15 @@ class Robot:
         deadline = self.t0 + (sent + queued) / self.hz      # when the queue runs out
         try:
             r = await self.conn.act(body)
+        except (OSError, RuntimeError, asyncio.IncompleteReadError, ValueError) as e:
+            # refused (503 at capacity) or cut: a call that brought nothing, as late as can
+            # be; the robot asks again at its next step, on a fresh connection if this one broke
+            self.refused[type(e).__name__ if not isinstance(e, RuntimeError) else
+                         str(e).split(":", 1)[0]] += 1
+            if not isinstance(e, RuntimeError):
+                self.conn.close()
+            self.log.append((start, time.monotonic() - start, True, 0))
+            return
         finally:
             self.in_flight = False
         end = time.monotonic()
@@ -169,14 +183,17 @@ async def fleet(url: str, n: int, eps: list[np.ndarray], info: dict, hz: float, 
         c.close()
     lo, hi = t0 + RAMP_S, until
     calls = [x for r in robots for x in r.log if lo <= x[0] <= hi]
-    lat = np.array([c[1] for c in calls]) * 1e3
+    answered = [c for c in calls if c[3]]
+    lat = np.array([c[1] for c in answered]) * 1e3
     stalls = sum(r.stalls for r in robots)
-    return {"robots": n, "requests": len(calls), "rps": len(calls) / seconds,
+    return {"robots": n, "requests": len(calls), "rps": len(answered) / seconds,
             "p50_ms": float(np.percentile(lat, 50)) if len(lat) else None,
             "p99_ms": float(np.percentile(lat, 99)) if len(lat) else None,
             "deadline_misses": sum(c[2] for c in calls) / max(1, len(calls)),
             "stalled_steps_per_robot_s": stalls / n / (RAMP_S + seconds),
-            "mean_batch": float(np.mean([c[3] for c in calls])) if calls else None}
+            "mean_batch": float(np.mean([c[3] for c in answered])) if answered else None,
+            "answered": len(answered),
+            "refused": dict(sum((r.refused for r in robots), Counter()))}
 
 
 @cli("python -m bench.robots", needs=("serve",))
@@ -210,7 +227,7 @@ def main(argv: list[str] | None = None) -> None:
             if pid:
                 r["server_cores"] = (cpu_seconds(pid) - c0) / (time.monotonic() - w0)
                 r["server_cpu_ms_per_request"] = 1e3 * (cpu_seconds(pid) - c0) / max(
-                    1, r["requests"] * (time.monotonic() - w0) / args.seconds)
+                    1, r["answered"] * (time.monotonic() - w0) / args.seconds)
             result["runs"].append(r)
             print(f"R={n:4d}  {r['rps']:7.1f} req/s  p50 {r['p50_ms'] or 0:7.1f}  p99 "
                   f"{r['p99_ms'] or 0:7.1f} ms  misses {100 * r['deadline_misses']:5.1f} %  "
