@@ -286,6 +286,7 @@ def test_int8_weights_are_an_explicit_option(policies, cache, kind):
             make_backend(policy.net, other, precision="int8", strict=True)
 
 
+@pytest.mark.slow
 def test_the_export_is_cached_by_key_and_checked_by_hash(policies, tmp_path, caplog):
     _needs("onnxruntime")
     policy = policies[("pusht", "ddpm")]

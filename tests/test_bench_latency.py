@@ -9,6 +9,7 @@ from bench import latency
 from ragdp.errors import ConfigError
 
 
+@pytest.mark.slow
 def test_paper_grid_on_a_bundle_without_a_student(tiny_bundle, tmp_path):
     out = tmp_path / "latency.json"
     assert latency.main(["--bundle", str(tiny_bundle), "--calls", "2", "--out", str(out)]) == 0

@@ -105,6 +105,7 @@ def test_rollout_is_reproducible_for_the_same_seeds(server, tmp_path):
     assert run("a", 1) == run("b", 2)
 
 
+@pytest.mark.slow
 def test_resume_refuses_episodes_of_another_policy(server, tmp_path):
     out = tmp_path / "f.json"
     args = ["--task", "square_ph", "--server", server.http, "--policy", "square_ph-edm",
@@ -264,6 +265,7 @@ def _start_rollout(server, out: Path, episodes: int, num_envs: int, max_steps: i
                             preexec_fn=interruptible)
 
 
+@pytest.mark.slow
 def test_ctrl_c_leaves_a_valid_partial_result(server, tmp_path):
     out = tmp_path / "c.json"
     proc = _start_rollout(server, out, episodes=500, num_envs=1, max_steps=64)
@@ -285,6 +287,7 @@ def _act_requests(http: str) -> float:
                if line.startswith("ragdp_requests_total{"))
 
 
+@pytest.mark.slow
 def test_interrupt_of_the_client_alone_stops_running_episodes(server, tmp_path):
     """SIGINT to the rollout process only (as `kill -INT` or a supervisor sends it; the workers
     ignore SIGINT anyway) must not wait for the workers' episodes: here one would run for
@@ -356,6 +359,7 @@ def test_sweep_runs_a_custom_grid_resumes_and_writes_table_and_plots(server, tmp
     assert json.loads(fast.read_text()) == recorded
 
 
+@pytest.mark.slow
 def test_only_task_runs_the_bundles_declared_default(tiny_bundle, tmp_path):
     """`python -m client.rollout --task square_ph` needs no --policy when the bundle declares
     its default (the shipped ones do: EDM with RAGDP-VE)."""

@@ -153,6 +153,7 @@ def ctm_bundle(tiny_bundle, square_demos, tmp_path_factory):
     return merge_bundles(root / "square_ph", [tiny_bundle, root / "run" / "bundle"])
 
 
+@pytest.mark.slow
 def test_distilled_student_serves_with_one_to_four_jumps(ctm_bundle, square_demos):
     window = windows(square_demos, 1)[0]
     obs = {k: v.tolist() for k, v in window.items()}

@@ -194,6 +194,7 @@ def test_a_bundle_rebuilt_on_disk_meanwhile_is_not_overwritten(bundle, new_demo,
     assert len(load_bundle(bundle).kb) == on_disk
 
 
+@pytest.mark.slow
 def test_the_kb_cli_adds_a_file_to_a_running_server(bundle, square_demos):
     with running(bundle, admin_key=ADMIN) as srv, \
             httpx.Client(base_url=srv.http_url, timeout=60) as cl:

@@ -31,8 +31,10 @@ from ragdp_wire.v1 import policy_pb2 as pb
 
 ROOT = Path(__file__).resolve().parents[1]
 BUNDLE = ROOT / "models" / "square_ph"
-pytestmark = pytest.mark.skipif(importlib.util.find_spec("ray") is None,
-                                reason="Ray is not installed (pip install './[ray]')")
+# slow: the module's Ray cluster and deployment take ~50 s to start here
+pytestmark = [pytest.mark.slow,
+              pytest.mark.skipif(importlib.util.find_spec("ray") is None,
+                                 reason="Ray is not installed (pip install './[ray]')")]
 REPLICA = "ray::ServeReplica:ragdp:PolicyReplica"
 
 

@@ -53,6 +53,7 @@ def robot_venv(tmp_path_factory) -> Path:
     return venv
 
 
+@pytest.mark.slow
 def test_robot_extra_installs_only_the_small_client(robot_venv):
     listed = subprocess.run([str(robot_venv / "bin" / "pip"), "list", "--format", "json"],
                             check=True, capture_output=True, text=True).stdout

@@ -4,12 +4,14 @@ and matches eager), against the eager reference: the same answers, to float tole
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from test_service_support import flat, running, windows
 
 from ragdp_client import HttpTransport
 from ragdp_wire import contract as c
 
 
+@pytest.mark.slow
 def test_auto_backend_serves_the_eager_answers(tiny_bundle, square_demos, tmp_path):
     obs = [flat(w) for w in windows(square_demos, 3)]
     answers = {}
@@ -31,6 +33,7 @@ def test_auto_backend_serves_the_eager_answers(tiny_bundle, square_demos, tmp_pa
         np.testing.assert_allclose(a.actions, b.actions, atol=1e-4)
 
 
+@pytest.mark.slow
 def test_fast_start_serves_at_once_and_swaps_the_engines_in(tiny_bundle, square_demos, tmp_path):
     import httpx
     obs = flat(windows(square_demos, 1)[0])

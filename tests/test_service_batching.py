@@ -103,6 +103,7 @@ def test_one_client_is_not_kept_waiting_for_company(tiny_bundle, wins):
     assert max(r["timing_ms"]["queue"] for r in replies) < 250     # never the 500 ms wait
 
 
+@pytest.mark.slow
 def test_overload_is_refused_at_once(tiny_bundle, wins):
     obs = flat(wins[0]).tolist()
     with running(tiny_bundle, max_batch=1, queue_size=1) as srv:
