@@ -157,7 +157,8 @@ def test_film_split_is_exact_and_leaves_the_weights_alone(policies):
     assert list(net.state_dict()) == keys
 
 
-@pytest.mark.parametrize("kind", ["torch", "onnxruntime", "openvino", "openvino_matmul"])
+@pytest.mark.parametrize("kind", ["torch", "onnxruntime", "openvino",
+                                  pytest.param("openvino_matmul", marks=pytest.mark.slow)])
 @pytest.mark.parametrize("variant", ["ctm_student", "bias_only_film"])
 def test_backends_cover_the_network_options(kind, variant, tmp_path):
     """A CTM student's second step input (target) and FiLM without scale."""

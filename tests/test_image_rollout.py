@@ -153,6 +153,7 @@ def test_a_robosuite_image_policy_rolls_out_on_square_with_videos(server, tmp_pa
         assert read_video(video) == (13, 64, 64)
 
 
+@pytest.mark.slow
 def test_the_evaluator_and_the_sweep_record_videos_of_an_image_policy(server, bundles, tmp_path):
     """envs.evaluate feeds the bundle the task's frames in process; client.sweep passes --video
     to each configuration's rollout (its request in the file names)."""

@@ -75,6 +75,7 @@ def test_encoder_engines_give_the_torch_encoders_condition(bundles, tmp_path, na
         assert again.from_cache
 
 
+@pytest.mark.slow
 def test_use_backend_builds_the_encoder_engines_too(bundles, tmp_path):
     p = _policy(bundles, "image_crop")
     d = p.use_backend("auto", cache_dir=tmp_path, buckets=(1, 4))

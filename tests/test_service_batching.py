@@ -154,6 +154,7 @@ def test_overload_is_refused_at_once(tiny_bundle, wins):
                           ).status_code == 200
 
 
+@pytest.mark.slow
 def test_deadline_while_queued_is_not_computed(tiny_bundle, wins):
     obs = flat(wins[0]).tolist()
     with running(tiny_bundle, max_batch=1, queue_size=8) as srv:
