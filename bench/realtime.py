@@ -47,6 +47,16 @@ def rows_of(folder: Path) -> list[dict[str, Any]]:
     return out
 
 
+MODES = (("prefix", "latest"), ("async", "latest"), ("async", "average"), ("async", "weighted"),
+         ("sync", "latest"))
+"""The modes of the tables and plots (mode, aggregate), in their colour order."""
+
+
+def label(mode: str, aggregate: str) -> str:
+    """A mode as the tables and plots name it: `async weighted`, or the mode alone."""
+    return mode if aggregate == "latest" else f"{mode} {aggregate}"
+
+
 def _pct(v: float | None) -> str:
     return "-" if v is None else f"{100 * v:.0f}"
 
@@ -69,8 +79,7 @@ def tables(rows: list[dict]) -> str:
                       "[95 % interval], then boundary / within jerk)", "",
                       "| mode | " + " | ".join(f"d = {d}" for d in delays) + " |",
                       "|---|" + "---|" * len(delays)]
-            for mode, agg in (("prefix", "latest"), ("async", "latest"),
-                              ("async", "average"), ("async", "weighted"), ("sync", "latest")):
+            for mode, agg in MODES:
                 cells = []
                 for d in delays:
                     r = next((x for x in rs if x["mode"] == mode and x["aggregate"] == agg
@@ -78,8 +87,7 @@ def tables(rows: list[dict]) -> str:
                     cells.append("-" if r is None else
                                  f"{_pct(r['success'])} [{_pct(r['ci95'][0])}, "
                                  f"{_pct(r['ci95'][1])}] {_f(r['jerk_ratio'], '.1f')}")
-                name = mode if agg == "latest" else f"{mode} {agg}"
-                lines.append(f"| {name} | " + " | ".join(cells) + " |")
+                lines.append(f"| {label(mode, agg)} | " + " | ".join(cells) + " |")
             lines.append("")
     lines += ["| task | policy | request | mode | delay | success | 95 % CI | stalls / ep | "
               "idle / ep | jerk b / w | t success s | call p50 / p99 ms |",
@@ -87,8 +95,8 @@ def tables(rows: list[dict]) -> str:
     for r in rows:
         delay = f"{r['delay_steps']} steps" if r["delay_steps"] is not None else \
             f"measured + {r['delay_ms']:g} ms (p50 {_f(r['delay_p50'], '.0f')} steps)"
-        lines.append(f"| {r['task']} | {r['policy']} | {r['request']} | {r['mode']}"
-                     f"{'' if r['aggregate'] == 'latest' else ' ' + r['aggregate']} | {delay} | "
+        lines.append(f"| {r['task']} | {r['policy']} | {r['request']} | "
+                     f"{label(r['mode'], r['aggregate'])} | {delay} | "
                      f"{r['successes']}/{r['episodes']} | [{_pct(r['ci95'][0])}, "
                      f"{_pct(r['ci95'][1])}] | {_f(r['stalls'], '.1f')} | "
                      f"{_f(r['idle_steps'], '.1f')} | {_f(r['jerk_ratio'])} | "
@@ -97,9 +105,6 @@ def tables(rows: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
-MODES = (("prefix", "latest"), ("async", "latest"), ("async", "average"), ("async", "weighted"),
-         ("sync", "latest"))
-"""The plotted modes (mode, aggregate), in their colour order."""
 
 
 def plots(rows: list[dict], out: Path) -> None:
@@ -128,8 +133,7 @@ def plots(rows: list[dict], out: Path) -> None:
             ax.grid(alpha=0.3)
         axes[0][0].set_ylabel("success (95 % Wilson CI)")
         # one legend for every panel, the same colour per mode in each
-        handles = [plt.Line2D([], [], color=f"C{i}", marker="o",
-                              label=mode if agg == "latest" else f"{mode} {agg}")
+        handles = [plt.Line2D([], [], color=f"C{i}", marker="o", label=label(mode, agg))
                    for i, (mode, agg) in enumerate(MODES)]
         axes[0][-1].legend(handles=handles, fontsize=7)
         fig.tight_layout()
