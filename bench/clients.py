@@ -6,11 +6,14 @@ import asyncio
 import json
 import multiprocessing
 import socket
+import subprocess
 import time
 from concurrent.futures import ProcessPoolExecutor
+from urllib.parse import urlsplit
 
 import grpc
 import httpx
+import orjson
 
 from ragdp_wire.v1 import policy_pb2 as pb
 from ragdp_wire.v1 import policy_pb2_grpc as pb_grpc
@@ -33,10 +36,57 @@ def serving(http_url: str, grpc_target: str) -> bool:
     return r.status == health_pb2.HealthCheckResponse.SERVING
 
 
+def until_serving(http_url: str, proc: subprocess.Popen, timeout_s: float = 60.0) -> None:
+    """Wait for a process's HTTP /readyz to answer 200; RuntimeError when it exits first or
+    does not within `timeout_s`."""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if proc.poll() is not None:
+            raise RuntimeError(f"{proc.args} exited with {proc.returncode}")
+        try:
+            if httpx.get(f"{http_url}/readyz", timeout=1).status_code == 200:
+                return
+        except httpx.TransportError:
+            pass
+        time.sleep(0.1)
+    raise RuntimeError(f"{proc.args} did not answer /readyz within {timeout_s:g} s")
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+class Connection:
+    """One kept-alive HTTP/1.1 connection: POST /act, the JSON answer. The load generators'
+    HTTP client: what a robot's own machine spends on a call is not the server's, so the
+    clients that share the server's cores here should cost as little as they can (like wrk):
+    16 closed-loop httpx clients in 2 processes got 48-66 % of the requests/s these did from
+    the same server in the same run (three runs, docs/serving.md)."""
+
+    def __init__(self, host: str, port: int):
+        self.host, self.port = host, port
+        self.reader = self.writer = None
+
+    async def act(self, body: bytes) -> dict:
+        if self.writer is None:
+            self.reader, self.writer = await asyncio.open_connection(self.host, self.port)
+        self.writer.write(b"POST /act HTTP/1.1\r\nHost: bench\r\nContent-Type: application/json"
+                          b"\r\nContent-Length: %d\r\n\r\n%s" % (len(body), body))
+        head = await self.reader.readuntil(b"\r\n\r\n")
+        length = next(int(line.split(b":", 1)[1]) for line in head.split(b"\r\n")
+                      if line.lower().startswith(b"content-length"))
+        payload = await self.reader.readexactly(length)
+        status = int(head.split(b" ", 2)[1])
+        if status != 200:
+            raise RuntimeError(f"HTTP {status}: {payload[:200]!r}")
+        return orjson.loads(payload)
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+        self.reader = self.writer = None
 
 
 CLIENTS_PER_PROCESS = 8      # one Python process drives more than ~16 httpx clients badly
@@ -45,8 +95,9 @@ CLIENTS_PER_PROCESS = 8      # one Python process drives more than ~16 httpx cli
 async def closed_loop(transport: str, http_url: str, grpc_target: str, body: bytes, msg,
                       clients: int, seconds: float, timeout_s: float,
                       processes: int | None = None) -> tuple[list[float], list[int], float]:
-    """`clients` closed-loop clients sending one /act body (HTTP, pooled httpx clients) or one
-    ActRequest message (gRPC, one channel per process) for `seconds`: (latencies ms, batch
+    """`clients` closed-loop clients sending one /act body (transport "http": a kept-alive
+    raw HTTP/1.1 `Connection` each; "httpx": one pooled httpx AsyncClient per process) or one
+    ActRequest message ("grpc": one channel per process) for `seconds`: (latencies ms, batch
     sizes the server reported, wall seconds). The clients are spread over `processes` client
     processes (default one per CLIENTS_PER_PROCESS clients), as robots are: 32 httpx clients
     in one process spend ~1 s of their p99 in their own event loop and pool (measured:
@@ -103,7 +154,21 @@ async def _closed_loop(transport: str, http_url: str, grpc_target: str, body: by
             lat.append((time.perf_counter() - t) * 1e3)
             batch.append(r.batch_size)
 
+    async def raw_worker(conn: Connection):
+        try:
+            while time.perf_counter() < stop:
+                t = time.perf_counter()
+                r = await conn.act(body)
+                lat.append((time.perf_counter() - t) * 1e3)
+                batch.append(r["batch_size"])
+        finally:
+            conn.close()
+
     if transport == "http":
+        u = urlsplit(http_url)
+        await asyncio.gather(*(raw_worker(Connection(u.hostname, u.port or 80))
+                               for _ in range(clients)))
+    elif transport == "httpx":
         async with httpx.AsyncClient(base_url=http_url, timeout=timeout_s,
                                      limits=httpx.Limits(max_connections=clients)) as cl:
             await asyncio.gather(*(http_worker(cl) for _ in range(clients)))

@@ -33,7 +33,7 @@ from fastapi.responses import Response
 from ragdp_wire import contract as c
 from ragdp_wire.v1 import policy_pb2_grpc as pb_grpc
 from ragdp_wire.wire import from_json, to_message
-from service.connections import protocol_class
+from service.connections import ConnectionGuard, protocol_class
 
 
 class Hold:
@@ -90,7 +90,7 @@ async def serve(http_port: int, grpc_port: int, response: Path, hold_ms: float) 
     await server.start()
     config = uvicorn.Config(http_app(body, hold), host="127.0.0.1", port=http_port,
                             log_level="warning", access_log=False, lifespan="off",
-                            http=protocol_class(10.0))
+                            http=protocol_class(ConnectionGuard(max_per_client=4096)))
     await uvicorn.Server(config).serve()
 
 

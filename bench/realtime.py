@@ -107,6 +107,11 @@ def tables(rows: list[dict]) -> str:
 
 
 
+def wall_latency(r: dict) -> float:
+    """A timed row's latency as the robot sees it: the call's p50 plus the delay both ways."""
+    return (r["call_p50_ms"] or 0) + 2 * r["delay_ms"]
+
+
 def plots(rows: list[dict], out: Path) -> None:
     import matplotlib
     matplotlib.use("Agg")
@@ -146,8 +151,8 @@ def plots(rows: list[dict], out: Path) -> None:
         for ax, task in zip(axes[0], tasks):
             for key in sorted({(r["policy"], r["request"]) for r in timed if r["task"] == task}):
                 rs = sorted((r for r in timed if (r["policy"], r["request"]) == key
-                             and r["task"] == task), key=lambda r: r["call_p50_ms"] or 0)
-                xs = [(r["call_p50_ms"] or 0) + 2 * r["delay_ms"] for r in rs]
+                             and r["task"] == task), key=wall_latency)
+                xs = [wall_latency(r) for r in rs]
                 ax.plot(xs, [r["success"] for r in rs], marker="o",
                         label=f"{key[0].rsplit('-', 1)[-1]} {key[1]}")
             ax.set_xscale("log")

@@ -39,6 +39,7 @@ from pathlib import Path
 import numpy as np
 import orjson
 
+from bench.clients import Connection
 from bench.common import machine, write_json
 from bench.serving import Process
 from ragdp.bundle import load_bundle
@@ -64,33 +65,6 @@ def episodes(bundle: str, policy: str) -> tuple[list[np.ndarray], dict]:
             "n_action_steps": p.horizons.n_action_steps, "max_committed": p.max_committed,
             "task": b.manifest.task}
     return out, info
-
-
-class Connection:
-    """One kept-alive HTTP/1.1 connection: POST /act, the JSON answer."""
-
-    def __init__(self, host: str, port: int):
-        self.host, self.port = host, port
-        self.reader = self.writer = None
-
-    async def act(self, body: bytes) -> dict:
-        if self.writer is None:
-            self.reader, self.writer = await asyncio.open_connection(self.host, self.port)
-        self.writer.write(b"POST /act HTTP/1.1\r\nHost: robot\r\nContent-Type: application/json"
-                          b"\r\nContent-Length: %d\r\n\r\n%s" % (len(body), body))
-        head = await self.reader.readuntil(b"\r\n\r\n")
-        length = next(int(line.split(b":", 1)[1]) for line in head.split(b"\r\n")
-                      if line.lower().startswith(b"content-length"))
-        payload = await self.reader.readexactly(length)
-        status = int(head.split(b" ", 2)[1])
-        if status != 200:
-            raise RuntimeError(f"HTTP {status}: {payload[:200]!r}")
-        return orjson.loads(payload)
-
-    def close(self) -> None:
-        if self.writer is not None:
-            self.writer.close()
-        self.reader = self.writer = None
 
 
 class Robot:

@@ -17,8 +17,12 @@ body and message encoded once. Sections:
   on this machine beyond its computation);
 - overhead: the batching-off p50 minus the in-process p50, against both floors;
 - batching: the 1-client p50 with batching on against off;
-- throughput: closed-loop clients (--clients) on HTTP and gRPC with batching on: requests/s,
-  p50 / p99 latency, mean batch, against 1 client and against the in-process batch-16 rows/s;
+- throughput: closed-loop clients (--clients) with batching on (the server's max wait, unless
+  --max-wait-ms): requests/s, p50 / p99 latency, mean batch, against 1 client and against the
+  in-process batch-16 rows/s (measured before and after these runs, their mean): over HTTP
+  from kept-alive raw HTTP/1.1 connections (a client as cheap as wrk: robots do not share the
+  server's cores), over httpx's AsyncClient beside it (what a Python client costs the shared
+  cores), and over grpc.aio;
 - memory: the resident set of the serving process (the supervisor's child; `rss_of` says
   which) with --bundle and --also loaded, and the supervisor's own beside it.
 
@@ -52,8 +56,13 @@ from ragdp.threads import set_threads
 from ragdp_wire import contract as c
 from ragdp_wire.v1 import policy_pb2_grpc as pb_grpc
 from ragdp_wire.wire import to_json, to_message
+from service.config import Settings
 
 ROOT = Path(__file__).resolve().parents[1]
+TRANSPORTS = ("http", "httpx", "grpc")
+"""The throughput's clients: kept-alive HTTP/1.1 connections (bench.clients.Connection, what
+the server is measured with), httpx's AsyncClient (what a Python client costs beside it) and
+grpc.aio."""
 
 
 def _stats(ms: list[float]) -> dict:
@@ -219,24 +228,41 @@ async def _closed_loop(transport: str, proc: Process, body: bytes, msg, clients:
             "mean_batch": float(np.mean(batch)), **_stats(lat)}
 
 
-def in_process(bundle: str, policy_name: str, backend: str, window: np.ndarray, n: int) -> dict:
-    set_threads(1)
-    policy = load_bundle(bundle).policies[policy_name]
-    if backend != "eager":
-        policy.use_backend(backend, cache_dir=Path(tempfile.gettempdir()) / "ragdp-bench-cache")
-    plan = policy.plan()
-    out = {"backend": policy.backend.describe()}
-    for b in (1, 16):
-        obs = np.repeat(window[None], b, axis=0)
+class InProcess:
+    """`Policy.act` on the server's backend in this process (1 thread), built once, so that
+    its rows/s can be measured again after the servers' runs (the VM drifts)."""
+
+    def __init__(self, bundle: str, policy_name: str, backend: str, window: np.ndarray):
+        set_threads(1)
+        self.policy = load_bundle(bundle).policies[policy_name]
+        if backend != "eager":
+            self.policy.use_backend(backend, cache_dir=Path(tempfile.gettempdir())
+                                    / "ragdp-bench-cache")
+        self.plan, self.window = self.policy.plan(), window
+
+    def measure(self, b: int, n: int) -> dict:
+        obs = np.repeat(self.window[None], b, axis=0)
         for _ in range(5):
-            policy.act(obs, plan, list(range(b)))
+            self.policy.act(obs, self.plan, list(range(b)))
         ms = []
-        for _ in range(n if b == 1 else max(20, n // 8)):
+        for _ in range(n):
             t = time.perf_counter()
-            policy.act(obs, plan, list(range(b)))
+            self.policy.act(obs, self.plan, list(range(b)))
             ms.append((time.perf_counter() - t) * 1e3)
-        out[f"batch_{b}"] = {**_stats(ms), "rows_per_s": b * 1e3 / float(np.median(ms))}
-    return out
+        return {**_stats(ms), "rows_per_s": b * 1e3 / float(np.median(ms))}
+
+
+def in_process(ref: InProcess, n: int) -> dict:
+    return {"backend": ref.policy.backend.describe(), "batch_1": ref.measure(1, n),
+            "batch_16": ref.measure(16, max(20, n // 8))}
+
+
+def b16_rows_per_s(r: dict) -> float:
+    """The in-process batch-16 rate the throughput is compared with: the mean of its
+    measurements before and after the throughput runs."""
+    runs = [r["in_process"]["batch_16"]] + ([r["in_process_after"]["batch_16"]]
+                                            if "in_process_after" in r else [])
+    return float(np.mean([x["rows_per_s"] for x in runs]))
 
 
 def targets(r: dict) -> dict:
@@ -253,15 +279,17 @@ def targets(r: dict) -> dict:
         # request as long in a worker thread
         t[f"{tr}_around_compute_within_{limit}_ms_of_held_floor"] = {
             "around_compute_ms": around, "held_floor_ms": held, "met": around - held <= limit}
-    for tr in ("http", "grpc"):
+    for tr in r["throughput"]:
         rows = {x["clients"]: x for x in r["throughput"][tr]}
         if 1 in rows and 16 in rows:
             gain = rows[16]["rps"] / rows[1]["rps"]
-            share = rows[16]["rps"] / r["in_process"]["batch_16"]["rows_per_s"]
+            share = rows[16]["rps"] / b16_rows_per_s(r)
             tail = rows[16]["p99_ms"] / rows[16]["p50_ms"]
             t[f"{tr}_16_clients"] = {"x_one_client": gain, "share_of_in_process_b16": share,
                                      "p99_over_p50": tail,
                                      "met": gain >= 5 and share >= 0.8 and tail <= 3}
+        if tr not in r["batching_1_client"]:
+            continue
         gap = r["batching_1_client"][tr]["on_p50_ms"] - r["batching_1_client"][tr]["off_p50_ms"]
         t[f"{tr}_1_client_batching_gap"] = {"ms": gap, "met": gap <= 1.0}
     t["rss_both_bundles"] = {"mib": r["rss_mib"], "met": r["rss_mib"] <= 1024}
@@ -280,6 +308,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--clients", type=int, nargs="+", default=[1, 4, 16, 32])
     ap.add_argument("--client-processes", type=int, default=None,
                     help="client processes for the throughput runs (default: one per 8 clients)")
+    ap.add_argument("--max-wait-ms", type=float, default=Settings().max_wait_ms,
+                    help="the batching server's RAGDP_MAX_WAIT_MS (default: the server's)")
     ap.add_argument("--out", default="bench/results/serving.json")
     args = ap.parse_args(argv)
     policy, served, window, body, msg = default_request(args.bundle)
@@ -289,10 +319,12 @@ def main(argv: list[str] | None = None) -> int:
                  "clients_share_the_cores": os.cpu_count()}
 
     print("in-process ...", file=sys.stderr)
-    res["in_process"] = in_process(args.bundle, pname, args.backend, window, args.requests)
+    ref = InProcess(args.bundle, pname, args.backend, window)
+    res["in_process"] = in_process(ref, args.requests)
     hold_ms = res["in_process"]["batch_1"]["p50_ms"]
     off = server([args.bundle], args.backend, 1, 0.0)
-    on = server([args.bundle, *args.also], args.backend, 16, 2.0)
+    on = server([args.bundle, *args.also], args.backend, 16, args.max_wait_ms)
+    res["max_wait_ms"] = args.max_wait_ms
     procs = [off, on]
     try:
         mem = on.memory()
@@ -322,8 +354,9 @@ def main(argv: list[str] | None = None) -> int:
         print("throughput ...", file=sys.stderr)
         res["throughput"] = {tr: [asyncio.run(_closed_loop(tr, on, body, msg, n, args.seconds,
                                                            args.client_processes))
-                                  for n in args.clients] for tr in ("http", "grpc")}
+                                  for n in args.clients] for tr in TRANSPORTS}
         res["rss_mib_after_load"] = on.rss_mib()
+        res["in_process_after"] = {"batch_16": ref.measure(16, max(20, args.requests // 8))}
     finally:
         for p in procs:
             p.close()
@@ -336,7 +369,9 @@ def main(argv: list[str] | None = None) -> int:
 def _print(r: dict) -> None:
     ip = r["in_process"]
     print(f"in-process Policy.act: batch 1 p50 {ip['batch_1']['p50_ms']:.2f} ms, batch 16 "
-          f"{ip['batch_16']['rows_per_s']:.0f} rows/s ({ip['backend'].get('kind')})")
+          f"{ip['batch_16']['rows_per_s']:.0f} rows/s before the throughput runs, "
+          f"{r['in_process_after']['batch_16']['rows_per_s']:.0f} after "
+          f"({ip['backend'].get('kind')})")
     for tr in ("http", "grpc"):
         print(f"{tr:4s} one at a time p50 {r['overhead'][tr]['p50_ms']:.2f} ms "
               f"(echo floor {r['floors'][tr]['p50_ms']:.2f} ms, held "
@@ -347,9 +382,11 @@ def _print(r: dict) -> None:
               f"minus its hold {h[tr]['p50_ms'] - h['hold_ms']:.2f}), service "
               f"{o[tr + '_service']['p50_ms']:.2f}, compute {o[tr + '_compute']['p50_ms']:.2f} "
               f"(in-process {ip['batch_1']['p50_ms']:.2f})")
+    for tr in r["throughput"]:
         for x in r["throughput"][tr]:
-            print(f"     {x['clients']:3d} clients {x['rps']:7.1f} req/s  p50 {x['p50_ms']:6.1f} "
-                  f"p99 {x['p99_ms']:6.1f} ms  mean batch {x['mean_batch']:.1f}")
+            print(f"{tr:5s} {x['clients']:3d} clients {x['rps']:7.1f} req/s  "
+                  f"p50 {x['p50_ms']:6.1f} p99 {x['p99_ms']:6.1f} ms  "
+                  f"mean batch {x['mean_batch']:.1f}")
     print(f"server RSS {r['rss_mib']:.0f} MiB ({r.get('rss_of', 'the server')}"
           + (f"; the supervisor's {r['supervisor_rss_mib']:.0f} MiB"
              if "supervisor_rss_mib" in r else "") + ")")

@@ -6,12 +6,14 @@
 # - pusht-delay: a fixed delay (--delay-steps: per-seed outcomes that do not depend on this
 #   machine's speed), every mode at d = 0, 1, 2, 4, 8 with the default request, DDIM/Euler-10
 #   and DPM++-2 at d = 4; 62 configurations, ~1.3 min each here;
-# - square_ph-delay: the default request, sync at d = 0 and every mode at d = 4; 8
-#   configurations, ~4 min each;
+# - square_ph-delay: the default request, sync at d = 0 and prefix / async / sync at d = 1, 2
+#   and 4; 20 configurations, ~4 min each;
 # - pusht-latency: real time on this CPU, prefix mode with each call's own measured time
 #   (+ --delay-ms one way, added twice): the DDPM policy's default, DDIM-10, DDPM-100, DPM++-2
 #   and RAGDP-VE 5, the EDM policy's default, the DDPM default and DDIM-10 again at +50 / +100
-#   ms; run it on an otherwise idle machine, its outcomes depend on the machine's speed.
+#   ms; run it on an otherwise idle machine, its outcomes depend on the machine's speed;
+# - square_ph-latency: the same on Square (20 Hz) for the EDM and DDPM policies' default, DDIM-10
+#   of the DDPM policy, and the EDM default at +50 ms; an idle machine too.
 # Resumable: rerun the same command.
 set -euo pipefail
 cd "$(dirname "$0")/../../.."
