@@ -6,7 +6,6 @@ import asyncio
 import json
 import multiprocessing
 import socket
-import subprocess
 import time
 from concurrent.futures import ProcessPoolExecutor
 from urllib.parse import urlsplit
@@ -34,22 +33,6 @@ def serving(http_url: str, grpc_target: str) -> bool:
         except grpc.RpcError:
             return False
     return r.status == health_pb2.HealthCheckResponse.SERVING
-
-
-def until_serving(http_url: str, proc: subprocess.Popen, timeout_s: float = 60.0) -> None:
-    """Wait for a process's HTTP /readyz to answer 200; RuntimeError when it exits first or
-    does not within `timeout_s`."""
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        if proc.poll() is not None:
-            raise RuntimeError(f"{proc.args} exited with {proc.returncode}")
-        try:
-            if httpx.get(f"{http_url}/readyz", timeout=1).status_code == 200:
-                return
-        except httpx.TransportError:
-            pass
-        time.sleep(0.1)
-    raise RuntimeError(f"{proc.args} did not answer /readyz within {timeout_s:g} s")
 
 
 def free_port() -> int:

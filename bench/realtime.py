@@ -105,8 +105,6 @@ def tables(rows: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
-
-
 def wall_latency(r: dict) -> float:
     """A timed row's latency as the robot sees it: the call's p50 plus the delay both ways."""
     return (r["call_p50_ms"] or 0) + 2 * r["delay_ms"]

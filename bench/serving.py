@@ -260,9 +260,8 @@ def in_process(ref: InProcess, n: int) -> dict:
 def b16_rows_per_s(r: dict) -> float:
     """The in-process batch-16 rate the throughput is compared with: the mean of its
     measurements before and after the throughput runs."""
-    runs = [r["in_process"]["batch_16"]] + ([r["in_process_after"]["batch_16"]]
-                                            if "in_process_after" in r else [])
-    return float(np.mean([x["rows_per_s"] for x in runs]))
+    return float(np.mean([r["in_process"]["batch_16"]["rows_per_s"],
+                          r["in_process_after"]["batch_16"]["rows_per_s"]]))
 
 
 def targets(r: dict) -> dict:

@@ -7,21 +7,17 @@ from __future__ import annotations
 
 import asyncio
 import json
-import subprocess
-import sys
-from pathlib import Path
 
 import grpc
 import httpx
 import numpy as np
 
-from bench.clients import Connection, free_port, until_serving
+from bench.clients import Connection
+from bench.serving import Process
 from ragdp_wire import contract as c
 from ragdp_wire.v1 import policy_pb2 as pb
 from ragdp_wire.v1 import policy_pb2_grpc as pb_grpc
 from ragdp_wire.wire import to_json
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_echo_answers_both_transports_and_the_raw_connection(tmp_path):
@@ -31,12 +27,10 @@ def test_echo_answers_both_transports_and_the_raw_connection(tmp_path):
                          request_id="r1")
     canned = tmp_path / "response.json"
     canned.write_text(json.dumps(to_json(resp)))
-    http, grpc_port = free_port(), free_port()
-    proc = subprocess.Popen([sys.executable, "-m", "bench.echo", "--http-port", str(http),
-                             "--grpc-port", str(grpc_port), "--response", str(canned)],
-                            cwd=ROOT)
+    echo = Process(["bench.echo", "--http-port", "{http}", "--grpc-port", "{grpc}",
+                    "--response", str(canned)])        # on free ports, until /readyz answers
+    http, grpc_port = echo.http, echo.grpc
     try:
-        until_serving(f"http://127.0.0.1:{http}", proc)
         r = httpx.post(f"http://127.0.0.1:{http}/act", content=b"{}")
         assert r.status_code == 200 and r.json()["actions"] == [[0, 1], [2, 3], [4, 5]]
 
@@ -51,5 +45,4 @@ def test_echo_answers_both_transports_and_the_raw_connection(tmp_path):
             g = pb_grpc.PolicyServiceStub(ch).Act(pb.ActRequest(), timeout=10)
         assert g.seed == 7 and g.batch_size == 3
     finally:
-        proc.terminate()
-        proc.wait(10)
+        echo.close()
