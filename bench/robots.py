@@ -7,10 +7,11 @@ asking for its next chunk as the real-time client does, and what they get.
 
 Each robot replays a recorded episode: the windows of one demonstration of the bundle's
 knowledge base, in order (so no simulator competes for the CPU), one step per 1/hz s. It keeps
-ragdp_client.realtime's action queue: when the queue holds at most its delay estimate plus one
-action it sends the next request (the bundle's default request, ragdp-warm in a session of its
-own, with the committed prefix in `prefix` mode) on its own kept-alive HTTP connection, and
-merges the answer when it comes. Robots start at phases spread over one control period.
+ragdp_client.realtime's action queue: when the queue holds at most d + max(d, 1) actions (d its
+delay estimate in steps, DelayEstimate.threshold) it sends the next request (the bundle's
+default request, ragdp-warm in a session of its own, with the committed prefix in `prefix`
+mode) on its own kept-alive HTTP connection, and merges the answer when it comes. Robots
+start at phases spread over one control period.
 
 Reported per R, after a 3 s ramp, over `--seconds`: answers/s, call latency p50 / p99 of
 the answered calls, **deadline misses** (answers that came after the robot's queue ran out:

@@ -10,10 +10,12 @@ so what the robot does meanwhile is what a robot on a real clock would do:
   target for Push-T) until the chunk arrives, then executes its first T_a actions; the held
   steps count against the episode's max_steps, as a time limit would.
 - `async` (LeRobot's async robot client): a new chunk is asked for when the queue holds at most
-  `threshold` actions (default: the delay estimate plus one, ragdp_client.realtime); the robot
-  keeps executing the queue meanwhile, and holds if it runs out (a stall). The answer's actions
-  for the d steps already gone are dropped, its next T_a replace the queue or are merged with
-  it (`aggregate`: latest, average, weighted).
+  `threshold` actions (default: d + max(d, 1) for the delay estimate d, ragdp_client.realtime:
+  the answer comes before the queue runs out, and no action runs more than T_a - 1 steps after
+  the observation it was planned from); the robot keeps executing the queue meanwhile, and
+  holds if it runs out (a stall). The answer's actions for the d steps already gone are
+  dropped, its next T_a replace the queue or are merged with it (`aggregate`: latest, average,
+  weighted).
 - `prefix`: async, and each request carries the actions the robot will execute while it is in
   flight (the queue's head, `ActRequest.committed`), held fixed in the new chunk.
 
@@ -33,7 +35,14 @@ from typing import Any
 
 import numpy as np
 
-from ragdp_client.realtime import AGGREGATES, MODES, ActionQueue, DelayEstimate, delay_steps
+from ragdp_client.realtime import (
+    ADAPTIVE_THRESHOLD,
+    AGGREGATES,
+    MODES,
+    ActionQueue,
+    DelayEstimate,
+    delay_steps,
+)
 from ragdp_client.realtime import jerks as chunk_jerks
 
 from .base import TaskEnv
@@ -68,8 +77,11 @@ class Realtime:
         return delay_steps(call_s + 2 * self.delay_ms / 1e3, hz)
 
     def as_dict(self) -> dict[str, Any]:
-        return {"mode": self.mode, "delay_ms": self.delay_ms, "delay_steps": self.delay_steps,
-                "threshold": self.threshold, "aggregate": self.aggregate}
+        out = {"mode": self.mode, "delay_ms": self.delay_ms, "delay_steps": self.delay_steps,
+               "threshold": self.threshold, "aggregate": self.aggregate}
+        if self.threshold is None and self.mode != "sync":
+            out["threshold_rule"] = ADAPTIVE_THRESHOLD      # the rule the run asked by
+        return out
 
 
 def run_realtime_episode(env: TaskEnv, seed: int, act: ActFn, n_obs_steps: int,
@@ -228,7 +240,9 @@ def add_realtime_arguments(ap: argparse.ArgumentParser) -> None:
                         "took: per-seed outcomes that do not depend on the machine")
     g.add_argument("--threshold", type=int, default=None, metavar="K",
                    help="async / prefix: ask for a chunk when the queue holds at most K "
-                        "actions (default: the running delay estimate plus one)")
+                        "actions (default: d + max(d, 1), d the running delay estimate: the "
+                        "answer comes before the queue runs out, and no action runs more "
+                        "than T_a - 1 steps after its observation)")
     g.add_argument("--aggregate", choices=tuple(AGGREGATES), default="latest",
                    help="async: how a new chunk's actions combine with the queued ones for "
                         "the same steps (latest replaces; average 0.5 / 0.5; weighted 0.3 old "

@@ -409,7 +409,13 @@ Chosen on development seeds (Push-T, 30 episodes from seed 300000 at d = 4, the 
 policies' default request; docs/results.md "Real time"): over the whole overlap the chunk
 switched smoothly but held on to the old plan (EDM 16 / 30 successes, boundary / within jerk
 1.2) where a hard prefix alone succeeded in 23 / 30 and jumped (2.8); over 3 steps, 19 / 30 and
-1.4 (DDPM: 15 / 30 and 1.4 against 12 / 30 and 14 / 30)."""
+1.4 (DDPM: 15 / 30 and 1.4 against 12 / 30 and 14 / 30). Checked again once the robot asked
+by the threshold d + max(d, 1) (ragdp_client.realtime; at d = 4 a call every 4 steps, so the
+soft steps cover most of a chunk's new actions), on the same seeds at d = 4 on both tasks:
+successes of 30 (Push-T EDM, Push-T DDPM, Square EDM, Square DDPM) 26 / 25 / 19 / 12 with 3
+soft steps, 22 / 22 / 19 / 14 with 1 and 28 / 19 / 22 / 16 with none (82, 77 and 85 in all,
+within the noise of 30 episodes), the boundary / within jerk 1.2-1.3, 1.4-1.9 and 1.5-2.3: 3
+kept, the only one that keeps the jerk under 1.5x."""
 
 
 def commitment(committed: Sequence[np.ndarray | None] | None, start: Start, first: int,

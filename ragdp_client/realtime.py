@@ -13,9 +13,10 @@ computed, and never executes an action for a moment already past.
   `keep` replace the queue or are merged with it (`aggregate`: latest, average, weighted; as
   LeRobot's async robot client's latest_only, average, weighted_average). An action is only
   ever executed at the step it was planned for, never past the end of its chunk.
-- `DelayEstimate`: how many control steps a call takes (its latency times the rate), the most
-  of the last few: a new chunk is asked for when the queue holds at most that plus one
-  action (`threshold`), so that a call shorter than the chunk never leaves it empty.
+- `DelayEstimate`: how many control steps d a call takes (its latency times the rate), the
+  most of the last few: a new chunk is asked for when the queue holds at most d + max(d, 1)
+  actions (`threshold`), so that a call shorter than the chunk never leaves it empty and no
+  action runs later after its observation than it would if the robot waited.
 - `RealtimeClient`: the robot's side. A background thread keeps the queue filled from the
   server over one kept connection; `run(observe, act, hold)` is the control loop at `hz`.
   With `mode="prefix"` (the default) each request carries the actions the robot will execute
@@ -47,6 +48,9 @@ AGGREGATES: dict[str, Callable[[np.ndarray, np.ndarray], np.ndarray]] = {
 }
 """How a new chunk's action for a step combines with the queued one for the same step."""
 MODES = ("sync", "async", "prefix")
+ADAPTIVE_THRESHOLD = "d + max(d, 1)"
+"""The adaptive threshold's rule (`DelayEstimate.threshold`), as run summaries record it: a
+summary made under the former rule (d + 1, which differs from d = 2 on) does not resume."""
 
 
 @dataclass
@@ -119,8 +123,20 @@ class DelayEstimate:
 
     def threshold(self, fixed: int | None = None) -> int:
         """Ask for a new chunk when the queue holds at most this many actions: `fixed`
-        (LeRobot's chunk_size_threshold, in actions), else the estimate plus one."""
-        return fixed if fixed is not None else self.steps + 1
+        (LeRobot's chunk_size_threshold, in actions), else d + max(d, 1) for the estimate d.
+        At least d + 1, so that the answer arrives before the queue runs out; and at least
+        2 d, so that no action is executed more than T_a - 1 steps after the observation it
+        was planned from, as when the robot waits: the queue holds T_a actions when a chunk
+        arrives, the next call goes out after T_a - threshold of them and lands d steps
+        later, so a chunk's actions run from offset d to T_a - threshold + 2 d - 1 of its
+        window. With d + 1 alone that reached T_a + d - 2 (offsets 4 .. 10 of a T_a = 8 chunk
+        at d = 4), and at d = 4 in prefix mode Square's policies kept 36 / 20 % where they
+        keep 62 / 52 % now (docs/results.md, "Real time": Push-T's EDM policy is the one that
+        does not gain). The price: at d >= 2 a robot asks more often (every T_a - d steps
+        instead of every T_a - 1 when d <= T_a / 2)."""
+        if fixed is not None:
+            return fixed
+        return self.steps + max(self.steps, 1)
 
 
 def delay_steps(latency_s: float, hz: float) -> int:

@@ -48,11 +48,13 @@ def test_delays_thresholds_and_jerks():
     assert delay_steps(0.051, 20) == 2 and delay_steps(0.2, 10) == 2
     est = DelayEstimate(window=3)
     assert est.threshold() == 1 and est.threshold(fixed=5) == 5
+    est.add(1)
+    assert est.threshold() == 2                       # d + 1 = 2 d at d = 1
     for d in (2, 6, 3, 1):
         est.add(d)
-    assert est.steps == 6 and est.threshold() == 7
+    assert est.steps == 6 and est.threshold() == 12   # 2 d: see the rollout test below
     est.add(1)
-    assert est.steps == 3                             # the 6 left the window
+    assert est.steps == 3 and est.threshold() == 6    # the 6 left the window
     a = [np.array([0.0]), np.array([1.0]), np.array([3.0]), np.array([3.5]), np.array([9.0])]
     boundary, within = jerks([(a[0], 0), (a[1], 0), (a[2], 1), (a[3], 1), (a[4], None)])
     assert boundary == pytest.approx(2.0) and within == pytest.approx(0.75)
@@ -83,7 +85,7 @@ class Planner:
     max_committed = 15
 
     def __init__(self, horizon: int = 15):
-        self.horizon, self.calls, self.step, self.kw = horizon, 0, 0, []
+        self.horizon, self.calls, self.step, self.kw, self.sent = horizon, 0, 0, [], []
 
     def begin_episode(self, seed):
         self.calls = 0
@@ -91,6 +93,7 @@ class Planner:
     def __call__(self, window, **kw):
         self.kw.append(kw)
         start = self.step                     # set by the test's clock below
+        self.sent.append(start)
         ahead = np.array([[100.0 + start + i, 100.0 + self.calls] for i in range(self.horizon)])
         self.calls += 1
         return Chunk(ahead[:8], {"nfe": 1}, ahead=ahead)
@@ -121,10 +124,16 @@ def test_async_and_prefix_execute_each_action_at_its_planned_step_without_stalls
         # within a chunk the target moves 1 a step, across a switch also 1 in the chunk's id
         assert rt["within_jerk"] == pytest.approx(1.0)
         assert rt["boundary_jerk"] == pytest.approx(np.sqrt(2.0))
-        # the threshold adapts to the delay: each call asked with d + 1 actions left
+        # the threshold adapts to the delay (d + max(d, 1) actions left): the next call goes
+        # out after 8 - threshold actions of a chunk (at once if that is < 0) and lands d
+        # steps later, so no action runs more than T_a - 1 = 7 steps after the step its call
+        # was sent at, as when the robot waits, until d > T_a / 2
+        period = max(8 - d - max(d, 1), 0) + d
+        offsets = [i - act.sent[int(a[1]) - 100] for i, a in enumerate(actions) if i >= d]
+        assert min(offsets) == d and max(offsets) == (6 if d == 0 else max(7, 2 * d - 1))
+        assert all(k["executed_steps"] == period for k in act.kw[2:])
         if mode == "prefix" and d:
             assert all(len(k["committed"]) == d for k in act.kw[2:])
-            assert all(k["executed_steps"] == 8 - 1 for k in act.kw[2:])
         else:
             assert all(k.get("committed") is None for k in act.kw)
 
