@@ -17,7 +17,7 @@ from test_client import ServerProcess
 
 from envs.episode import Chunk
 from envs.realtime import Realtime, run_realtime_episode
-from envs.runner import read_records, records_path
+from envs.runner import ResumeMismatch, check_same_run, read_records, records_path
 from envs.tasks import make_env
 from ragdp_client.realtime import ActionQueue, DelayEstimate, delay_steps, jerks
 
@@ -58,6 +58,18 @@ def test_delays_thresholds_and_jerks():
     a = [np.array([0.0]), np.array([1.0]), np.array([3.0]), np.array([3.5]), np.array([9.0])]
     boundary, within = jerks([(a[0], 0), (a[1], 0), (a[2], 1), (a[3], 1), (a[4], None)])
     assert boundary == pytest.approx(2.0) and within == pytest.approx(0.75)
+
+
+def test_a_summary_made_under_another_threshold_rule_does_not_resume():
+    rt = Realtime("prefix", delay_steps=4)
+    assert rt.as_dict()["threshold_rule"] == "d + max(d, 1)"
+    fixed, sync = Realtime("prefix", threshold=8).as_dict(), Realtime("sync").as_dict()
+    assert "threshold_rule" not in fixed and "threshold_rule" not in sync
+    header = {"task": "pusht", "realtime_config": rt.as_dict()}
+    check_same_run(Path("same.json"), header, header)
+    former = {k: v for k, v in rt.as_dict().items() if k != "threshold_rule"}
+    with pytest.raises(ResumeMismatch, match="realtime_config"):
+        check_same_run(Path("old.json"), {**header, "realtime_config": former}, header)
 
 
 class Recording:
