@@ -6,8 +6,9 @@
 # - pusht-delay: a fixed delay (--delay-steps: per-seed outcomes that do not depend on this
 #   machine's speed), every mode at d = 0, 1, 2, 4, 8 with the default request, DDIM/Euler-10
 #   and DPM++-2 at d = 4; 62 configurations, ~1.3 min each here;
-# - square_ph-delay: the default request, sync at d = 0 and prefix / async / sync at d = 1, 2
-#   and 4, every aggregate and DDPM's DDIM-10 at d = 4; 26 configurations, ~2-4 min each;
+# - square_ph-delay: the default request, sync at d = 0 and prefix / async / sync at d = 1, 2,
+#   4 and 8, every aggregate, DPM++-2 and DDPM's DDIM-10 at d = 4; 38 configurations, ~2-4 min
+#   each;
 # - pusht-latency: real time on this CPU, prefix mode with each call's own measured time
 #   (+ --delay-ms one way, added twice): the DDPM policy's default, DDIM-10, DDPM-100, DPM++-2
 #   and RAGDP-VE 5, the EDM policy's default, the DDPM default and DDIM-10 again at +50 / +100
