@@ -241,11 +241,12 @@ class InProcess:
         self.plan, self.window = self.policy.plan(), window
 
     def measure(self, b: int, n: int) -> dict:
+        """Batch `b`: `n` timed calls at batch 1, n / 8 (at least 20) at a larger batch."""
         obs = np.repeat(self.window[None], b, axis=0)
         for _ in range(5):
             self.policy.act(obs, self.plan, list(range(b)))
         ms = []
-        for _ in range(n):
+        for _ in range(n if b == 1 else max(20, n // 8)):
             t = time.perf_counter()
             self.policy.act(obs, self.plan, list(range(b)))
             ms.append((time.perf_counter() - t) * 1e3)
@@ -254,7 +255,7 @@ class InProcess:
 
 def in_process(ref: InProcess, n: int) -> dict:
     return {"backend": ref.policy.backend.describe(), "batch_1": ref.measure(1, n),
-            "batch_16": ref.measure(16, max(20, n // 8))}
+            "batch_16": ref.measure(16, n)}
 
 
 def b16_rows_per_s(r: dict) -> float:
@@ -355,7 +356,7 @@ def main(argv: list[str] | None = None) -> int:
                                                            args.client_processes))
                                   for n in args.clients] for tr in TRANSPORTS}
         res["rss_mib_after_load"] = on.rss_mib()
-        res["in_process_after"] = {"batch_16": ref.measure(16, max(20, args.requests // 8))}
+        res["in_process_after"] = {"batch_16": ref.measure(16, args.requests)}
     finally:
         for p in procs:
             p.close()
